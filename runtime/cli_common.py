@@ -1,0 +1,36 @@
+"""Helpers shared by the thin CLIs: one-line errors and a non-zero exit."""
+
+from __future__ import annotations
+
+import functools
+import sys
+from collections.abc import Callable
+from typing import Any
+
+import click
+
+from .errors import NightlocError
+
+
+def friendly_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
+    """Turn NightlocError / OSError / ValueError into ``Error: ...`` and exit status 2."""
+
+    @functools.wraps(fn)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return fn(*args, **kwargs)
+        except (NightlocError, OSError, ValueError) as e:
+            click.echo(f"Error: {e}", err=True)
+            sys.exit(2)
+
+    return wrapper
+
+
+def not_landed(command: str, issue: int) -> Callable[[], None]:
+    """A console script whose issue has not landed yet: says so and exits non-zero."""
+
+    def main() -> None:
+        click.echo(f"{command}: not implemented yet (issue #{issue} has not landed)", err=True)
+        sys.exit(3)
+
+    return main

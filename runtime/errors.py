@@ -1,0 +1,30 @@
+"""Exceptions shared by every nightloc step; CLIs turn them into one-line errors."""
+
+from __future__ import annotations
+
+
+class NightlocError(Exception):
+    """Base class: a user-facing problem with a clear one-line message."""
+
+
+class FormatError(NightlocError):
+    """A file does not follow its format; names the file and, when known, the line."""
+
+    def __init__(self, path: object, problem: str, line: int | None = None) -> None:
+        where = f"{path}:{line}" if line is not None else f"{path}"
+        super().__init__(f"{where}: {problem}")
+        self.path = path
+        self.line = line
+        self.problem = problem
+
+
+class UnknownConditionError(NightlocError):
+    """A condition or bin name that the bin table does not know."""
+
+
+class ImageError(NightlocError):
+    """An image that cannot be read or used (unreadable, empty, truncated, too large)."""
+
+
+class MismatchError(NightlocError):
+    """Two artefacts that do not belong together (index vs model, checkpoint vs export)."""

@@ -1,0 +1,5 @@
+"""nightloc-index (issue #5)."""
+
+from .cli_common import not_landed
+
+cli = not_landed("nightloc-index", 5)

@@ -1,0 +1,137 @@
+"""The exported model directory's manifest: what each ONNX graph is and how to feed it.
+
+``MODEL_DIR/manifest.json`` is written by ``nightloc-export`` and read by the runtime.
+Every file it names carries a sha256 that :func:`load_manifest` verifies.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any
+
+from .conditions import BinTable
+from .errors import FormatError, MismatchError
+from .io_utils import sha256_file
+
+MANIFEST_NAME = "manifest.json"
+FORMAT = "nightloc-model"
+FORMAT_VERSION = 1
+
+
+@dataclass
+class BranchFile:
+    """One ONNX graph of a bin (fp32, optionally an int8 twin)."""
+
+    file: str
+    sha256: str
+    int8_file: str | None = None
+    int8_sha256: str | None = None
+    #: mean cosine of int8 to fp32 descriptors on held-out images, when quantised
+    int8_cosine: float | None = None
+
+
+@dataclass
+class Manifest:
+    """Everything the runtime needs to turn an image into a descriptor."""
+
+    arch: str
+    n_specific: int
+    bins: dict[str, list[str]]
+    branches: dict[str, BranchFile]
+    descriptor_dim: int
+    pooled_dim: int
+    #: the longest image side fed at scale 1.0; images are resized to ``max_side * s``
+    max_side: int
+    scales: list[float]
+    gem_p: float
+    #: ``{"file": "whitening.npz", "sha256": ..., "dim": D}`` or None (no whitening)
+    whitening: dict[str, Any] | None
+    source_checkpoint: dict[str, str]
+    #: graph input: float32 NCHW RGB in [0, 1]; normalisation is folded into the graph
+    input: dict[str, Any] = field(
+        default_factory=lambda: {
+            "name": "image",
+            "dtype": "float32",
+            "layout": "NCHW",
+            "color": "RGB",
+            "range": [0.0, 1.0],
+            "dynamic": ["batch", "height", "width"],
+        }
+    )
+    outputs: dict[str, str] = field(
+        default_factory=lambda: {
+            "descriptor": "whitened, L2-normalised descriptor (single-scale final)",
+            "pooled": "GeM-pooled, L2-normalised features before whitening",
+        }
+    )
+    preprocessing: dict[str, Any] = field(default_factory=dict)
+    opset: int = 17
+    nightloc_version: str = "0.1.0"
+    multiscale: str = "runs"
+    format: str = FORMAT
+    format_version: int = FORMAT_VERSION
+    extra: dict[str, Any] = field(default_factory=dict)
+
+    @property
+    def bin_table(self) -> BinTable:
+        return BinTable.from_dict(self.bins)
+
+    def bin_for(self, condition: str) -> str:
+        """Bin of a condition or bin name (raises UnknownConditionError listing the names)."""
+        return self.bin_table.bin_of(condition)
+
+    def to_dict(self) -> dict[str, Any]:
+        return asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any]) -> Manifest:
+        d = dict(d)
+        d["branches"] = {k: BranchFile(**v) for k, v in d["branches"].items()}
+        return cls(**d)
+
+
+def manifest_sha256(model_dir: str | os.PathLike) -> str:
+    """Hash of the manifest file: what an index records as the model it was built with."""
+    return sha256_file(Path(model_dir) / MANIFEST_NAME)
+
+
+def load_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest:
+    """Read ``MODEL_DIR/manifest.json``; with ``verify`` check every file's sha256."""
+    model_dir = Path(model_dir)
+    path = model_dir / MANIFEST_NAME
+    if not model_dir.is_dir():
+        raise FormatError(model_dir, "model directory not found")
+    try:
+        raw = json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FormatError(path, "no manifest.json: is this a nightloc-export output?") from None
+    except json.JSONDecodeError as e:
+        raise FormatError(path, f"not valid JSON ({e.msg})", e.lineno) from None
+    if raw.get("format") != FORMAT:
+        raise FormatError(path, f"not a nightloc model manifest (format={raw.get('format')!r})")
+    if raw.get("format_version") != FORMAT_VERSION:
+        raise FormatError(path, f"unsupported format_version {raw.get('format_version')!r}")
+    try:
+        m = Manifest.from_dict(raw)
+    except (TypeError, KeyError) as e:
+        raise FormatError(path, f"malformed manifest ({e})") from None
+    if verify:
+        for b, br in m.branches.items():
+            _check_hash(model_dir, br.file, br.sha256, f"bin {b!r}")
+            if br.int8_file:
+                _check_hash(model_dir, br.int8_file, br.int8_sha256 or "", f"bin {b!r} int8")
+        if m.whitening:
+            _check_hash(model_dir, m.whitening["file"], m.whitening["sha256"], "whitening")
+    return m
+
+
+def _check_hash(model_dir: Path, name: str, expected: str, what: str) -> None:
+    p = model_dir / name
+    if not p.is_file():
+        raise FormatError(p, f"{what}: file named in manifest.json is missing")
+    got = sha256_file(p)
+    if got != expected:
+        raise MismatchError(f"{p}: {what}: sha256 {got[:12]}... does not match the manifest")

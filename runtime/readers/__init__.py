@@ -1,0 +1,1 @@
+"""Dataset and format readers (torch-free)."""

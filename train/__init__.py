@@ -1,0 +1,1 @@
+"""nightloc training: condition-expert descriptor networks in plain torch.nn."""

@@ -1,0 +1,1 @@
+"""Backbones written in plain torch.nn with pretrained-weight loaders."""
