@@ -1,5 +1,339 @@
-"""nightloc-evaluate (issue #5)."""
+"""nightloc-eval: benchmark percentages, error distributions and Recall@k of a run.
 
-from .cli_common import not_landed
+* % of queries localized within (0.25 m, 2 deg), (0.5 m, 5 deg), (5 m, 10 deg) per condition,
+  for "day-all" and "night-all" and overall; a query with no estimate is a failure;
+* cumulative distributions of position and rotation error as PNG plots (matplotlib, the
+  optional ``[plots]`` extra);
+* Recall@1/5/10 of place-aligned sets (Nordland, SPED) from the run's ``results.jsonl``,
+  a match being correct within the dataset's place tolerance.
+"""
 
-cli = not_landed("nightloc-evaluate", 5)
+from __future__ import annotations
+
+import json
+import math
+import os
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+
+from .cli_common import friendly_errors
+from .conditions import DAY_CONDITIONS, NIGHT_CONDITIONS
+from .errors import FormatError, NightlocError
+from .io_utils import write_json_atomic
+from .pose import THRESHOLDS, Pose, localized, pose_errors
+from .records import Dataset, ImageRecord
+from .results import read_results
+
+RECALL_KS = (1, 5, 10)
+
+
+# -- reading -----------------------------------------------------------------------------
+def read_result_file(path: str | os.PathLike) -> dict[str, Pose]:
+    """``name qw qx qy qz tx ty tz`` lines -> {name: Pose} (runtime.results.read_results)."""
+    return read_results(path)
+
+
+def read_jsonl(path: str | os.PathLike) -> list[dict[str, Any]]:
+    """The per-query lines of a ``results.jsonl``."""
+    path = Path(path)
+    rows = []
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise FormatError(path, "JSON-lines file not found") from None
+    for i, line in enumerate(lines, 1):
+        if not line.strip():
+            continue
+        try:
+            rows.append(json.loads(line))
+        except json.JSONDecodeError as e:
+            raise FormatError(path, f"not valid JSON ({e.msg})", i) from None
+    return rows
+
+
+class NameMatcher:
+    """Finds the record of a name: the exact name, else a unique record whose name ends with
+    it (``0001.png`` -> ``query/0001.png``), else a record whose full name ends the given name
+    (``/data/night/rear/1.jpg`` -> ``night/rear/1.jpg``)."""
+
+    def __init__(self, records: Iterable[ImageRecord]) -> None:
+        records = list(records)
+        self.exact = {r.name: r for r in records}
+        self.suffix: dict[str, ImageRecord | None] = {}
+        for r in records:
+            parts = r.name.split("/")
+            for j in range(1, len(parts)):
+                key = "/".join(parts[j:])
+                self.suffix[key] = None if key in self.suffix and self.suffix[key] is not r else r
+
+    def __call__(self, name: str) -> ImageRecord | None:
+        if name in self.exact:
+            return self.exact[name]
+        if name in self.suffix:
+            return self.suffix[name]  # None when ambiguous
+        parts = name.split("/")
+        for j in range(1, len(parts)):
+            r = self.exact.get("/".join(parts[j:]))
+            if r is not None:
+                return r
+        return None
+
+
+# -- pose accuracy -----------------------------------------------------------------------
+def _rates(errs: list[tuple[float, float]], thresholds) -> list[float]:
+    n = len(errs)
+    return [
+        100.0 * sum(localized(dt, dr, th) for dt, dr in errs) / n if n else float("nan") for th in thresholds
+    ]
+
+
+def _group(errs: list[tuple[float, float]], estimated: int, thresholds) -> dict[str, Any]:
+    finite = [(dt, dr) for dt, dr in errs if math.isfinite(dt)]
+    return {
+        "n": len(errs),
+        "estimated": estimated,
+        "localized_pct": _rates(errs, thresholds),
+        "median_position_m": float(np.median([e[0] for e in finite])) if finite else None,
+        "median_rotation_deg": float(np.median([e[1] for e in finite])) if finite else None,
+    }
+
+
+def evaluate_poses(
+    results: dict[str, Pose], queries: list[ImageRecord], thresholds=THRESHOLDS
+) -> dict[str, Any]:
+    """Percentages per condition / day-all / night-all / all over queries with a GT pose."""
+    gt = [q for q in queries if q.pose is not None]
+    match = NameMatcher(gt)
+    est: dict[str, Pose] = {}
+    unmatched = []
+    for name, pose in results.items():
+        r = match(name)
+        if r is None:
+            unmatched.append(name)
+        else:
+            est[r.name] = pose
+    per: dict[str, list[tuple[float, float]]] = {}
+    n_est: dict[str, int] = {}
+    for q in gt:
+        e = est.get(q.name)
+        err = pose_errors(e, q.pose) if e is not None else (math.inf, math.inf)
+        per.setdefault(q.condition, []).append(err)
+        n_est[q.condition] = n_est.get(q.condition, 0) + (e is not None)
+    groups = {c: _group(per[c], n_est[c], thresholds) for c in sorted(per)}
+    summary: dict[str, Any] = {}
+    for label, conds in (("day-all", DAY_CONDITIONS), ("night-all", NIGHT_CONDITIONS)):
+        errs = [e for c in conds for e in per.get(c, [])]
+        if errs:
+            summary[label] = _group(errs, sum(n_est.get(c, 0) for c in conds), thresholds)
+    summary["all"] = _group([e for v in per.values() for e in v], sum(n_est.values()), thresholds)
+    return {
+        "thresholds": [list(t) for t in thresholds],
+        "conditions": groups,
+        "summary": summary,
+        "queries_with_gt": len(gt),
+        "queries_without_gt": len(queries) - len(gt),
+        "results_not_in_gt": len(unmatched),
+        "errors": {c: [[float(a), float(b)] for a, b in v] for c, v in per.items()},
+    }
+
+
+# -- retrieval recall --------------------------------------------------------------------
+def evaluate_recall(
+    rows: list[dict[str, Any]], dataset: Dataset, ks: tuple[int, ...] = RECALL_KS
+) -> dict[str, Any]:
+    """Recall@k over the dataset's queries with a place; missing queries count as failures."""
+    queries = [q for q in dataset.queries if q.place is not None]
+    if not queries:
+        raise NightlocError(f"{dataset.root}: the queries have no place ids (not a place-aligned set)")
+    qmatch, dbmatch = NameMatcher(queries), NameMatcher(dataset.database)
+    tol = int(dataset.place_tolerance)
+    top: dict[str, list[int | None]] = {}
+    for row in rows:
+        q = qmatch(str(row.get("name", "")))
+        if q is None or "topk_names" not in row:
+            continue
+        places = []
+        for n in row["topk_names"]:
+            r = dbmatch(n)
+            places.append(r.place if r is not None else None)
+        top[q.name] = places
+    kmax = max(ks)
+    per: dict[str, list[list[bool]]] = {}
+    short = 0
+    for q in queries:
+        places = top.get(q.name, [])
+        if places and len(places) < kmax:
+            short += 1
+        hit = [p is not None and abs(p - q.place) <= tol for p in places]
+        per.setdefault(q.condition, []).append([any(hit[:k]) for k in ks])
+
+    def rec(v: list[list[bool]]) -> dict[str, float]:
+        a = np.asarray(v, dtype=float)
+        return {f"R@{k}": float(100 * a[:, j].mean()) for j, k in enumerate(ks)}
+
+    return {
+        "tolerance": tol,
+        "n": len(queries),
+        "answered": len(top),
+        "fewer_than_k": short,
+        "all": rec([x for v in per.values() for x in v]),
+        "conditions": {c: rec(v) for c, v in sorted(per.items())},
+    }
+
+
+def timing_summary(rows: list[dict[str, Any]]) -> dict[str, float]:
+    """Mean per-stage timings (ms) over the localized queries of a results.jsonl."""
+    t = [r["timings_ms"] for r in rows if isinstance(r.get("timings_ms"), dict)]
+    if not t:
+        return {}
+    return {k: float(np.mean([x.get(k, 0.0) for x in t])) for k in t[0]}
+
+
+# -- plots -------------------------------------------------------------------------------
+def plot_cdfs(errors: dict[str, list[list[float]]], out_dir: str | os.PathLike) -> list[Path]:
+    """Cumulative position / rotation error plots (PNG); raises ImportError without matplotlib."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    groups = dict(errors)
+    for label, conds in (("day-all", DAY_CONDITIONS), ("night-all", NIGHT_CONDITIONS)):
+        v = [e for c in conds for e in errors.get(c, [])]
+        if v:
+            groups[label] = v
+    written = []
+    for j, (what, unit, xmax, marks) in enumerate(
+        (
+            ("position", "m", 10.0, [t[0] for t in THRESHOLDS]),
+            ("rotation", "deg", 20.0, [t[1] for t in THRESHOLDS]),
+        )
+    ):
+        fig, ax = plt.subplots(figsize=(6, 4), dpi=100)
+        x = np.linspace(0.0, xmax, 400)
+        for label, v in groups.items():
+            e = np.sort(np.asarray([row[j] for row in v], dtype=float))
+            y = 100.0 * np.searchsorted(e, x, side="right") / max(1, len(e))
+            style = "-" if label in ("day-all", "night-all") else "--"
+            ax.plot(x, y, style, label=f"{label} (n={len(e)})")
+        for m in marks:
+            ax.axvline(m, color="0.7", lw=0.8)
+        ax.set_xlabel(f"{what} error [{unit}]")
+        ax.set_ylabel("% of queries within")
+        ax.set_xlim(0, xmax)
+        ax.set_ylim(0, 100)
+        ax.grid(alpha=0.3)
+        ax.legend(fontsize=7)
+        fig.tight_layout()
+        path = out_dir / f"cdf_{what}.png"
+        fig.savefig(path)
+        plt.close(fig)
+        written.append(path)
+    return written
+
+
+# -- CLI ---------------------------------------------------------------------------------
+def _open_gt(path: Path) -> Dataset:
+    from .readers import open_dataset
+
+    # held-out test poses (the synthetic world writes them; real RobotCar keeps them private)
+    return open_dataset(path, test_poses=True)
+
+
+def format_table(report: dict[str, Any]) -> str:
+    """A plain-text table of the pose percentages (and the recall when present)."""
+    lines = []
+    pose = report.get("poses")
+    if pose:
+        th = "  ".join(f"{f'({t[0]:g}m,{t[1]:g}deg)':>14}" for t in pose["thresholds"])
+        lines.append(f"{'condition':<18}{'n':>6}  {th}")
+        rows = list(pose["conditions"].items()) + list(pose["summary"].items())
+        for i, (c, g) in enumerate(rows):
+            if i == len(pose["conditions"]):
+                lines.append("-" * len(lines[0]))
+            pct = "  ".join(f"{p:>14.1f}" for p in g["localized_pct"])
+            lines.append(f"{c:<18}{g['n']:>6}  {pct}")
+    rec = report.get("recall")
+    if rec:
+        ks = list(rec["all"])
+        lines.append(
+            f"{'recall (tol ' + str(rec['tolerance']) + ')':<18}{'n':>6}  " + "  ".join(f"{k:>8}" for k in ks)
+        )
+        for c, v in [*rec["conditions"].items(), ("all", rec["all"])]:
+            lines.append(f"{c:<18}{'':>6}  " + "  ".join(f"{v[k]:>8.1f}" for k in ks))
+    return "\n".join(lines)
+
+
+def evaluate(
+    results: str | os.PathLike,
+    gt: str | os.PathLike | Dataset,
+    jsonl: str | os.PathLike | None = None,
+    plots: str | os.PathLike | None = None,
+) -> dict[str, Any]:
+    """Everything ``nightloc-eval`` reports, as a dict."""
+    results = Path(results)
+    ds = gt if isinstance(gt, Dataset) else _open_gt(Path(gt))
+    report: dict[str, Any] = {"results": str(results), "gt": str(ds.root)}
+    poses = read_result_file(results)
+    if any(q.pose is not None for q in ds.queries):
+        report["poses"] = evaluate_poses(poses, ds.queries)
+    jpath = Path(jsonl) if jsonl else results.with_suffix(".jsonl")
+    rows = read_jsonl(jpath) if jpath.is_file() else []
+    if rows:
+        report["timings_ms"] = timing_summary(rows)
+    if (
+        any(q.place is not None for q in ds.queries)
+        and ds.database
+        and all(r.place is not None for r in ds.database)
+    ):
+        if not rows:
+            raise FormatError(jpath, "Recall@k needs the run's results.jsonl (pass --jsonl)")
+        report["recall"] = evaluate_recall(rows, ds)
+    if "poses" not in report and "recall" not in report:
+        raise NightlocError(f"{ds.root}: its queries have neither poses nor places: nothing to evaluate")
+    if plots is not None and "poses" in report:
+        try:
+            report["plots"] = [str(p) for p in plot_cdfs(report["poses"]["errors"], plots)]
+        except ImportError:
+            report["plots"] = []
+            report["plots_skipped"] = "matplotlib is not installed (pip install 'nightloc[plots]')"
+    return report
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.argument("results", type=click.Path(path_type=Path))
+@click.option(
+    "--gt", required=True, type=click.Path(path_type=Path), help="dataset with the query ground truth"
+)
+@click.option(
+    "--jsonl",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="the run's per-query JSON lines [default: RESULTS with suffix .jsonl]",
+)
+@click.option("--plots", type=click.Path(path_type=Path), default=None, help="folder for the CDF plots (PNG)")
+@click.option(
+    "--json", "json_out", type=click.Path(path_type=Path), default=None, help="write the report as JSON"
+)
+@friendly_errors
+def cli(results: Path, gt: Path, jsonl: Path | None, plots: Path | None, json_out: Path | None) -> None:
+    """Score RESULTS (a nightloc-run / benchmark result file) against the ground truth of --gt."""
+    report = evaluate(results, gt, jsonl, plots)
+    click.echo(format_table(report))
+    if "plots_skipped" in report:
+        click.echo(f"plots skipped: {report['plots_skipped']}", err=True)
+    elif report.get("plots"):
+        click.echo(f"plots: {', '.join(report['plots'])}")
+    if json_out is not None:
+        write_json_atomic(json_out, report)
+        click.echo(f"report: {json_out}")
+
+
+if __name__ == "__main__":  # pragma: no cover
+    cli()

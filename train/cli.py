@@ -1,5 +1,95 @@
-"""nightloc-train (issue #3)."""
+"""nightloc-train: ``params`` (parameter table), ``init`` (untrained checkpoint); ``fit`` is added
+by ``train/fit.py`` with ``main.add_command(...)``."""
 
-from nightloc.runtime.cli_common import not_landed
+from __future__ import annotations
 
-main = not_landed("nightloc-train", 3)
+import json
+from pathlib import Path
+
+import click
+
+from nightloc.runtime.cli_common import friendly_errors
+from nightloc.runtime.conditions import load_bins
+
+from .backbones import ARCHS
+
+arch_option = click.option(
+    "--arch", type=click.Choice(ARCHS), default="efficientnet_lite0", show_default=True, help="backbone"
+)
+n_specific_option = click.option(
+    "--n-specific", "n_specific", type=click.IntRange(0, 4), default=0, show_default=True,
+    help="number of condition-specific blocks N_S (0 = condition-agnostic)",
+)
+
+
+def parse_scales(text: str) -> list[float]:
+    """``"1,0.7071,0.5"`` -> ``[1.0, 0.7071, 0.5]`` (positive numbers)."""
+    try:
+        scales = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: expected comma-separated numbers such as 1,0.7071,0.5") from None
+    if not scales or any(s <= 0 for s in scales):
+        raise click.BadParameter(f"{text!r}: scales must be positive")
+    return scales
+
+
+@click.group()
+def main() -> None:
+    """Condition-expert descriptor networks: parameter table, checkpoints, training."""
+    import torch
+
+    torch.set_num_threads(min(2, torch.get_num_threads()))
+
+
+@main.command()
+@arch_option
+@n_specific_option
+@friendly_errors
+def params(arch: str, n_specific: int) -> None:
+    """Print the backbone parameter counts as JSON {"agnostic", "specific_per_condition"}."""
+    from nightloc.runtime.conditions import BinTable
+
+    from .model import build_model, parameter_counts
+
+    model = build_model(arch, n_specific, BinTable.paper(), pretrained=False)
+    click.echo(json.dumps(parameter_counts(model)))
+
+
+@main.command()
+@arch_option
+@n_specific_option
+@click.option("--bins", "bins_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="TOML bin table ([bins] name = [conditions]); default: the paper's 6 bins")
+@click.option("--max-side", type=click.IntRange(16, 8192), default=1024, show_default=True,
+              help="longest image side at scale 1")
+@click.option("--scales", default="1,0.7071,0.5", show_default=True, help="multi-scale factors")
+@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
+              help="local backbone weights (torchvision resnet50 / efficientnet-lite0 package layout)")
+@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
+              help="checkpoint to write (model.pt)")
+@friendly_errors
+def init(arch: str, n_specific: int, bins_file: Path | None, max_side: int, scales: str,
+         weights: Path | None, output: Path) -> None:
+    """Write an untrained checkpoint from the pretrained weights (the off-the-shelf baseline)."""
+    from .checkpoint import save_checkpoint
+    from .model import build_model, parameter_counts
+
+    bins = load_bins(bins_file)
+    scale_list = parse_scales(scales)
+    pretrained: bool | str = str(weights) if weights is not None else True
+    model = build_model(arch, n_specific, bins, pretrained=pretrained)
+    save_checkpoint(output, model, {"max_side": max_side, "scales": scale_list, "pretrained": pretrained})
+    counts = parameter_counts(model)
+    click.echo(
+        f"wrote {output}: {arch}, N_S={n_specific}, {len(bins)} bins ({', '.join(bins.names)}), "
+        f"agnostic {counts['agnostic']:,} + {counts['specific_per_condition']:,} per bin"
+        + ("" if arch != "resnet50" or weights else " (random init: pass --weights for ImageNet)")
+    )
+
+
+if __name__ == "__main__":  # pragma: no cover
+    main()
+
+from .fit import fit_command  # noqa: E402
+
+main.add_command(fit_command)

@@ -1,0 +1,1 @@
+"""nightloc benchmarks: scripts run as ``python benchmarks/<name>.py`` (see benchmarks/RESULTS.md)."""

@@ -1,0 +1,470 @@
+"""Generate ``benchmarks/RESULTS.md`` from the benchmark JSON files (nothing is typed by hand).
+
+python benchmarks/report.py --results benchmarks/results/ --out benchmarks/RESULTS.md
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import click
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+#: benchmark name -> JSON file name written by run_all.py
+FILES = {
+    "index_scale": "index_scale.json",
+    "latency": "latency.json",
+    "constant_cost": "constant_cost.json",
+    "index_throughput": "index_throughput.json",
+    "accuracy": "accuracy.json",
+}
+TITLES = {
+    "latency": "1. Per-query latency: ONNX Runtime vs torch eager",
+    "constant_cost": "2. Constant cost in the number of condition bins N_c",
+    "index_scale": "3. Index scale: HNSW vs exact search",
+    "index_throughput": "4. Index build throughput (nightloc-index)",
+    "accuracy": "5. Accuracy on the shared real images",
+}
+ORDER = ["latency", "constant_cost", "index_scale", "index_throughput", "accuracy"]
+
+
+# ----------------------------------------------------------------------------- formatting
+def fmt(v: Any, nd: int = 2) -> str:
+    """A table cell: numbers rounded, None/NaN as an en dash."""
+    if v is None or (isinstance(v, float) and not math.isfinite(v)):
+        return "–"
+    if isinstance(v, bool):
+        return "yes" if v else "no"
+    if isinstance(v, int):
+        return f"{v:,}"
+    if isinstance(v, float):
+        if v != 0 and abs(v) < 10 ** (-nd):
+            return f"{v:.2g}"
+        return f"{v:,.{nd}f}"
+    return str(v)
+
+
+def mib(b: Any) -> str:
+    return "–" if b is None else f"{b / 2**20:,.1f}"
+
+
+def table(headers: Sequence[str], rows: Sequence[Sequence[Any]]) -> str:
+    """A GitHub markdown table."""
+    out = ["| " + " | ".join(headers) + " |", "|" + "|".join("---" for _ in headers) + "|"]
+    for r in rows:
+        out.append("| " + " | ".join(c if isinstance(c, str) else fmt(c) for c in r) + " |")
+    return "\n".join(out)
+
+
+def get(d: Any, *path: Any, default: Any = None) -> Any:
+    for p in path:
+        if isinstance(d, dict):
+            d = d.get(p)
+        elif isinstance(d, list) and isinstance(p, int) and -len(d) <= p < len(d):
+            d = d[p]
+        else:
+            return default
+        if d is None:
+            return default
+    return d
+
+
+# ----------------------------------------------------------------------------- sections
+def section_index_scale(doc: dict[str, Any]) -> str:
+    res = doc["results"]
+    p = doc["params"]
+    lines = [
+        f"Descriptors: {p.get('descriptor_source')}; {p.get('views_per_place')} views per place, queries are "
+        f"condition-shifted views of database places; 512-d = {p.get('whitening')}. HNSW M={p.get('M')}, "
+        f"ef_construction={p.get('ef_construction')}; {p.get('queries')} recall queries, "
+        f"{p.get('latency_queries')} timed single queries (HNSW and exact interleaved query by query). "
+        "Recall is against exact search (ties within "
+        f"{p.get('tie_tolerance')} count as found); place@1 = top-1 is a view of the query's place.",
+        "",
+        "Build and memory:",
+        "",
+    ]
+    rows = []
+    for r in res:
+        rows.append(
+            [
+                r["data"],
+                r["n"],
+                str(r["dim"]),
+                fmt(r["build_s"], 1),
+                fmt(r.get("build_rate_per_s"), 0),
+                mib(r.get("index_bytes_estimate")),
+                mib(r.get("index_file_bytes")),
+                mib(r.get("rss_delta_bytes")),
+                mib(r.get("exact_matrix_bytes")),
+            ]
+        )
+    lines.append(
+        table(
+            [
+                "data",
+                "n",
+                "dim",
+                "build s",
+                "inserts/s",
+                "HNSW MiB (est.)",
+                "HNSW file MiB",
+                "RSS growth MiB",
+                "exact matrix MiB",
+            ],
+            rows,
+        )
+    )
+    lines += ["", "Single-query latency (ms) and recall against exact search:", ""]
+    rows = []
+    for r in res:
+        ex = r["exact"]
+        note = " (extrap.)" if ex.get("extrapolated_from_rows") else ""
+        rows.append(
+            [
+                r["data"],
+                r["n"],
+                str(r["dim"]),
+                "exact" + note,
+                fmt(get(ex, "latency", "p50_ms"), 3),
+                fmt(get(ex, "latency", "p95_ms"), 3),
+                fmt(ex.get("recall@1"), 4),
+                fmt(ex.get("recall@10"), 4),
+                fmt(ex.get("place_recall@1"), 3),
+                "1.0",
+            ]
+        )
+        for h in r["hnsw"]:
+            sp = get(ex, "latency", "p50_ms", default=math.nan) / max(
+                1e-9, get(h, "latency", "p50_ms", default=math.nan)
+            )
+            rows.append(
+                [
+                    r["data"],
+                    r["n"],
+                    str(r["dim"]),
+                    f"HNSW ef={h['ef']}",
+                    fmt(get(h, "latency", "p50_ms"), 3),
+                    fmt(get(h, "latency", "p95_ms"), 3),
+                    fmt(h.get("recall@1"), 4),
+                    fmt(h.get("recall@10"), 4),
+                    fmt(h.get("place_recall@1"), 3),
+                    fmt(sp, 1),
+                ]
+            )
+    lines.append(
+        table(
+            ["data", "n", "dim", "search", "p50", "p95", "recall@1", "recall@10", "place@1", "speed-up p50"],
+            rows,
+        )
+    )
+    return "\n".join(lines)
+
+
+def section_latency(doc: dict[str, Any]) -> str:
+    res = doc["results"]
+    p = doc["params"]
+    lines = [
+        f"Images: {p.get('images')} ({p.get('image_size')}), fed at longest side {p.get('max_side')}; "
+        f"{p.get('queries')} queries per configuration, configurations interleaved round-robin. "
+        "Stages: decode (OpenCV) -> describe -> search (HNSW) -> pose. Multi-scale = "
+        f"scales {p.get('scales')} combined by a GeM power mean.",
+        "",
+    ]
+    rows = []
+    for c in res.get("configs", []):
+        st = c.get("stages", {})
+        rows.append(
+            [
+                c["arch"],
+                c["engine"],
+                c["scales"],
+                fmt(get(st, "decode", "p50_ms"), 1),
+                fmt(get(st, "describe", "p50_ms"), 1),
+                fmt(get(st, "search", "p50_ms"), 3),
+                fmt(get(c, "total", "p50_ms"), 1),
+                fmt(get(c, "total", "p95_ms"), 1),
+            ]
+        )
+    lines.append(
+        table(
+            [
+                "arch",
+                "engine",
+                "scales",
+                "decode p50",
+                "describe p50",
+                "search p50",
+                "total p50 ms",
+                "total p95 ms",
+            ],
+            rows,
+        )
+    )
+    comps = res.get("comparisons", [])
+    if comps:
+        lines += ["", "Against torch eager (same model, same pixels):", ""]
+        rows = [
+            [
+                c["arch"],
+                c["scales"],
+                c["engine"],
+                fmt(c.get("speedup_p50")),
+                fmt(c.get("speedup_p95")),
+                fmt(c.get("cosine_mean"), 5),
+                fmt(c.get("cosine_min"), 5),
+                fmt(c.get("recall1_torch"), 3),
+                fmt(c.get("recall1"), 3),
+                fmt(c.get("recall1_diff"), 3),
+            ]
+            for c in comps
+        ]
+        lines.append(
+            table(
+                [
+                    "arch",
+                    "scales",
+                    "engine",
+                    "speed-up p50",
+                    "speed-up p95",
+                    "cosine mean",
+                    "cosine min",
+                    "R@1 torch",
+                    "R@1 engine",
+                    "R@1 diff",
+                ],
+                rows,
+            )
+        )
+    return "\n".join(lines)
+
+
+def section_constant_cost(doc: dict[str, Any]) -> str:
+    res = doc["results"]
+    p = doc["params"]
+    lines = [
+        f"Same query stream ({p.get('queries')} queries, condition {p.get('condition')!r}, "
+        f"arch {p.get('arch')}, "
+        f"longest side {p.get('max_side')}), model directories with 1..N_c bins, interleaved round-robin. "
+        "Memory is measured in a fresh process per model directory (RSS after loading and one query).",
+        "",
+    ]
+    rows = []
+    base = None
+    for c in res.get("conditions", []):
+        base = base or get(c, "latency", "p50_ms")
+        rows.append(
+            [
+                c["n_bins"],
+                fmt(get(c, "latency", "p50_ms"), 1),
+                fmt(get(c, "latency", "p95_ms"), 1),
+                fmt(get(c, "latency", "p50_ms", default=math.nan) / base if base else None, 3),
+                ", ".join(c.get("sessions_loaded") or []),
+                mib(c.get("model_dir_bytes")),
+                mib(c.get("loaded_onnx_bytes")),
+                mib(c.get("rss_bytes")),
+            ]
+        )
+    lines.append(
+        table(
+            [
+                "N_c bins",
+                "p50 ms",
+                "p95 ms",
+                "p50 / N_c=1",
+                "sessions loaded",
+                "model dir MiB",
+                "loaded ONNX MiB",
+                "process RSS MiB",
+            ],
+            rows,
+        )
+    )
+    for key, r in res.items():
+        if key.startswith("ratio_nc") and r is not None:
+            lines += [
+                "",
+                f"**{key} = {fmt(r, 3)}** (p50; goal: within 1.05); p95 ratio {fmt(res.get('ratio_p95'), 3)}",
+            ]
+    return "\n".join(lines)
+
+
+def section_index_throughput(doc: dict[str, Any]) -> str:
+    res = doc["results"]
+    rows = [
+        [
+            r.get("arch"),
+            r.get("precision"),
+            r.get("n_images"),
+            r.get("image_size"),
+            r.get("max_side"),
+            fmt(r.get("seconds"), 1),
+            fmt(r.get("images_per_s"), 2),
+            fmt(r.get("ms_per_image"), 1),
+        ]
+        for r in res
+    ]
+    return table(
+        ["arch", "precision", "images", "image size", "longest side", "seconds", "images/s", "ms/image"], rows
+    )
+
+
+def section_accuracy(doc: dict[str, Any]) -> str:
+    res = doc["results"]
+    p = doc["params"]
+    lines = [f"Models: {p.get('models_note', '')}", ""]
+    rows = [
+        [
+            r["dataset"],
+            r["model"],
+            r["engine"],
+            r.get("n_queries"),
+            fmt(r.get("recall@1"), 3),
+            fmt(r.get("recall@5"), 3),
+            fmt(r.get("recall@10"), 3),
+            r.get("note", ""),
+        ]
+        for r in res.get("rows", [])
+    ]
+    lines.append(table(["dataset", "model", "engine", "queries", "R@1", "R@5", "R@10", "note"], rows))
+    diffs = res.get("engine_diffs", [])
+    if diffs:
+        lines += [
+            "",
+            "Deployment engines against torch (same model): Recall@1 difference and descriptor cosine:",
+            "",
+        ]
+        rows = [
+            [
+                d["dataset"],
+                d["model"],
+                d["engine"],
+                fmt(d.get("recall1_diff"), 3),
+                fmt(d.get("cosine_mean"), 5),
+                fmt(d.get("cosine_min"), 5),
+            ]
+            for d in diffs
+        ]
+        lines.append(
+            table(["dataset", "model", "engine", "R@1 - R@1 torch", "cosine mean", "cosine min"], rows)
+        )
+    return "\n".join(lines)
+
+
+SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
+    "index_scale": section_index_scale,
+    "latency": section_latency,
+    "constant_cost": section_constant_cost,
+    "index_throughput": section_index_throughput,
+    "accuracy": section_accuracy,
+}
+
+
+def machine_block(m: dict[str, Any]) -> str:
+    v = m.get("versions", {})
+    th = m.get("threads", {})
+    return "\n".join(
+        [
+            f"- CPU: {m.get('cpu_model')} ({', '.join(m.get('cpu_flags') or [])}); "
+            f"{m.get('logical_cpus')} logical "
+            f"CPUs, benchmarks pinned to {th.get('cores')} (affinity {th.get('affinity')}, "
+            f"{', '.join(f'{k}={val}' for k, val in (th.get('env') or {}).items())})",
+            f"- RAM: {m.get('ram_total_gib')} GiB; load average at start {m.get('loadavg')}",
+            f"- {m.get('os')}, Python {m.get('python')}; "
+            + ", ".join(f"{k} {val}" for k, val in v.items() if val),
+            f"- nightloc {m.get('nightloc')} at git {m.get('git')}",
+        ]
+    )
+
+
+def render(results_dir: str | Path, run_info: dict[str, Any] | None = None) -> str:
+    """The whole RESULTS.md text from the JSON files in ``results_dir``."""
+    results_dir = Path(results_dir)
+    docs: dict[str, dict[str, Any]] = {}
+    for name, fname in FILES.items():
+        p = results_dir / fname
+        if p.is_file():
+            docs[name] = json.loads(p.read_text(encoding="utf-8"))
+    if run_info is None and (results_dir / "run_all.json").is_file():
+        run_info = json.loads((results_dir / "run_all.json").read_text(encoding="utf-8"))
+    quick = any(get(d, "params", "quick") for d in docs.values())
+    out = [
+        "# nightloc benchmarks",
+        "",
+        "Generated by `benchmarks/report.py` from the JSON in "
+        f"`{results_dir.as_posix()}`; do not edit by hand. Machines are noisy and shared: compare the "
+        "ratios measured side by side in one run, not single absolute times.",
+        "",
+    ]
+    if quick:
+        out += [
+            "> **Quick mode**: tiny sizes and few queries (a smoke run); the numbers are not the "
+            "benchmark. Run without `--quick` for the real tables.",
+            "",
+        ]
+    if run_info:
+        out += [
+            "Produced by:",
+            "",
+            "```",
+            run_info.get("command", ""),
+            "```",
+            "",
+            f"total {fmt(run_info.get('duration_s'), 0)} s; "
+            + "; ".join(
+                f"{b['name']}: {'ok' if b.get('rc') == 0 else 'FAILED rc=' + str(b.get('rc'))} "
+                f"({fmt(b.get('duration_s'), 0)} s)"
+                for b in run_info.get("benchmarks", [])
+            ),
+            "",
+        ]
+    if docs:
+        first = docs[next(iter(docs))]
+        out += ["## Machine", "", machine_block(first.get("machine", {})), ""]
+    for name in ORDER:
+        out += [f"## {TITLES[name]}", ""]
+        doc = docs.get(name)
+        if doc is None:
+            why = ""
+            for b in (run_info or {}).get("benchmarks", []):
+                if b.get("name") == name and b.get("rc") not in (0, None):
+                    why = f" (it failed: {b.get('error') or 'rc=' + str(b.get('rc'))})"
+            out += [f"_Not run in this results folder{why}._", ""]
+            continue
+        out += [f"Command: `{doc.get('command')}` ({fmt(doc.get('duration_s'), 0)} s)", ""]
+        try:
+            out += [SECTIONS[name](doc), ""]
+        except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
+            out += [f"_Could not render {FILES[name]}: {type(e).__name__}: {e}_", ""]
+    return "\n".join(out).rstrip() + "\n"
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option(
+    "--results",
+    "results_dir",
+    default="benchmarks/results",
+    show_default=True,
+    type=click.Path(file_okay=False),
+    help="Folder with the benchmark JSON files.",
+)
+@click.option("--out", default="benchmarks/RESULTS.md", show_default=True, type=click.Path(dir_okay=False))
+def main(results_dir: str, out: str) -> None:
+    """Write the markdown report of the JSON files in RESULTS_DIR."""
+    from nightloc.runtime.io_utils import write_text_atomic
+
+    if not Path(results_dir).is_dir():
+        raise click.UsageError(f"{results_dir}: no such results folder")
+    write_text_atomic(out, render(results_dir))
+    click.echo(f"wrote {out}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,258 @@
+"""Export a checkpoint to one ONNX graph per condition bin, with GeM, L2 and whitening fused.
+
+Each graph: ``image`` float32 (N, 3, H, W) RGB in [0, 1] (dynamic N, H, W) -> normalisation ->
+the bin's condition-specific blocks -> shared blocks -> GeM -> L2 -> ``pooled`` (N, D), and
+``descriptor`` (N, d) = L2(pooled @ W + b) with ``W = proj.T``, ``b = -proj @ mean`` (one MatMul
+plus bias), or ``pooled`` again when the checkpoint has no whitening. Multi-scale descriptors
+are separate runs driven by the manifest (see :data:`MULTISCALE_NOTE`).
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import shutil
+import warnings
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import onnx
+import onnxruntime as ort
+import torch
+from torch import nn
+
+from nightloc.runtime.errors import NightlocError
+from nightloc.runtime.io_utils import atomic_dir, sha256_file, write_json_atomic
+from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest
+from nightloc.train.checkpoint import load_checkpoint, nightloc_version
+from nightloc.train.functional import l2n
+from nightloc.train.model import ConditionExpertNet
+
+DEFAULT_OPSET = 17
+WHITENING_FILE = "whitening.npz"
+INPUT_NAME = "image"
+OUTPUT_NAMES = ("descriptor", "pooled")
+#: why multi-scale is run as separate graph runs rather than an in-graph Resize
+MULTISCALE_NOTE = (
+    "scales run as separate single-scale runs at preprocess.scale_sides(max_side, scales), combined by "
+    "power_mean(pooled, gem_p), then whitening.npz and L2 in the runtime. Measured with "
+    "benchmarks/export_parity.py --multiscale (EfficientNet-Lite0, RobotCar photo, max_side 512): separate "
+    "ONNX runs match the torch recipe to max-abs 1.4e-7 (cosine 1.0000000); one graph with an in-graph "
+    "bilinear Resize drifts to max-abs 4.7e-3 (cosine 0.99974) because a float Resize cannot reproduce "
+    "the cv2 INTER_AREA resize of the uint8 image (the exporter itself adds only 4e-7), and int(h*s) "
+    "sizes would be baked in. Separate runs also let int8 calibration see every scale."
+)
+_SAFE_NAME = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._-]*$")
+
+Progress = Callable[[str], None]
+
+
+class DescriptorGraph(nn.Module):
+    """The whole single-scale descriptor of one bin: ``image -> (descriptor, pooled)``."""
+
+    def __init__(self, branch: nn.Module, whitening: dict[str, np.ndarray] | None = None):
+        super().__init__()
+        self.branch = branch
+        self.whiten = whitening is not None
+        if whitening is not None:
+            proj = torch.as_tensor(np.asarray(whitening["proj"], dtype=np.float64))
+            mean = torch.as_tensor(np.asarray(whitening["mean"], dtype=np.float64))
+            self.register_buffer("weight", proj.t().contiguous().float())  # (D, d)
+            self.register_buffer("bias", (-(proj @ mean)).float())  # (d,)
+
+    def forward(self, image: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        pooled = self.branch(image)
+        if not self.whiten:
+            return pooled.clone(), pooled
+        return l2n(pooled @ self.weight + self.bias), pooled
+
+
+def export_graph(graph: nn.Module, path: str | os.PathLike, opset: int = DEFAULT_OPSET) -> Path:
+    """Trace ``graph`` (legacy TorchScript exporter) with dynamic batch/height/width; check it."""
+    path = Path(path)
+    graph = graph.eval()
+    dummy = torch.rand(1, 3, 96, 128)
+    dyn = {INPUT_NAME: {0: "batch", 2: "height", 3: "width"}}
+    dyn.update({name: {0: "batch"} for name in OUTPUT_NAMES})
+    with warnings.catch_warnings(), torch.no_grad():
+        warnings.simplefilter("ignore")
+        torch.onnx.export(
+            graph, (dummy,), str(path), dynamo=False, opset_version=opset, input_names=[INPUT_NAME],
+            output_names=list(OUTPUT_NAMES), dynamic_axes=dyn, do_constant_folding=True,
+        )
+    onnx.checker.check_model(str(path), full_check=True)
+    return path
+
+
+def session(path: str | os.PathLike, threads: int = 2) -> ort.InferenceSession:
+    """A CPU onnxruntime session with ``threads`` intra-op threads."""
+    so = ort.SessionOptions()
+    so.intra_op_num_threads = threads
+    so.inter_op_num_threads = 1
+    so.log_severity_level = 3
+    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+
+
+def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Row-wise cosine similarity."""
+    a, b = np.asarray(a, np.float64), np.asarray(b, np.float64)
+    return (a * b).sum(-1) / (np.linalg.norm(a, axis=-1) * np.linalg.norm(b, axis=-1) + 1e-12)
+
+
+def parity(graph: nn.Module, sess: ort.InferenceSession, x: np.ndarray) -> dict[str, float]:
+    """Torch vs onnxruntime on input ``x``: min cosine and max-abs difference of both outputs."""
+    with torch.no_grad():
+        ref = [t.numpy() for t in graph(torch.from_numpy(x))]
+    got = sess.run(list(OUTPUT_NAMES), {INPUT_NAME: x})
+    return {
+        "min_cosine": float(min(cosine(r, g).min() for r, g in zip(ref, got, strict=True))),
+        "max_abs": float(max(np.abs(r - g).max() for r, g in zip(ref, got, strict=True))),
+    }
+
+
+def _check_bin_names(names: tuple[str, ...]) -> None:
+    for b in names:
+        if not _SAFE_NAME.match(b) or b.lower() == MANIFEST_NAME or b == "whitening":
+            raise NightlocError(f"bin name {b!r} cannot be a file name (use letters, digits, '.', '_', '-')")
+
+
+def _preprocessing(model: ConditionExpertNet) -> dict[str, Any]:
+    return {
+        "resize": "longest side to each of scale_sides(max_side, scales) with runtime.preprocess."
+        "resize_max_side (cv2 INTER_AREA when shrinking, INTER_LINEAR when enlarging)",
+        "to_input": "RGB uint8 HxWx3 -> float32 1x3xHxW in [0, 1] (runtime.preprocess.to_input)",
+        "normalization_in_graph": {
+            "mean": [round(float(v), 6) for v in model.norm.mean.flatten()],
+            "std": [round(float(v), 6) for v in model.norm.std.flatten()],
+        },
+        "multiscale_combine": "power_mean(pooled per scale, gem_p), then whitening and L2",
+    }
+
+
+def export_model(
+    checkpoint: str | os.PathLike,
+    out_dir: str | os.PathLike,
+    opset: int = DEFAULT_OPSET,
+    int8: bool = False,
+    calibration: str | os.PathLike | None = None,
+    overwrite: bool = False,
+    progress: Progress | None = None,
+    max_calibration: int = 64,
+) -> Manifest:
+    """Write ``out_dir`` (atomically): ``<bin>.onnx`` per bin, ``whitening.npz``, ``manifest.json``.
+
+    With ``int8`` also ``<bin>.int8.onnx`` (static QDQ, calibrated on images of ``calibration``),
+    and the manifest records each bin's mean cosine to fp32 on held-out calibration images.
+    Nothing is written when the checkpoint or calibration folder is bad.
+    """
+    say = progress or (lambda _msg: None)
+    out_dir = Path(out_dir)
+    checkpoint = Path(checkpoint)
+    if out_dir.exists() and not overwrite:
+        raise FileExistsError(f"{out_dir}: already exists (use --overwrite to replace it)")
+    if int8 and calibration is None:
+        raise ValueError("--int8 needs --calibration DIR (a folder of representative images)")
+    model, cfg, white = load_checkpoint(checkpoint)
+    ckpt_sha = sha256_file(checkpoint)
+    names = model.bins.names
+    _check_bin_names(names)
+    max_side, scales = int(cfg.get("max_side", 1024)), [float(s) for s in cfg.get("scales", [1.0])]
+    calib = None
+    if int8:
+        from .quantize import load_calibration
+
+        calib = load_calibration(calibration, max_side, scales, limit=max_calibration, progress=say)
+
+    check_x = np.random.default_rng(0).random((2, 3, 80, 112), dtype=np.float32)
+    branches: dict[str, BranchFile] = {}
+    checks: dict[str, dict[str, float]] = {}
+    with atomic_dir(out_dir, overwrite=overwrite) as tmp:
+        first: Path | None = None
+        for b in names:
+            fname = f"{b}.onnx"
+            graph = DescriptorGraph(model.branch(b), white).eval()
+            if model.n_specific == 0 and first is not None:
+                shutil.copyfile(first, tmp / fname)  # every bin is the same network
+                say(f"{fname}: same network as {first.name} (N_S=0)")
+            else:
+                say(f"exporting {fname}")
+                export_graph(graph, tmp / fname, opset)
+                first = tmp / fname
+            checks[b] = parity(graph, session(tmp / fname), check_x)
+            if checks[b]["min_cosine"] < 0.9999:
+                cos = checks[b]["min_cosine"]
+                raise NightlocError(f"{fname}: onnxruntime disagrees with torch (cosine {cos:.6f})")
+            branches[b] = BranchFile(file=fname, sha256=sha256_file(tmp / fname))
+        whitening_entry = None
+        if white is not None:
+            arrays = {k: white[k].astype(np.float32) for k in ("mean", "proj")}
+            np.savez(tmp / WHITENING_FILE, **arrays)
+            whitening_entry = {
+                "file": WHITENING_FILE,
+                "sha256": sha256_file(tmp / WHITENING_FILE),
+                "dim": int(white["proj"].shape[0]),
+                "input_dim": int(white["proj"].shape[1]),
+                "apply": "l2n(proj @ (x - mean))",
+            }
+        extra: dict[str, Any] = {
+            "multiscale_note": MULTISCALE_NOTE,
+            "exporter": f"torch.onnx legacy exporter; torch {torch.__version__}, onnx {onnx.__version__}",
+            "export_check": {"input": list(check_x.shape), **{b: c for b, c in checks.items()}},
+            "train": cfg.get("train"),
+            "pretrained": cfg.get("pretrained"),
+        }
+        if calib is not None:
+            from .quantize import QUANTIZED_OPS, quantize_branch
+
+            extra["int8"] = {
+                "calibration": str(calibration), "calibration_inputs": len(calib.calibrate),
+                "held_out_images": len(calib.held_out), "skipped": calib.skipped,
+                "quantized_ops": list(QUANTIZED_OPS), "format": "QDQ (static, per-channel weights)",
+            }
+            done: dict[str, tuple[str, str, float]] = {}
+            for b in names:
+                int8_name = f"{b}.int8.onnx"
+                say(f"quantising {int8_name}")
+                key = branches[b].sha256
+                if key in done:  # identical fp32 graph (N_S=0): identical int8 graph
+                    shutil.copyfile(tmp / done[key][0], tmp / int8_name)
+                    cos = done[key][2]
+                else:
+                    cos = quantize_branch(tmp / branches[b].file, tmp / int8_name, calib)
+                    done[key] = (int8_name, "", cos)
+                branches[b].int8_file = int8_name
+                branches[b].int8_sha256 = sha256_file(tmp / int8_name)
+                branches[b].int8_cosine = cos
+        out_dim = int(white["proj"].shape[0]) if white is not None else model.out_dim
+        manifest = Manifest(
+            arch=model.arch,
+            n_specific=model.n_specific,
+            bins=model.bins.to_dict(),
+            branches=branches,
+            descriptor_dim=out_dim,
+            pooled_dim=model.out_dim,
+            max_side=max_side,
+            scales=scales,
+            gem_p=float(model.gem.p.detach()),
+            whitening=whitening_entry,
+            source_checkpoint={"file": checkpoint.name, "sha256": ckpt_sha},
+            preprocessing=_preprocessing(model),
+            opset=opset,
+            nightloc_version=nightloc_version(),
+            multiscale="runs",
+            extra=extra,
+        )
+        write_json_atomic(tmp / MANIFEST_NAME, manifest.to_dict())
+        _publishable(tmp)
+    return manifest
+
+
+def _publishable(folder: Path) -> None:
+    """Give the (mkdtemp, 0700) model folder and its files ordinary umask permissions."""
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(folder, 0o777 & ~umask)
+    for p in folder.iterdir():
+        os.chmod(p, 0o666 & ~umask)

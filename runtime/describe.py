@@ -1,0 +1,101 @@
+"""Image + condition -> the final global descriptor (contract 4 of the export)."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import numpy as np
+
+from .errors import FormatError, MismatchError
+from .manifest import Manifest, load_manifest, manifest_sha256
+from .preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
+from .session import BranchSessions
+
+
+def load_whitening(path: str | os.PathLike, pooled_dim: int, descriptor_dim: int) -> dict[str, np.ndarray]:
+    """``{"mean": (D,), "proj": (d, D)}`` from ``whitening.npz``, shapes checked."""
+    path = Path(path)
+    try:
+        with np.load(path, allow_pickle=False) as z:
+            mean = np.asarray(z["mean"], dtype=np.float32)
+            proj = np.asarray(z["proj"], dtype=np.float32)
+    except KeyError as e:
+        raise FormatError(path, f"whitening file lacks array {e}") from None
+    except (OSError, ValueError) as e:
+        raise FormatError(path, f"not a readable .npz whitening file ({e})") from None
+    if mean.shape != (pooled_dim,) or proj.shape != (descriptor_dim, pooled_dim):
+        raise MismatchError(
+            f"{path}: whitening shapes mean {mean.shape}, proj {proj.shape} do not match the "
+            f"manifest (pooled_dim {pooled_dim}, descriptor_dim {descriptor_dim})"
+        )
+    return {"mean": mean, "proj": proj}
+
+
+class Describer:
+    """Turns RGB uint8 images into descriptors with the branch of their condition's bin.
+
+    Single scale: the graph's ``descriptor`` output. Several scales: one run per side of
+    ``scale_sides(max_side, scales)``, ``power_mean`` of the ``pooled`` outputs with
+    ``gem_p``, then ``whitening.npz`` and L2.
+    """
+
+    def __init__(
+        self,
+        model_dir: str | os.PathLike,
+        precision: str = "fp32",
+        threads: int | None = None,
+        verify: bool = True,
+    ) -> None:
+        self.model_dir = Path(model_dir)
+        self.manifest: Manifest = load_manifest(self.model_dir, verify=verify)
+        self.manifest_hash: str = manifest_sha256(self.model_dir)
+        self.sessions = BranchSessions(self.model_dir, self.manifest, precision, threads)
+        m = self.manifest
+        self.sides: list[int] = scale_sides(m.max_side, list(m.scales))
+        self.whitening: dict[str, np.ndarray] | None = None
+        if m.whitening:
+            self.whitening = load_whitening(
+                self.model_dir / m.whitening["file"], m.pooled_dim, m.descriptor_dim
+            )
+
+    @property
+    def dim(self) -> int:
+        return int(self.manifest.descriptor_dim)
+
+    @property
+    def precision(self) -> str:
+        return self.sessions.precision
+
+    def bin_for(self, condition: str) -> str:
+        """Bin of a condition or bin name; UnknownConditionError lists the valid names."""
+        return self.manifest.bin_for(condition)
+
+    def describe(self, img: np.ndarray, condition: str) -> np.ndarray:
+        """Descriptor ``(d,)`` float32, L2-normalised, of an RGB uint8 ``(H, W, 3)`` image."""
+        return self.describe_bin(img, self.bin_for(condition))
+
+    def describe_bin(self, img: np.ndarray, bin_name: str) -> np.ndarray:
+        """As :meth:`describe`, for a bin name."""
+        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
+            raise ValueError(f"expected an RGB uint8 (H, W, 3) image, got {img.dtype} {img.shape}")
+        if len(self.sides) == 1:
+            x = to_input(resize_max_side(img, self.sides[0]))
+            (d,) = self.sessions.run(bin_name, x, ["descriptor"])
+            out = np.asarray(d[0], dtype=np.float32)
+        else:
+            pooled = []
+            for side in self.sides:
+                x = to_input(resize_max_side(img, side))
+                (p,) = self.sessions.run(bin_name, x, ["pooled"])
+                pooled.append(np.asarray(p[0], dtype=np.float32))
+            out = power_mean(pooled, float(self.manifest.gem_p))
+            if self.whitening is not None:
+                out = l2n(self.whitening["proj"] @ (out - self.whitening["mean"]))
+            out = out.astype(np.float32)
+        if out.shape != (self.dim,):
+            raise MismatchError(
+                f"{self.sessions.file_of(bin_name)}: descriptor has shape {out.shape}, "
+                f"the manifest says ({self.dim},)"
+            )
+        return out

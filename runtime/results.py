@@ -1,0 +1,88 @@
+"""The benchmark result file: one ``camera/<ts>.jpg qw qx qy qz tx ty tz`` line per query.
+
+q is the world-to-camera unit quaternion (w first) and t the translation (not the centre),
+as the online benchmark (RobotCar Seasons, Aachen, CMU) expects. Names are written as given
+after :func:`submission_name` (a ``condition/camera/<ts>.jpg`` name loses its condition
+folder). The file is written atomically: it appears whole or not at all.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+from collections.abc import Iterable, Mapping
+from pathlib import Path
+
+from .errors import FormatError
+from .io_utils import atomic_open
+from .pose import Pose
+
+
+def submission_name(name: str) -> str:
+    """``night/rear/1.jpg`` -> ``rear/1.jpg``; shorter names are kept."""
+    parts = name.replace("\\", "/").split("/")
+    return "/".join(parts[-2:]) if len(parts) >= 3 else "/".join(parts)
+
+
+def format_line(name: str, pose: Pose) -> str:
+    return " ".join([name, *(repr(float(v)) for v in pose.to_list())])
+
+
+def write_results(
+    path: str | os.PathLike,
+    results: Mapping[str, Pose] | Iterable[tuple[str, Pose]],
+    strip_condition: bool = True,
+) -> int:
+    """Write ``name -> Pose`` results atomically; returns the number of lines.
+
+    ``strip_condition`` turns ``condition/camera/<ts>.jpg`` into ``camera/<ts>.jpg``.
+    A name with whitespace, or the same name twice, is a ValueError (nothing is written).
+    """
+    items = results.items() if isinstance(results, Mapping) else results
+    lines: list[str] = []
+    seen: set[str] = set()
+    for name, pose in items:
+        n = submission_name(name) if strip_condition else name
+        if not n or any(c.isspace() for c in n):
+            raise ValueError(f"result name {name!r} is empty or has whitespace")
+        if n in seen:
+            raise ValueError(f"result name {n!r} appears twice")
+        if not isinstance(pose, Pose):
+            raise ValueError(f"result for {name!r} is not a Pose ({type(pose).__name__})")
+        seen.add(n)
+        lines.append(format_line(n, pose))
+    with atomic_open(path, "w", encoding="utf-8") as f:
+        f.write("".join(line + "\n" for line in lines))
+    return len(lines)
+
+
+def read_results(path: str | os.PathLike) -> dict[str, Pose]:
+    """Read a result file back; FormatError naming file and line on malformed lines.
+
+    An empty file is a valid (empty) result set.
+    """
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "result file not found")
+    out: dict[str, Pose] = {}
+    first: dict[str, int] = {}
+    with open(path, encoding="utf-8", errors="replace") as f:
+        for i, line in enumerate(f, 1):
+            toks = line.split()
+            if not toks:
+                continue
+            if len(toks) != 8:
+                raise FormatError(path, f"expected 'name qw qx qy qz tx ty tz', got {len(toks)} tokens", i)
+            try:
+                v = [float(x) for x in toks[1:]]
+            except ValueError:
+                raise FormatError(path, "bad number", i) from None
+            if not all(math.isfinite(x) for x in v):
+                raise FormatError(path, "non-finite number", i)
+            if math.sqrt(sum(x * x for x in v[:4])) < 1e-9:
+                raise FormatError(path, "quaternion is zero", i)
+            if toks[0] in out:
+                raise FormatError(path, f"{toks[0]} appears twice (first on line {first[toks[0]]})", i)
+            out[toks[0]] = Pose.from_list(v)
+            first[toks[0]] = i
+    return out

@@ -1,0 +1,137 @@
+"""The index-scale benchmark's quick mode and the report generator, end to end (no timing asserts)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks import index_scale  # noqa: E402
+from benchmarks.common import percentile, round_robin, summarize  # noqa: E402
+
+
+@pytest.fixture(scope="module")
+def index_json(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("bench") / "index_scale.json"
+    cmd = [
+        sys.executable,
+        str(ROOT / "benchmarks" / "index_scale.py"),
+        "--quick",
+        "--sizes",
+        "1500",
+        "--base-dim",
+        "256",
+        "--dims",
+        "256,64",
+        "--ef",
+        "16,64",
+        "--queries",
+        "80",
+        "--latency-queries",
+        "20",
+        "--json",
+        str(out),
+    ]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert "machine:" in proc.stdout and "cpus (affinity" in proc.stdout
+    return out
+
+
+def test_index_scale_quick_json(index_json: Path) -> None:
+    doc = json.loads(index_json.read_text())
+    assert doc["benchmark"] == "index_scale" and doc["params"]["quick"] is True
+    assert doc["machine"]["threads"]["cores"] >= 1 and doc["machine"]["cpu_model"]
+    rows = doc["results"]
+    # structured at both dims, plus the uniform contrast at both dims
+    assert {(r["data"], r["dim"]) for r in rows} == {
+        ("structured", 256),
+        ("structured", 64),
+        ("uniform", 256),
+        ("uniform", 64),
+    }
+    for r in rows:
+        assert r["n"] == 1500
+        assert r["exact"]["recall@1"] == 1.0 and r["exact"]["recall@10"] == 1.0
+        assert r["build_s"] > 0 and r["index_bytes_estimate"] > r["exact_matrix_bytes"]
+        assert r["index_file_bytes"] > 0
+        assert [h["ef"] for h in r["hnsw"]] == [16, 64]
+        for h in r["hnsw"]:
+            assert 0.0 <= h["recall@1"] <= 1.0 and 0.0 <= h["recall@10"] <= 1.0
+            assert h["latency"]["n"] == 20 and h["latency"]["p95_ms"] >= h["latency"]["p50_ms"] > 0
+        # a larger search beam never finds fewer true neighbours on the same graph
+        assert r["hnsw"][1]["recall@10"] >= r["hnsw"][0]["recall@10"]
+    st = {r["dim"]: r for r in rows if r["data"] == "structured"}
+    # the true place exists: exact search finds it for most queries on structured data
+    assert st[256]["exact"]["place_recall@1"] > 0.5
+
+
+def test_report_has_the_tables(index_json: Path, tmp_path: Path) -> None:
+    (tmp_path / "index_scale.json").write_text(index_json.read_text())
+    md_path = tmp_path / "RESULTS.md"
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "report.py"),
+            "--results",
+            str(tmp_path),
+            "--out",
+            str(md_path),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
+    assert proc.returncode == 0, proc.stderr
+    md = md_path.read_text()
+    assert "## 3. Index scale: HNSW vs exact search" in md
+    assert "| data | n | dim | build s |" in md and "| data | n | dim | search | p50 |" in md
+    assert "HNSW ef=16" in md and "HNSW ef=64" in md and "Quick mode" in md
+    # sections without JSON are marked, not silently dropped
+    assert md.count("_Not run in this results folder") == 4
+    assert "## Machine" in md and "CPU:" in md
+
+
+def test_generator_structure() -> None:
+    model = index_scale.DescriptorModel.synthetic(dim=128, rank=32, seed=1)
+    data = index_scale.StructuredSet(model, n=600, n_queries=50, seed=1)
+    x = data.chunk(0, 600)
+    q = data.queries()
+    assert x.dtype == np.float32 and (x >= 0).all()  # GeM-like: non-negative
+    assert np.allclose(np.linalg.norm(x, axis=1), 1, atol=1e-5)
+    # views of one place are closer than views of random other places
+    same = np.sum(x[0::3][:100] * x[1::3][:100], 1).mean()
+    other = np.sum(x[0::3][:100] * x[0::3][100:200], 1).mean()
+    assert same > other
+    # deterministic: the same chunk twice is identical
+    assert np.array_equal(data.chunk(300, 450), data.chunk(300, 450))
+    assert q.shape == (50, 128)
+    w = index_scale.Whitening.fit(data.fit_sample(800), 32)
+    y = w(x)
+    assert y.shape == (600, 32) and np.allclose(np.linalg.norm(y, axis=1), 1, atol=1e-4)
+
+
+def test_recall_and_stats_helpers() -> None:
+    exact = np.array([[0.9, 0.8, 0.7], [0.5, 0.4, 0.3]], np.float32)
+    found = np.array([[0.9, 0.7, 0.1], [0.4, 0.3, 0.2]], np.float32)
+    assert index_scale.recall_at(found, exact, 1) == 0.5
+    assert index_scale.recall_at(found, exact, 3) == pytest.approx((2 / 3 + 2 / 3) / 2)
+    assert percentile([1, 2, 3, 4], 50) == pytest.approx(np.percentile([1, 2, 3, 4], 50))
+    assert percentile([5, 1, 9, 3, 7], 95) == pytest.approx(np.percentile([5, 1, 9, 3, 7], 95))
+    s = summarize([0.001, 0.002, 0.003])
+    assert s["p50_ms"] == pytest.approx(2.0) and s["n"] == 3
+    calls: list[str] = []
+    times = round_robin(
+        {"a": lambda i: calls.append(f"a{i}"), "b": lambda i: calls.append(f"b{i}")}, [0, 1, 2], warmup=1
+    )
+    assert len(times["a"]) == len(times["b"]) == 3
+    # interleaved, rotating order after the warm-up pass
+    assert calls[2:] == ["a0", "b0", "b1", "a1", "a2", "b2"]

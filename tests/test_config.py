@@ -1,0 +1,76 @@
+"""Training config: TOML in, defaults for everything, round trips, clear errors."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from nightloc.runtime.errors import FormatError
+from nightloc.train.config import TrainConfig, load_config
+
+
+def test_defaults_are_the_papers(tmp_path):
+    cfg = load_config(None)
+    t = cfg.tuples
+    got = (t.n_pos, t.n_neg, t.pos_covis, t.pos_max_deg, t.pos_max_m, t.n_ref_per_epoch)
+    assert got == (8, 8, 0.6, 10.0, 8.0, 2000)
+    assert cfg.model.scales == [1.0, 0.7071, 0.5]
+    assert cfg.optim.device == "auto"
+    empty = tmp_path / "empty.toml"
+    empty.write_text("")
+    assert TrainConfig.from_toml(empty) == cfg
+
+
+def test_partial_toml_keeps_other_defaults(tmp_path):
+    p = tmp_path / "train.toml"
+    p.write_text(
+        '[data]\npath = "world"\nval_fraction = 0.2\n'
+        '[model]\nn_specific = 2\nscales = [1, 0.5]\n'
+        '[optim]\nlr = 1e-4\nepochs = 3\n'
+        '[whitening]\ndim = 512\n'
+    )
+    cfg = TrainConfig.from_toml(p)
+    assert cfg.data.path == "world" and cfg.data.val_fraction == 0.2
+    assert cfg.model.n_specific == 2 and cfg.model.scales == [1.0, 0.5]
+    assert cfg.optim.lr == 1e-4 and cfg.optim.epochs == 3 and isinstance(cfg.optim.lr, float)
+    assert cfg.whitening.dim == 512
+    assert cfg.tuples.n_pos == 8 and cfg.model.arch == "efficientnet_lite0"
+
+
+def test_round_trips_through_json_and_toml(tmp_path):
+    cfg = TrainConfig().override({"optim.epochs": 2, "model.pretrained": "/w/r50.pth", "whitening.dim": 64})
+    again = TrainConfig.from_dict(json.loads(json.dumps(cfg.to_dict())))
+    assert again == cfg
+    p = tmp_path / "c.toml"
+    p.write_text(cfg.to_toml())
+    assert TrainConfig.from_toml(p) == cfg
+
+
+@pytest.mark.parametrize(
+    "text, match",
+    [
+        ("[optim]\nepoch = 3\n", r"\[optim\]: unknown key\(s\) \['epoch'\]"),
+        ("[optimizer]\n", r"unknown section"),
+        ('[optim]\nepochs = "3"\n', r"\[optim\] epochs = '3': expected int"),
+        ("[optim]\nlr = true\n", r"expected float"),
+        ("[model]\nn_specific = 5\n", r"n_specific must be 0..4"),
+        ("[data]\nval_fraction = 1.0\n", r"val_fraction"),
+        ("[model]\nscales = [1, 'a']\n", r"expected list\[float\]"),
+        ("[optim\n", r"not valid TOML"),
+    ],
+)
+def test_bad_configs_name_file_and_problem(tmp_path, text, match):
+    p = tmp_path / "bad.toml"
+    p.write_text(text)
+    with pytest.raises(FormatError, match=match) as e:
+        TrainConfig.from_toml(p)
+    assert str(p) in str(e.value)
+
+
+def test_missing_file_and_bad_override(tmp_path):
+    with pytest.raises(FormatError, match="not found"):
+        TrainConfig.from_toml(tmp_path / "nope.toml")
+    with pytest.raises(ValueError, match="unknown config key"):
+        TrainConfig().override({"optim.nope": 1})
+    assert TrainConfig().override({"optim.epochs": None}) == TrainConfig()

@@ -1,0 +1,227 @@
+"""nightloc-eval: percentages against hand-computed poses, Recall@k, plots, CLI."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from nightloc.runtime.evaluate import cli, evaluate, evaluate_poses, evaluate_recall, plot_cdfs
+from nightloc.runtime.pose import Pose, quat_to_rot, rot_to_quat
+from nightloc.runtime.records import Dataset, ImageRecord
+from nightloc.runtime.results import write_results
+from tiny_model import make_pose, write_rgb
+
+
+def _rot_y(deg: float) -> np.ndarray:
+    a = np.radians(deg)
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def _moved(p: Pose, metres: float = 0.0, degrees: float = 0.0) -> Pose:
+    """``p`` with its centre moved ``metres`` along x and rotated ``degrees`` about y."""
+    R = _rot_y(degrees) @ quat_to_rot(p.q)
+    return Pose.from_center(rot_to_quat(R), p.center + np.array([metres, 0.0, 0.0]))
+
+
+# (condition, index, metres, degrees) ; None = no estimate
+CASES = [
+    ("night", 0, 0.0, 0.0),  # all three
+    ("night", 1, 0.3, 0.0),  # 2nd, 3rd
+    ("night", 2, 0.0, 3.0),  # 2nd, 3rd
+    ("night", 3, 6.0, 0.0),  # none
+    ("night", 4, None, None),  # missing -> failure
+    ("night-rain", 5, 0.0, 0.0),  # all three
+    ("dawn", 6, 0.1, 1.0),  # all three
+    ("dawn", 7, 4.0, 0.0),  # 3rd only
+    ("dawn", 8, None, None),  # missing
+]
+
+
+def _queries(root: Path = Path("/x")) -> list[ImageRecord]:
+    return [
+        ImageRecord(
+            f"{c}/rear/{1000 + i}.jpg",
+            root / c / "rear" / f"{1000 + i}.jpg",
+            c,
+            "rear",
+            Pose.from_list(make_pose(i)),
+        )
+        for c, i, _, _ in CASES
+    ]
+
+
+def _results(queries: list[ImageRecord]) -> dict[str, Pose]:
+    out = {}
+    for q, (_, _, m, d) in zip(queries, CASES, strict=True):
+        if m is not None:
+            out[q.submission_name] = _moved(q.pose, m, d)
+    return out
+
+
+def test_percentages_match_hand_computation():
+    qs = _queries()
+    rep = evaluate_poses(_results(qs), [*qs, ImageRecord("sun/rear/1.jpg", Path("/y"), "sun")])
+    c = rep["conditions"]
+    assert c["night"]["n"] == 5 and c["night"]["estimated"] == 4
+    np.testing.assert_allclose(c["night"]["localized_pct"], [20.0, 60.0, 60.0])
+    np.testing.assert_allclose(c["night-rain"]["localized_pct"], [100.0, 100.0, 100.0])
+    np.testing.assert_allclose(c["dawn"]["localized_pct"], [100 / 3, 100 / 3, 200 / 3])
+    s = rep["summary"]
+    np.testing.assert_allclose(s["night-all"]["localized_pct"], [200 / 6, 400 / 6, 400 / 6])
+    np.testing.assert_allclose(s["day-all"]["localized_pct"], [100 / 3, 100 / 3, 200 / 3])
+    np.testing.assert_allclose(s["all"]["localized_pct"], [300 / 9, 500 / 9, 600 / 9])
+    assert rep["queries_without_gt"] == 1 and rep["results_not_in_gt"] == 0
+    dt, dr = rep["errors"]["night"][2]
+    assert dt == pytest.approx(0.0, abs=1e-9) and dr == pytest.approx(3.0, abs=1e-6)
+    assert np.isinf(rep["errors"]["night"][4][0])
+
+
+def test_recall_with_place_tolerance():
+    db = [ImageRecord(f"ref/{p:04d}.png", Path("/r"), "summer", place=p) for p in range(20)]
+    qs = [ImageRecord(f"query/{p:04d}.png", Path("/q"), "winter", place=p) for p in (0, 5, 10, 15, 18)]
+    ds = Dataset("t", Path("/t"), db, qs, place_tolerance=1)
+
+    def row(q, places):
+        return {"name": q, "topk_names": [f"ref/{p:04d}.png" for p in places]}
+
+    rows = [
+        row("0000.png", [0] + list(range(10, 19))),  # hit at 1 (name is a suffix)
+        row("query/0005.png", [8, 9, 5, 1, 2, 3, 1, 2, 3, 1]),  # hit at 3
+        row("query/0010.png", [0, 1, 2, 3, 4, 5, 11, 1, 2, 3]),  # within tolerance at 7
+        row("query/0015.png", [2] * 10),  # miss
+    ]  # 0018 missing -> miss
+    rep = evaluate_recall(rows, ds)
+    assert rep["all"] == {"R@1": 20.0, "R@5": 40.0, "R@10": 60.0}
+    assert rep["answered"] == 4 and rep["tolerance"] == 1
+    ds.place_tolerance = 0
+    assert evaluate_recall(rows, ds)["all"]["R@10"] == 40.0
+
+
+def _gt_folder(root: Path) -> Path:
+    lines = ["name,condition,qw,qx,qy,qz,tx,ty,tz,camera,place,role"]
+    for c, i, _, _ in CASES:
+        name = f"{c}/rear/{1000 + i}.jpg"
+        write_rgb(root / name, np.zeros((4, 4, 3), np.uint8))
+        lines.append(f"{name},{c},{','.join(map(repr, make_pose(i)))},rear,,query")
+    (root / "poses.csv").write_text("\n".join(lines) + "\n")
+    return root
+
+
+def test_cli_table_json_and_plots(tmp_path):
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "results.txt"
+    write_results(res, _results(_queries()))
+    (tmp_path / "results.jsonl").write_text(
+        json.dumps({"name": "night/rear/1000.jpg", "timings_ms": {"decode": 1.0, "describe": 3.0}}) + "\n"
+    )
+    r = CliRunner().invoke(
+        cli,
+        [str(res), "--gt", str(gt), "--json", str(tmp_path / "rep.json"), "--plots", str(tmp_path / "plots")],
+    )
+    assert r.exit_code == 0, r.output
+    lines = {ln.split()[0]: ln.split()[1:] for ln in r.output.splitlines() if ln.strip()}
+    assert lines["night"] == ["5", "20.0", "60.0", "60.0"]
+    assert lines["night-all"] == ["6", "33.3", "66.7", "66.7"]
+    assert lines["day-all"] == ["3", "33.3", "33.3", "66.7"]
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    assert rep["poses"]["summary"]["all"]["n"] == 9
+    assert rep["timings_ms"] == {"decode": 1.0, "describe": 3.0}
+    try:
+        import matplotlib  # noqa: F401
+    except ImportError:
+        assert "plots skipped: matplotlib is not installed" in r.output
+    else:
+        assert sorted(p.name for p in (tmp_path / "plots").iterdir()) == [
+            "cdf_position.png",
+            "cdf_rotation.png",
+        ]
+
+
+def test_plot_cdfs_writes_pngs(tmp_path):
+    pytest.importorskip("matplotlib")
+    errs = {"night": [[0.1, 1.0], [float("inf"), float("inf")]], "dawn": [[3.0, 4.0]]}
+    files = plot_cdfs(errs, tmp_path)
+    assert [f.name for f in files] == ["cdf_position.png", "cdf_rotation.png"]
+    assert all(f.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n" for f in files)
+
+
+def test_bad_result_file_names_line(tmp_path):
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "r.txt"
+    res.write_text("rear/1000.jpg 1 0 0 0 0 0 0\nrear/1001.jpg 1 0 0\n")
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt)])
+    assert r.exit_code == 2 and "r.txt:2" in r.output
+
+
+def test_evaluate_library_returns_dict(tmp_path):
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "r.txt"
+    write_results(res, {})
+    rep = evaluate(res, gt)
+    assert rep["poses"]["summary"]["all"]["localized_pct"] == [0.0, 0.0, 0.0]  # no estimate = failure
+
+
+def test_synthetic_world_end_to_end(tmp_path):
+    """synthesize -> index the reference traversal -> run every query -> eval (tiny model: plumbing)."""
+    synth = pytest.importorskip("nightloc.runtime.synth")
+    if not hasattr(synth, "synthesize"):
+        pytest.skip("synthetic world not landed yet")
+    from nightloc.runtime.conditions import ROBOTCAR_CONDITIONS
+    from nightloc.runtime.index import cli as index_cli
+    from nightloc.runtime.readers import open_dataset
+    from nightloc.runtime.run import cli as run_cli
+    from tiny_model import TINY_BINS, make_tiny_model
+
+    world = synth.synthesize(tmp_path / "world", seed=0, quick=True)
+    bins = dict(TINY_BINS)
+    bins["other"] = [c for c in ROBOTCAR_CONDITIONS if not any(c in v for v in bins.values())]
+    model = make_tiny_model(tmp_path / "model", bins=bins)
+    ds = open_dataset(world)
+    r = CliRunner().invoke(
+        index_cli,
+        ["--model", str(model), "--db", str(world), "-o", str(tmp_path / "idx"), "--threads", "1", "-q"],
+    )
+    assert r.exit_code == 0, r.output
+    assert f"indexed {len(ds.database)} images (0 skipped" in r.output
+    queries = [str(world / "images" / c) for c in sorted({q.condition for q in ds.queries})]
+    res = tmp_path / "results.txt"
+    r = CliRunner().invoke(
+        run_cli,
+        [
+            *queries,
+            "--condition-from-path",
+            "--model",
+            str(model),
+            "--index",
+            str(tmp_path / "idx"),
+            "-o",
+            str(res),
+            "--threads",
+            "1",
+            "-q",
+        ],
+    )
+    assert r.exit_code == 0, r.output
+    assert len(res.read_text().splitlines()) == len(ds.queries)
+    rep = evaluate(res, world)
+    # evaluation also scores the held-out test split, whose poses only the synthetic world publishes
+    gt = [q for q in open_dataset(world, test_poses=True).queries if q.pose is not None]
+    assert rep["poses"]["queries_with_gt"] == len(gt) and rep["poses"]["results_not_in_gt"] == len(
+        ds.queries
+    ) - len(gt)
+    assert rep["poses"]["summary"]["night-all"]["n"] == sum(
+        q.condition in ("night", "night-rain") for q in gt
+    )
+    assert rep["poses"]["summary"]["all"]["estimated"] == len(gt)
+
+
+def test_name_matching_never_crosses_cameras():
+    gt = [ImageRecord("night/rear/1.jpg", Path("/a"), "night", "rear", Pose.from_list(make_pose(1)))]
+    rep = evaluate_poses({"left/1.jpg": Pose.from_list(make_pose(1))}, gt)
+    assert rep["results_not_in_gt"] == 1 and rep["summary"]["all"]["estimated"] == 0
+    rep = evaluate_poses({"/data/images/night/rear/1.jpg": Pose.from_list(make_pose(1))}, gt)
+    assert rep["summary"]["all"]["localized_pct"] == [100.0, 100.0, 100.0]

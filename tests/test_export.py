@@ -1,0 +1,181 @@
+"""Export: onnxruntime matches torch, one graph per bin, verified manifest, int8, bad input."""
+
+from __future__ import annotations
+
+import collections
+
+import cv2
+import numpy as np
+import onnx
+import pytest
+import torch
+from click.testing import CliRunner
+
+from nightloc.export.cli import main as export_cli
+from nightloc.export.onnx_export import DescriptorGraph, cosine, export_graph, export_model, session
+from nightloc.runtime.conditions import BinTable
+from nightloc.runtime.errors import MismatchError
+from nightloc.runtime.manifest import load_manifest
+from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
+from nightloc.train.checkpoint import save_checkpoint
+from nightloc.train.model import build_model
+
+torch.set_num_threads(2)
+
+BINS = BinTable.from_mapping({"day": ["overcast-reference", "sun"], "night": ["night", "night-rain"]})
+SIZES = [(64, 64), (96, 80)]  # 80 -> 5 at the last stride-2 conv: odd "same" padding
+
+
+def _perturb(module: torch.nn.Module, seed: int) -> None:
+    g = torch.Generator().manual_seed(seed)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.mul_(1 + 0.1 * torch.randn(p.shape, generator=g))
+
+
+def _whitening(dim: int, out: int, seed: int = 0) -> dict[str, np.ndarray]:
+    rng = np.random.default_rng(seed)
+    return {"mean": rng.normal(0, 0.01, dim).astype(np.float32),
+            "proj": rng.normal(0, 1, (out, dim)).astype(np.float32)}
+
+
+@pytest.mark.parametrize("arch", ["efficientnet_lite0", "resnet50"])
+@pytest.mark.parametrize("n_specific", [0, 2, 4])
+def test_onnxruntime_matches_torch(tmp_path, arch: str, n_specific: int) -> None:
+    torch.manual_seed(n_specific)
+    model = build_model(arch, n_specific, BINS, pretrained=arch == "efficientnet_lite0").eval()
+    if n_specific:
+        _perturb(model.specific[1], 1)  # the exported bin differs from the other one
+    white = _whitening(model.out_dim, 64) if n_specific == 2 else None
+    graph = DescriptorGraph(model.branch("night"), white).eval()
+    path = export_graph(graph, tmp_path / "night.onnx")
+    ops = collections.Counter(n.op_type for n in onnx.load(str(path)).graph.node)
+    assert not {"Dropout", "BatchNormalization", "Resize"} & set(ops)
+    assert ops["MatMul"] + ops["Gemm"] == (1 if white else 0)  # whitening = one matrix product
+    sess = session(path)
+    rng = np.random.default_rng(1)
+    for h, w in SIZES:
+        x = rng.random((2, 3, h, w), dtype=np.float32)
+        desc, pooled = sess.run(["descriptor", "pooled"], {"image": x})
+        with torch.no_grad():
+            ref = model(torch.from_numpy(x), torch.full((2,), BINS.index_of("night")))
+        assert cosine(pooled, ref.numpy()).min() >= 0.99999
+        assert pooled.shape == (2, model.out_dim)
+        if white:
+            expected = l2n((pooled - white["mean"]) @ white["proj"].T)
+            assert desc.shape == (2, 64) and cosine(desc, expected).min() >= 0.99999
+        else:
+            np.testing.assert_array_equal(desc, pooled)
+
+
+def _checkpoint(tmp_path, n_specific: int = 1, white: bool = True, max_side: int = 96):
+    model = build_model("efficientnet_lite0", n_specific, BINS).eval()
+    if n_specific:
+        _perturb(model.specific[1], 3)
+    with torch.no_grad():
+        model.gem.p.fill_(2.7)
+    w = _whitening(1280, 128) if white else None
+    path = tmp_path / "model.pt"
+    save_checkpoint(path, model, {"max_side": max_side, "scales": [1.0, 0.7071, 0.5]}, w)
+    return path, model, w
+
+
+def _street_like(seed: int, h: int = 90, w: int = 120) -> np.ndarray:
+    """A structured RGB image (gradients, rectangles, lines) rather than pure noise."""
+    rng = np.random.default_rng(seed)
+    img = np.zeros((h, w, 3), np.uint8)
+    img[:] = np.linspace(30, 200, w, dtype=np.uint8)[None, :, None]
+    for _ in range(12):
+        x0, y0 = int(rng.integers(0, w - 10)), int(rng.integers(0, h - 10))
+        color = tuple(int(c) for c in rng.integers(0, 255, 3))
+        x1, y1 = x0 + int(rng.integers(5, 40)), y0 + int(rng.integers(5, 40))
+        cv2.rectangle(img, (x0, y0), (x1, y1), color, -1)
+    cv2.line(img, (0, h - 1), (w // 2, h // 2), (250, 250, 250), 2)
+    return img
+
+
+def test_export_writes_one_verified_graph_per_bin(tmp_path) -> None:
+    ckpt, model, white = _checkpoint(tmp_path)
+    out = tmp_path / "model"
+    m = export_model(ckpt, out)
+    names = sorted(p.name for p in out.iterdir())
+    assert names == ["day.onnx", "manifest.json", "night.onnx", "whitening.npz"]
+    loaded = load_manifest(out, verify=True)
+    assert loaded == m
+    assert m.bins == BINS.to_dict() and m.bin_for("night-rain") == "night" and m.multiscale == "runs"
+    assert m.descriptor_dim == 128 and m.pooled_dim == 1280 and m.whitening["dim"] == 128
+    assert m.gem_p == pytest.approx(2.7) and m.max_side == 96 and m.opset == 17
+    assert m.source_checkpoint["sha256"] and "multiscale_note" in m.extra
+    assert m.branches["day"].sha256 != m.branches["night"].sha256
+    for b in BINS.names:
+        onnx.checker.check_model(str(out / m.branches[b].file))
+    npz = np.load(out / "whitening.npz")
+    np.testing.assert_array_equal(npz["proj"], white["proj"])
+    # the runtime recipe (separate runs per scale, power mean, whitening, L2) equals torch
+    img = _street_like(0)
+    for b in BINS.names:
+        sess = session(out / m.branches[b].file)
+        pooled, ref = [], []
+        for side in scale_sides(m.max_side, m.scales):
+            x = to_input(resize_max_side(img, side))
+            pooled.append(sess.run(["pooled"], {"image": x})[0])
+            with torch.no_grad():
+                ref.append(model(torch.from_numpy(x), torch.tensor([BINS.index_of(b)])).numpy())
+        got = l2n((power_mean(pooled, m.gem_p) - npz["mean"]) @ npz["proj"].T)
+        expected = l2n((power_mean(ref, 2.7) - white["mean"]) @ white["proj"].T)
+        assert cosine(got, expected).min() >= 0.99999
+    # a tampered graph is caught by the manifest hashes
+    with open(out / "night.onnx", "ab") as f:
+        f.write(b"\0")
+    with pytest.raises(MismatchError, match="night.onnx"):
+        load_manifest(out)
+
+
+def test_int8_export_reports_its_cosine(tmp_path) -> None:
+    ckpt, _, _ = _checkpoint(tmp_path, n_specific=0, white=False, max_side=64)
+    calib = tmp_path / "calib"
+    calib.mkdir()
+    for i in range(6):
+        cv2.imwrite(str(calib / f"{i}.png"), _street_like(i)[:, :, ::-1])
+    (calib / "broken.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    out = tmp_path / "model"
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--int8", "--calibration", str(calib)])
+    assert res.exit_code == 0, res.output
+    assert "int8 cosine" in res.output and "broken.jpg" in res.output
+    m = load_manifest(out)
+    for b in BINS.names:
+        br = m.branches[b]
+        assert br.int8_file == f"{b}.int8.onnx" and 0.97 < br.int8_cosine <= 1.0 + 1e-6
+        ops = {n.op_type for n in onnx.load(str(out / br.int8_file)).graph.node}
+        assert {"QuantizeLinear", "DequantizeLinear"} <= ops
+    assert m.extra["int8"]["held_out_images"] == 1 and len(m.extra["int8"]["skipped"]) == 1
+
+
+@pytest.mark.parametrize("kind", ["missing", "corrupt", "foreign"])
+def test_bad_checkpoint_is_one_line_error_and_writes_nothing(tmp_path, kind: str) -> None:
+    ckpt = tmp_path / "model.pt"
+    if kind == "corrupt":
+        ckpt.write_bytes(b"PK\x03\x04 this is not a checkpoint")
+    elif kind == "foreign":
+        torch.save({"model": {"w": torch.zeros(3)}, "epoch": 1}, ckpt)
+    out = tmp_path / "model_dir"
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out)])
+    assert res.exit_code == 2
+    lines = res.output.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith("Error:") and "model.pt" in lines[0]
+    assert sorted(p.name for p in tmp_path.iterdir()) == ([] if kind == "missing" else ["model.pt"])
+
+
+def test_existing_output_needs_overwrite(tmp_path) -> None:
+    ckpt, _, _ = _checkpoint(tmp_path, n_specific=0, white=False)
+    out = tmp_path / "model"
+    out.mkdir()
+    (out / "keep.txt").write_text("x")
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out)])
+    assert res.exit_code == 2 and "--overwrite" in res.output
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--int8", "--overwrite"])
+    assert res.exit_code == 2 and "--calibration" in res.output
+    assert (out / "keep.txt").exists()
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--overwrite"])
+    assert res.exit_code == 0, res.output
+    assert not (out / "keep.txt").exists() and load_manifest(out).n_specific == 0

@@ -1,0 +1,167 @@
+"""End-to-end training on the synthetic world: the loss falls, validation Recall@1 rises,
+``--resume`` continues exactly, checkpoints reload with ``weights_only=True``."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+import torch
+from click.testing import CliRunner
+
+from nightloc.runtime.readers import open_dataset
+from nightloc.runtime.synth import SynthConfig, synthesize
+from nightloc.train.checkpoint import load_checkpoint
+from nightloc.train.cli import main
+from nightloc.train.config import TrainConfig
+from nightloc.train.extract import ImageLoader, extract_descriptors
+from nightloc.train.fit import STATE_NAME, fit, resolve_bins, tuple_loss
+from nightloc.train.model import build_model, freeze_batchnorm
+from nightloc.train.tuples import TupleMiner, split_dataset
+
+pytestmark = pytest.mark.slow
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    """A 150 m street, 64 px images, night and sun queries (60 posed rear queries)."""
+    cfg = SynthConfig(
+        seed=0, image_size=64, n_reference=60, n_queries=60, conditions=("night", "sun"),
+        n_wall_points=1500, n_ground_points=600,
+    )
+    return synthesize(tmp_path_factory.mktemp("synth") / "world", config=cfg)
+
+
+def train_config(world, out, **optim) -> TrainConfig:
+    return TrainConfig.from_dict(
+        {
+            "data": {"path": str(world), "val_fraction": 0.5},
+            "model": {"arch": "efficientnet_lite0", "n_specific": 1, "max_side": 64, "scales": [1.0, 0.7071]},
+            "tuples": {
+                "n_pos": 2, "n_neg": 3, "n_ref_per_epoch": 12, "n_query_per_epoch": 12,
+                "neg_pool_size": 80, "neg_min_m": 12.0, "neg_place_m": 5.0,
+            },
+            "optim": {"lr": 1e-4, "epochs": 3, "batch_tuples": 1, "seed": 0, "device": "cpu", **optim},
+            "whitening": {"dim": 64},
+            "output": {"dir": str(out)},
+        }
+    )
+
+
+@pytest.fixture(scope="module")
+def trained(world, tmp_path_factory):
+    cfg = train_config(world, tmp_path_factory.mktemp("run") / "out")
+    return cfg, fit(cfg, show_progress=False)
+
+
+def fixed_tuple_loss(model, cfg: TrainConfig, world) -> float:
+    """Mean contrastive loss (eval mode) of the same 30 training tuples, random negatives."""
+    ds = open_dataset(world)
+    split = split_dataset(ds, cfg.data.val_fraction, gap_m=cfg.tuples.neg_min_m)
+    miner = TupleMiner(split.train_db, split.train_queries, cfg.tuples)
+    rng = np.random.default_rng(123)
+    anchors = miner.sample_anchors(rng)[:30]
+    tuples = miner.tuples(anchors, [miner.sample_positives(a, rng) for a in anchors], None, None, None, rng)
+    loader = ImageLoader()
+    model.eval()
+    losses = []
+    with torch.no_grad():
+        for t in tuples:
+            recs = [miner.records[i] for i in t.indices]
+            imgs = [loader.load(r, cfg.model.max_side) for r in recs]
+            bidx = [model.bins.index_of(r.condition) for r in recs]
+            loss, _, _ = tuple_loss(model, imgs, bidx, len(t.positives), cfg.optim.margin, "cpu")
+            losses.append(float(loss))
+    return float(np.mean(losses))
+
+
+def test_fit_lowers_loss_and_raises_validation_recall(trained, world):
+    cfg, path = trained
+    log = json.loads((path.parent / "train_log.json").read_text())
+    hist = log["history"]
+    assert [h["epoch"] for h in hist] == [0, 1, 2, 3]
+    assert all(h["val"]["n"] > 20 for h in hist)
+    assert hist[-1]["val"]["R@1"] > hist[0]["val"]["R@1"]  # validation Recall@1 rises
+    assert hist[-1]["loss"] < hist[1]["loss"]
+    assert all(h["tuples"] == 24 for h in hist[1:])
+
+    model, ck_cfg, white = load_checkpoint(path)
+    init = build_model("efficientnet_lite0", 1, model.bins, True)
+    freeze_batchnorm(init)
+    assert fixed_tuple_loss(model, cfg, world) < fixed_tuple_loss(init, cfg, world)
+
+
+def test_checkpoint_reloads_weights_only_with_config_and_whitening(trained):
+    cfg, path = trained
+    raw = torch.load(path, weights_only=True, map_location="cpu")
+    assert raw["format"] == "nightloc-checkpoint" and raw["format_version"] == 1
+    ck = json.loads(raw["config"])
+    assert ck["train"] == cfg.to_dict()
+    assert ck["max_side"] == 64 and ck["scales"] == [1.0, 0.7071] and ck["n_specific"] == 1
+    assert ck["bins"] == resolve_bins("paper", []).to_dict()
+    assert abs(ck["gem_p"] - float(raw["state_dict"]["gem.p"])) < 1e-6
+    assert raw["whitening"]["proj"].shape == (64, 1280) and raw["whitening"]["mean"].shape == (1280,)
+    model, _, white = load_checkpoint(path)
+    # whitened multi-scale descriptors of real training images: unit length, 64-D
+    ds = open_dataset(cfg.data.path)
+    ex = extract_descriptors(model, ds.database[:4], 64, [1.0, 0.7071], whitening=white, show_progress=False)
+    assert ex.descriptors.shape == (4, 64)
+    assert np.allclose(np.linalg.norm(ex.descriptors, axis=1), 1, atol=1e-4)
+    # the per-epoch checkpoint and the training state also load with weights_only
+    torch.load(path.parent / "last.pt", weights_only=True)
+    state = torch.load(path.parent / STATE_NAME, weights_only=True)
+    assert state["epoch"] == 3
+
+
+def small_config(world, out, epochs: int) -> TrainConfig:
+    cfg = train_config(world, out, epochs=epochs, lr=1e-4, batch_tuples=2)
+    return cfg.override(
+        {
+            "data.val_fraction": 0.0,
+            "tuples.n_ref_per_epoch": 3,
+            "tuples.n_query_per_epoch": 2,
+            "tuples.neg_pool_size": 20,
+            "whitening.enable": False,
+        }
+    )
+
+
+def test_resume_continues_exactly(world, tmp_path):
+    straight = fit(small_config(world, tmp_path / "a", 2), show_progress=False)
+    fit(small_config(world, tmp_path / "b", 1), show_progress=False)
+    resumed = fit(small_config(world, tmp_path / "b", 2), resume=True, show_progress=False)
+    a = torch.load(straight, weights_only=True)["state_dict"]
+    b = torch.load(resumed, weights_only=True)["state_dict"]
+    assert a.keys() == b.keys()
+    for k in a:
+        assert torch.allclose(a[k], b[k], atol=1e-6), k
+    hist_a = json.loads((straight.parent / "train_log.json").read_text())["history"]
+    hist_b = json.loads((resumed.parent / "train_log.json").read_text())["history"]
+    assert [h["epoch"] for h in hist_b] == [0, 1, 2]
+    assert abs(hist_a[-1]["loss"] - hist_b[-1]["loss"]) < 1e-5
+    # a changed config is refused, naming the key
+    with pytest.raises(Exception, match="optim.lr"):
+        fit(small_config(world, tmp_path / "b", 3).override({"optim.lr": 1e-3}), resume=True)
+    # an existing run is not overwritten by accident
+    with pytest.raises(Exception, match="already holds a training run"):
+        fit(small_config(world, tmp_path / "b", 1))
+
+
+def test_cli_fit_and_errors(world, tmp_path):
+    cfg = small_config(world, tmp_path / "cli", 1)
+    toml = tmp_path / "train.toml"
+    toml.write_text(cfg.to_toml())
+    runner = CliRunner()
+    res = runner.invoke(main, ["fit", "--config", str(toml), "-o", str(tmp_path / "cli"), "--quiet"])
+    assert res.exit_code == 0, res.output
+    assert (tmp_path / "cli" / "model.pt").is_file()
+    assert "epoch 1" in res.output
+    res = runner.invoke(main, ["fit", "--config", str(toml), "-o", str(tmp_path / "other"), "--resume"])
+    assert res.exit_code == 2 and "nothing to resume" in res.output
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[optim]\nepoch = 3\n")
+    res = runner.invoke(main, ["fit", "--config", str(bad)])
+    assert res.exit_code == 2 and "unknown key" in res.output and str(bad) in res.output
+    res = runner.invoke(main, ["fit", "--data", str(tmp_path / "missing"), "-o", str(tmp_path / "x")])
+    assert res.exit_code == 2 and "not found" in res.output

@@ -1,0 +1,191 @@
+"""nightloc-index: HNSW over database descriptors, resumable build, integrity checks."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+from click.testing import CliRunner
+
+from nightloc.runtime import index as index_mod
+from nightloc.runtime.describe import Describer
+from nightloc.runtime.errors import FormatError, ImageError, MismatchError, UnknownConditionError
+from nightloc.runtime.index import build_index, cli, load_index, work_dir_of
+from tiny_model import make_db_folder, make_images, make_pose, make_tiny_model, noisy, write_rgb
+
+N = 24
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = tmp_path_factory.mktemp("w")
+    images = make_images(N, seed=11)
+    model = make_tiny_model(root / "model")
+    db = make_db_folder(root / "data", images)
+    idx = root / "idx"
+    s = build_index(model, db, idx, threads=1, shard_size=10)
+    return {"root": root, "images": images, "model": model, "db": db, "idx": idx, "summary": s}
+
+
+def test_retrieves_right_image_for_noisy_copies(world):
+    assert world["summary"].indexed == N and not world["summary"].skipped
+    d = Describer(world["model"], threads=1)
+    ix = load_index(world["idx"], d.manifest, d.manifest_hash)
+    assert len(ix) == N
+    for i, img in enumerate(world["images"]):
+        ids, scores = ix.search(d.describe(noisy(img, seed=100 + i), "night"), k=3)
+        assert ix.records[ids[0, 0]].name == f"db/{i:03d}.png"
+        assert scores[0, 0] > scores[0, 1]
+
+
+def test_records_and_metadata(world):
+    ix = load_index(world["idx"], world["model"])
+    r = ix.records[5]
+    assert (r.name, r.condition, r.camera, r.place) == ("db/005.png", "overcast-reference", "rear", 5)
+    np.testing.assert_allclose(r.pose.to_list(), make_pose(5), atol=1e-12)
+    meta = json.loads((world["idx"] / "index.json").read_text())
+    assert meta["space"] == "ip" and meta["ef"] == 64 and meta["M"] == 16 and meta["descriptor_dim"] == 48
+    assert meta["model_manifest_sha256"] == Describer(world["model"]).manifest_hash
+    assert sorted(p.name for p in world["idx"].iterdir()) == ["hnsw.bin", "index.json", "records.jsonl"]
+    assert not work_dir_of(world["idx"]).exists()
+
+
+def test_database_uses_its_own_conditions_bin(world, tmp_path):
+    d = Describer(world["model"], threads=1)
+    build_index(world["model"], world["db"], tmp_path / "i", describer=d)
+    assert d.sessions.loaded == ("overcast",)  # overcast-reference -> overcast, no other branch
+
+
+def test_model_mismatch_before_any_work(world, tmp_path):
+    other = make_tiny_model(tmp_path / "other", dim=32, seed=1)
+    with pytest.raises(MismatchError, match="dim 48, the model gives 32"):
+        load_index(world["idx"], other)
+    same_dim = make_tiny_model(tmp_path / "same", seed=2)
+    with pytest.raises(MismatchError, match="rebuild the index"):
+        load_index(world["idx"], same_dim)
+
+
+def test_truncated_and_garbage_index_are_clear_errors(world, tmp_path):
+    import shutil
+
+    bad = tmp_path / "bad"
+    shutil.copytree(world["idx"], bad)
+    h = bad / "hnsw.bin"
+    data = h.read_bytes()
+    h.write_bytes(data[: len(data) // 2])
+    with pytest.raises(FormatError, match="truncated HNSW index"):
+        load_index(bad)
+    h.write_bytes(data[:40])
+    with pytest.raises(FormatError, match="truncated"):
+        load_index(bad)
+    h.write_bytes(bytes(len(data)))  # right size, garbage header
+    with pytest.raises(FormatError, match="header does not match"):
+        load_index(bad)
+    flipped = bytearray(data)
+    flipped[-5] ^= 0xFF  # header fine, body corrupt
+    h.write_bytes(bytes(flipped))
+    with pytest.raises(FormatError, match="sha256"):
+        load_index(bad)
+    (bad / "index.json").write_text("{not json")
+    with pytest.raises(FormatError, match="index.json:1: not valid JSON"):
+        load_index(bad)
+
+
+def test_interrupted_build_resumes_from_shards(world, tmp_path, monkeypatch):
+    out = tmp_path / "idx"
+    calls = {"n": 0}
+    real = Describer.describe_bin
+
+    def flaky(self, img, b):
+        calls["n"] += 1
+        if calls["n"] == 15:
+            raise KeyboardInterrupt
+        return real(self, img, b)
+
+    monkeypatch.setattr(Describer, "describe_bin", flaky)
+    with pytest.raises(KeyboardInterrupt):
+        build_index(world["model"], world["db"], out, threads=1, shard_size=10)
+    assert not out.exists()  # nothing final half-written
+    shards = sorted(p.name for p in work_dir_of(out).iterdir())
+    assert shards == ["plan.json", "shard_00000.npz"]
+    monkeypatch.setattr(Describer, "describe_bin", real)
+    s = build_index(world["model"], world["db"], out, threads=1, shard_size=10)
+    assert s.resumed_shards == 1 and s.indexed == N
+    assert (out / "hnsw.bin").read_bytes() == (world["idx"] / "hnsw.bin").read_bytes()
+    assert not work_dir_of(out).exists()
+
+
+def test_stale_work_dir_needs_restart(world, tmp_path, monkeypatch):
+    out = tmp_path / "idx"
+    work = work_dir_of(out)
+    work.mkdir()
+    (work / "plan.json").write_text(json.dumps({"model_manifest_sha256": "other"}))
+    with pytest.raises(MismatchError, match="--restart"):
+        build_index(world["model"], world["db"], out, threads=1)
+    assert build_index(world["model"], world["db"], out, threads=1, restart=True).indexed == N
+
+
+def test_bad_images_skipped_or_fatal_with_strict(world, tmp_path):
+    db = make_db_folder(tmp_path / "d", world["images"][:6])
+    (db / "db" / "001.png").write_bytes(b"")  # zero-byte
+    data = (db / "db" / "002.png").read_bytes()
+    (db / "db" / "002.png").write_bytes(data[: len(data) // 3])  # truncated
+    (db / "db" / "003.png").write_text("not an image at all")  # non-image
+    s = build_index(world["model"], db, tmp_path / "i", threads=1)
+    assert s.indexed == 3
+    assert sorted(p.rsplit("/", 1)[-1] for p, _ in s.skipped) == ["001.png", "002.png", "003.png"]
+    assert any("zero-byte" in e for _, e in s.skipped)
+    meta = json.loads((tmp_path / "i" / "index.json").read_text())
+    assert len(meta["skipped"]) == 3
+    with pytest.raises(ImageError, match="001.png: zero-byte"):
+        build_index(world["model"], db, tmp_path / "j", threads=1, strict=True)
+    assert not (tmp_path / "j").exists()
+
+
+def test_plain_folder_needs_known_condition(world, tmp_path):
+    for i, img in enumerate(world["images"][:4]):
+        write_rgb(tmp_path / "plain" / f"{i}.jpg", img)
+    with pytest.raises(UnknownConditionError, match="twilight"):
+        build_index(world["model"], tmp_path / "plain", tmp_path / "i", condition="twilight")
+    s = build_index(world["model"], tmp_path / "plain", tmp_path / "i", condition="sun", threads=1)
+    ix = load_index(tmp_path / "i", world["model"])
+    assert s.indexed == 4 and {r.condition for r in ix.records} == {"sun"} and ix.records[0].pose is None
+
+
+def test_cli(world, tmp_path):
+    out = tmp_path / "idx"
+    args = [
+        "--model",
+        str(world["model"]),
+        "--db",
+        str(world["db"]),
+        "-o",
+        str(out),
+        "--threads",
+        "1",
+        "--ef",
+        "40",
+        "--hnsw-m",
+        "8",
+        "-q",
+    ]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 0, r.output
+    assert f"indexed {N} images (0 skipped" in r.output
+    meta = json.loads((out / "index.json").read_text())
+    assert (meta["ef"], meta["M"]) == (40, 8)
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 2 and "already exists" in r.output
+    r = CliRunner().invoke(cli, [*args, "--overwrite"])
+    assert r.exit_code == 0, r.output
+    r = CliRunner().invoke(
+        cli, ["--model", str(tmp_path / "nope"), "--db", str(world["db"]), "-o", str(tmp_path / "x")]
+    )
+    assert r.exit_code == 2 and "Error:" in r.output and "model directory not found" in r.output
+
+
+def test_header_layout_matches_hnswlib(world):
+    """The struct we parse is hnswlib's: count and M read back as written."""
+    h = index_mod._read_header(world["idx"] / "hnsw.bin")
+    assert (h[2], h[10], h[12]) == (N, 16, 200)

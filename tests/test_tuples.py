@@ -1,0 +1,248 @@
+"""Tuple mining on a route world with known geometry, and on the real Nordland place set."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from conftest import data_dir
+from nightloc.runtime.pose import Pose
+from nightloc.runtime.records import Dataset, ImageRecord
+from nightloc.train.config import TupleConfig
+from nightloc.train.tuples import (
+    TupleMiner,
+    recall_at_k,
+    retrieval_ground_truth,
+    split_dataset,
+)
+
+STEP = 2.0  # metres between reference images
+VIEW = 20.0  # a camera sees the 3D points 2..22 m ahead of it
+POINT_STEP = 0.5
+
+
+def cam_pose(x: float, yaw_deg: float = 0.0, y: float = 0.0) -> Pose:
+    """A camera at (x, y, 0) looking along +x rotated by ``yaw`` about the vertical (z)."""
+    a = np.radians(yaw_deg)
+    fwd = np.array([np.cos(a), np.sin(a), 0.0])
+    down = np.array([0.0, 0.0, -1.0])
+    right = np.cross(down, fwd)
+    R = np.stack([right, down, fwd])  # world -> camera rows: x right, y down, z forward
+    return Pose.from_Rt(R, -R @ np.array([x, y, 0.0]))
+
+
+def visible_points(x: float) -> frozenset[int]:
+    lo, hi = int(np.ceil((x + 2) / POINT_STEP)), int(np.floor((x + 2 + VIEW) / POINT_STEP))
+    return frozenset(range(lo, hi))
+
+
+def route_world(n_ref: int = 100) -> tuple[list[ImageRecord], list[ImageRecord]]:
+    refs = [
+        ImageRecord(
+            f"overcast-reference/rear/{1000 + i}.jpg",
+            Path(f"/nonexistent/{i}.jpg"),
+            "overcast-reference",
+            "rear",
+            cam_pose(i * STEP),
+            None,
+            visible_points(i * STEP),
+        )
+        for i in range(n_ref)
+    ]
+    rng = np.random.default_rng(1)
+    queries = []
+    for cond, n in (("night", 30), ("dawn", 10), ("snow", 5)):
+        for k in range(n):
+            x = float(rng.uniform(0, (n_ref - 1) * STEP))
+            yaw = float(rng.choice([0.0, 4.0, 25.0]))
+            queries.append(
+                ImageRecord(
+                    f"{cond}/rear/{k}.jpg", Path(f"/none/{cond}{k}.jpg"), cond, "rear", cam_pose(x, yaw)
+                )
+            )
+    # a query without a pose (not in robotcar_v2_train.txt) is no anchor
+    queries.append(ImageRecord("night/rear/nopose.jpg", Path("/nonexistent/np.jpg"), "night", "rear"))
+    return refs, queries
+
+
+def test_relaxed_inlier_positives_follow_covisibility():
+    refs, queries = route_world()
+    miner = TupleMiner(refs, queries, TupleConfig())
+    assert miner.mode == "pose"
+    i = 50
+    pos = set(miner.positives[i].tolist())
+    # overlap with a camera s metres ahead is (20 - s) / 20 of the points: > 0.6 iff s < 8 m
+    expected = {j for j in range(len(refs)) if j != i and abs(j - i) * STEP < 8.0}
+    assert pos == expected
+    for j in pos:
+        ratio = len(refs[i].points & refs[j].points) / len(refs[i].points)
+        assert ratio > 0.6
+    assert i not in pos
+
+
+def test_pose_positives_for_query_images():
+    refs, queries = route_world()
+    cfg = TupleConfig()
+    miner = TupleMiner(refs, queries, cfg)
+    n_checked = 0
+    for qi, q in enumerate(queries):
+        i = len(refs) + qi
+        if q.pose is None:
+            assert i not in miner.positives
+            continue
+        got = set(miner.positives.get(i, np.zeros(0)).tolist())
+        want = set()
+        for j, r in enumerate(refs):
+            dist = np.linalg.norm(r.pose.center - q.pose.center)
+            ang = np.degrees(np.arccos(np.clip((np.trace(r.pose.R.T @ q.pose.R) - 1) / 2, -1, 1)))
+            if dist < cfg.pos_max_m and ang < cfg.pos_max_deg:
+                want.add(j)
+        assert got == want
+        assert all(j < len(refs) for j in got)  # positives come from the reference images
+        n_checked += bool(want)
+    assert n_checked > 10
+
+
+def test_rotated_query_has_no_pose_positive():
+    refs, _ = route_world()
+    q = ImageRecord("night/rear/x.jpg", Path("/x.jpg"), "night", "rear", cam_pose(100.0, 25.0))
+    q_ok = ImageRecord("night/rear/y.jpg", Path("/y.jpg"), "night", "rear", cam_pose(100.0, 8.0))
+    miner = TupleMiner(refs, [q, q_ok], TupleConfig())
+    assert len(refs) not in miner.positives
+    assert len(miner.positives[len(refs) + 1]) > 0
+
+
+def test_epoch_sampling_caps_and_balances_conditions():
+    refs, queries = route_world()
+    cfg = TupleConfig(n_ref_per_epoch=2000, n_query_per_epoch=12)
+    miner = TupleMiner(refs, queries, cfg)
+    anchors = miner.sample_anchors(np.random.default_rng(0))
+    ref_a = [a for a in anchors if a < len(refs)]
+    assert len(ref_a) == len(refs)  # 2000 capped to the 100 that exist
+    by = {}
+    for a in anchors:
+        if a >= len(refs):
+            by.setdefault(miner.records[a].condition, []).append(a)
+    avail = {c: len(v) for c, v in miner.query_anchors.items()}
+    assert set(by) == set(avail)
+    for c, v in by.items():
+        assert len(v) == min(12 // len(avail), avail[c])  # equal share per condition
+        assert len(set(v)) == len(v)
+    # deterministic for a seed, different for another
+    assert miner.sample_anchors(np.random.default_rng(0)) == anchors
+    cfg2 = TupleConfig(n_ref_per_epoch=10, n_query_per_epoch=0)
+    m2 = TupleMiner(refs, queries, cfg2)
+    a1, a2 = m2.sample_anchors(np.random.default_rng(0)), m2.sample_anchors(np.random.default_rng(1))
+    assert len(a1) == 10 and a1 != a2
+    pos = m2.sample_positives(a1[0], np.random.default_rng(0))
+    assert 1 <= len(pos) <= cfg2.n_pos and len(set(pos)) == len(pos)
+
+
+def test_hard_negatives_are_valid_hardest_and_one_per_place():
+    refs, queries = route_world()
+    cfg = TupleConfig(n_neg=5, neg_min_m=25.0, neg_place_m=25.0)
+    miner = TupleMiner(refs, queries, cfg)
+    rng = np.random.default_rng(0)
+    # descriptors that make images close in x *look* similar, plus a confuser 60 m away
+    xs = np.array([r.pose.center[0] if r.pose else -1e3 for r in miner.records])
+    desc = np.stack([np.cos(xs / 30.0), np.sin(xs / 30.0), np.zeros_like(xs)], 1)
+    anchor = 20  # x = 40 m
+    confuser = 50  # x = 100 m
+    desc[confuser] = desc[anchor] + 1e-3
+    pool = np.arange(len(refs))
+    neg = miner.mine_negatives(anchor, desc[anchor], pool, desc[pool], rng)
+    assert len(neg) == 5
+    assert neg[0] == confuser  # the hardest valid negative comes first
+    a = refs[anchor]
+    for j in neg:
+        assert not (a.points & miner.records[j].points)
+        assert np.linalg.norm(miner.records[j].pose.center - a.pose.center) > 25.0
+    cs = np.array([miner.records[j].pose.center for j in neg])
+    d = np.linalg.norm(cs[:, None] - cs[None], axis=-1)
+    assert np.all(d[np.triu_indices(len(neg), 1)] >= 25.0)  # at most one per place
+    # random negatives obey the same rules
+    rneg = miner.random_negatives(anchor, 4, rng)
+    assert len(rneg) == 4
+    assert all(miner.far_mask(anchor, np.array(rneg)))
+
+
+def test_tuples_fall_back_to_random_negatives_without_descriptors():
+    refs, queries = route_world()
+    miner = TupleMiner(refs, queries, TupleConfig(n_neg=3))
+    rng = np.random.default_rng(0)
+    anchors = miner.sample_anchors(rng)[:5]
+    pos = [miner.sample_positives(a, rng) for a in anchors]
+    tuples = miner.tuples(anchors, pos, None, None, None, rng)
+    assert len(tuples) == 5
+    for t in tuples:
+        assert len(t.negatives) == 3 and set(t.positives) <= set(miner.positives[t.anchor].tolist())
+        assert t.indices[0] == t.anchor
+
+
+def test_no_ground_truth_is_a_clear_error():
+    recs = [ImageRecord(f"a/{i}.jpg", Path(f"/{i}.jpg"), "night") for i in range(3)]
+    with pytest.raises(Exception, match="no training anchor has a positive"):
+        TupleMiner(recs, [], TupleConfig())
+
+
+def test_pose_split_holds_out_a_disjoint_route_segment():
+    refs, queries = route_world()
+    ds = Dataset("route", Path("/"), refs, queries)
+    s = split_dataset(ds, 0.2, "tail", gap_m=25.0)
+    assert len(s.val_db) == 20
+    val_x = np.array([r.pose.center[0] for r in s.val_db])
+    tr_x = np.array([r.pose.center[0] for r in s.train_db])
+    assert val_x.min() > tr_x.max() + 25.0  # the last 20 % of the route, with a gap
+    assert {r.name for r in s.val_db}.isdisjoint({r.name for r in s.train_db})
+    for q in s.val_queries:
+        assert q.pose.center[0] > tr_x.max()
+    assert len(s.train_queries) + len(s.val_queries) == len(queries)
+    gt = retrieval_ground_truth(s.val_queries, s.val_db, TupleConfig())
+    assert any(len(g) for g in gt)
+
+
+def test_recall_at_k():
+    gt = [np.array([0]), np.array([3, 4]), np.array([], dtype=np.int64)]
+    ranks = np.array([[0, 1, 2], [1, 2, 4], [0, 1, 2]])
+    r = recall_at_k(ranks, gt, (1, 3))
+    assert r["n"] == 2 and r["R@1"] == 0.5 and r["R@3"] == 1.0
+
+
+def test_nordland_place_positives_and_negatives():
+    from nightloc.runtime.readers import open_dataset
+
+    ds = open_dataset(data_dir("nordland-64x32"), places=(0, 300))
+    cfg = TupleConfig(n_neg=4, neg_min_places=10)
+    miner = TupleMiner(ds.database, ds.queries, cfg, ds.place_tolerance)
+    assert miner.mode == "place" and miner.tolerance == 1
+    i = 100  # a summer image
+    rec = miner.records[i]
+    pos = miner.positives[i]
+    assert len(pos) == 3  # winter images of places p-1, p, p+1
+    assert all(miner.records[j].condition != rec.condition for j in pos)
+    assert sorted(abs(miner.records[j].place - rec.place) for j in pos) == [0, 1, 1]
+    rng = np.random.default_rng(0)
+    neg = miner.random_negatives(i, 4, rng)
+    places = np.array([miner.records[j].place for j in neg])
+    assert np.all(np.abs(places - rec.place) > 10)
+    assert np.all(np.abs(places[:, None] - places[None])[np.triu_indices(4, 1)] > 10)
+    # anchors come from both seasons: summer as references, winter as queries
+    anchors = miner.sample_anchors(rng)
+    conds = {miner.records[a].condition for a in anchors}
+    assert conds == {"summer", "winter"}
+
+
+def test_nordland_place_split_is_disjoint():
+    from nightloc.runtime.readers import open_dataset
+
+    ds = open_dataset(data_dir("nordland-64x32"), places=(0, 400))
+    s = split_dataset(ds, 0.5, "tail")
+    tr = {r.place for r in s.train_db + s.train_queries}
+    va = {r.place for r in s.val_db + s.val_queries}
+    assert tr and va and max(tr) < min(va)
+    assert len(va) == 200
+    gt = retrieval_ground_truth(s.val_queries, s.val_db, TupleConfig(), ds.place_tolerance)
+    for q, g in zip(s.val_queries, gt, strict=True):
+        assert all(abs(s.val_db[j].place - q.place) <= 1 for j in g) and len(g) >= 2

@@ -1,0 +1,285 @@
+"""Training configuration: a dataclass tree read from TOML, every field with a default.
+
+```toml
+[data]
+path = "datasets/robotcar-seasons"
+val_fraction = 0.1
+
+[model]
+arch = "efficientnet_lite0"
+n_specific = 1
+
+[optim]
+epochs = 30
+lr = 1e-6
+```
+
+The whole tree is written into every checkpoint (``TrainConfig.to_dict()``), so a model
+says how it was trained; ``TrainConfig.from_dict`` reads it back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import os
+from dataclasses import dataclass, field, fields
+from pathlib import Path
+from typing import Any
+
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib  # type: ignore[no-redef]
+
+from nightloc.runtime.errors import FormatError
+
+
+@dataclass
+class DataConfig:
+    """Which dataset to train on and how much of it to hold out."""
+
+    #: dataset root given to ``nightloc.runtime.readers.open_dataset``
+    path: str = ""
+    #: reader kind ("auto", "robotcar", "nordland", ...), passed to open_dataset
+    kind: str = "auto"
+    #: fraction of the places held out for validation (0 = no validation)
+    val_fraction: float = 0.0
+    #: "tail": the last places in route / file order are held out (disjoint segments);
+    #: "random": a random set of places (by seed)
+    val_split: str = "tail"
+    #: validation queries used per epoch at most (sampled equally per condition)
+    val_max_queries: int = 500
+    #: decoded, resized training images kept in memory (MiB; 0 = no cache)
+    cache_mib: int = 1024
+
+
+@dataclass
+class ModelConfig:
+    """The network that is trained."""
+
+    arch: str = "efficientnet_lite0"
+    #: number of condition-specific blocks N_S (0..4)
+    n_specific: int = 1
+    #: "auto" (the paper's table when it covers the data, else one bin per condition),
+    #: "paper", "single", "conditions" (one bin per condition) or a TOML bin file
+    bins: str = "auto"
+    #: True: ImageNet weights (EfficientNet) / random init (ResNet-50); False: random;
+    #: a path: a local weights file for the backbone
+    pretrained: bool | str = True
+    #: longest image side at scale 1, used for training images and descriptors
+    max_side: int = 362
+    #: scales of the multi-scale descriptor (relative to max_side)
+    scales: list[float] = field(default_factory=lambda: [1.0, 0.7071, 0.5])
+
+
+@dataclass
+class TupleConfig:
+    """How training tuples (anchor, positives, negatives) are mined."""
+
+    n_pos: int = 8
+    n_neg: int = 8
+    #: relaxed-inlier ratio |P_i & P_j| / |P_i| above which two reference images are positives
+    pos_covis: float = 0.6
+    #: pose positives: rotation below this (degrees) ...
+    pos_max_deg: float = 10.0
+    #: ... and camera centres closer than this (metres)
+    pos_max_m: float = 8.0
+    #: reference images (anchors) resampled each epoch (capped to what exists)
+    n_ref_per_epoch: int = 2000
+    #: query-condition anchors per epoch, sampled equally per condition (capped)
+    n_query_per_epoch: int = 2000
+    #: images embedded each epoch to mine hard negatives from
+    neg_pool_size: int = 4000
+    #: negatives are at least this far from the anchor (metres) and share no 3D point
+    neg_min_m: float = 25.0
+    #: at most one negative per place: negatives closer than this to each other are one place
+    neg_place_m: float = 25.0
+    #: place-aligned sets: positives are places within this many frames in other conditions
+    #: (None: the dataset's own tolerance)
+    place_tolerance: int | None = None
+    #: place-aligned sets: negatives are more than this many places away
+    neg_min_places: int = 10
+
+
+@dataclass
+class OptimConfig:
+    """Optimisation, as in cirtorch: Adam, exponential learning-rate decay."""
+
+    lr: float = 1e-6
+    weight_decay: float = 1e-6
+    #: lr at epoch e is lr * exp(-lr_decay * e)
+    lr_decay: float = 0.01
+    epochs: int = 30
+    #: contrastive margin
+    margin: float = 0.7
+    #: tuples per optimiser step
+    batch_tuples: int = 5
+    seed: int = 0
+    #: "auto" (CUDA when present), "cpu", "cuda", "cuda:N"
+    device: str = "auto"
+    #: torch CPU threads
+    threads: int = 2
+    #: images per forward pass when embedding the negative pool / validation set
+    eval_batch: int = 32
+
+
+@dataclass
+class WhiteningConfig:
+    """Learned discriminative whitening, fitted after training on positive pairs."""
+
+    enable: bool = True
+    #: output dimension (None: keep all)
+    dim: int | None = None
+    #: covariance shrinkage towards its mean eigenvalue, 0..1
+    shrinkage: float = 0.1
+    #: positive pairs used to fit it (at most)
+    n_pairs: int = 5000
+
+
+@dataclass
+class OutputConfig:
+    dir: str = "runs/train"
+    #: final checkpoint name inside ``dir``
+    name: str = "model.pt"
+    #: also keep ``epoch_NNN.pt`` for every epoch (otherwise only ``last.pt``)
+    keep_every_epoch: bool = False
+
+
+@dataclass
+class TrainConfig:
+    data: DataConfig = field(default_factory=DataConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    tuples: TupleConfig = field(default_factory=TupleConfig)
+    optim: OptimConfig = field(default_factory=OptimConfig)
+    whitening: WhiteningConfig = field(default_factory=WhiteningConfig)
+    output: OutputConfig = field(default_factory=OutputConfig)
+
+    # -- (de)serialisation -----------------------------------------------------------------
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    @classmethod
+    def from_dict(cls, d: dict[str, Any], source: object = "<config>") -> TrainConfig:
+        """Build from nested dicts; unknown sections or keys and wrong types are errors."""
+        if not isinstance(d, dict):
+            raise FormatError(source, "a training config must be a table")
+        sections = {f.name: f for f in fields(cls)}
+        unknown = sorted(set(d) - set(sections))
+        if unknown:
+            raise FormatError(source, f"unknown section(s) {unknown}; known: {sorted(sections)}")
+        kwargs = {}
+        for name, f in sections.items():
+            sub_cls = f.default_factory  # type: ignore[misc]
+            kwargs[name] = _section(sub_cls, d.get(name, {}), f"[{name}]", source)
+        cfg = cls(**kwargs)
+        cfg.validate(source)
+        return cfg
+
+    def validate(self, source: object = "<config>") -> None:
+        """Refuse values that cannot work, naming the key."""
+        checks = [
+            (0.0 <= self.data.val_fraction < 1.0, "data.val_fraction must be in [0, 1)"),
+            (self.data.val_split in ("tail", "random"), "data.val_split must be 'tail' or 'random'"),
+            (0 <= self.model.n_specific <= 4, "model.n_specific must be 0..4"),
+            (self.model.max_side >= 16, "model.max_side must be >= 16"),
+            (len(self.model.scales) > 0 and all(s > 0 for s in self.model.scales),
+             "model.scales must be positive numbers"),
+            (self.tuples.n_pos >= 1 and self.tuples.n_neg >= 1, "tuples.n_pos/n_neg must be >= 1"),
+            (0.0 < self.tuples.pos_covis <= 1.0, "tuples.pos_covis must be in (0, 1]"),
+            (self.optim.epochs >= 0, "optim.epochs must be >= 0"),
+            (self.optim.lr > 0, "optim.lr must be > 0"),
+            (self.optim.batch_tuples >= 1, "optim.batch_tuples must be >= 1"),
+            (self.optim.margin > 0, "optim.margin must be > 0"),
+            (self.optim.threads >= 1, "optim.threads must be >= 1"),
+            (self.whitening.dim is None or self.whitening.dim >= 1, "whitening.dim must be >= 1"),
+            (0.0 <= self.whitening.shrinkage <= 1.0, "whitening.shrinkage must be in [0, 1]"),
+            (bool(self.output.name), "output.name must not be empty"),
+        ]
+        for ok, msg in checks:
+            if not ok:
+                raise FormatError(source, msg)
+
+    @classmethod
+    def from_toml(cls, path: str | os.PathLike) -> TrainConfig:
+        path = Path(path)
+        try:
+            data = tomllib.loads(path.read_text(encoding="utf-8"))
+        except FileNotFoundError:
+            raise FormatError(path, "config file not found") from None
+        except tomllib.TOMLDecodeError as e:
+            raise FormatError(path, f"not valid TOML ({e})") from None
+        return cls.from_dict(data, path)
+
+    def to_toml(self) -> str:
+        """The config as TOML text (None values are left out: they are the defaults)."""
+        lines: list[str] = []
+        for name, sec in self.to_dict().items():
+            lines.append(f"[{name}]")
+            for k, v in sec.items():
+                if v is not None:
+                    lines.append(f"{k} = {_toml_value(v)}")
+            lines.append("")
+        return "\n".join(lines)
+
+    def override(self, dotted: dict[str, Any]) -> TrainConfig:
+        """A copy with ``{"optim.epochs": 3, ...}`` replaced (None values are skipped)."""
+        d = self.to_dict()
+        for key, v in dotted.items():
+            if v is None:
+                continue
+            sec, _, k = key.partition(".")
+            if sec not in d or k not in d[sec]:
+                raise ValueError(f"unknown config key {key!r}")
+            d[sec][k] = v
+        return TrainConfig.from_dict(d)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, (int, float)):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, list):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} as TOML")
+
+
+_TYPES: dict[str, tuple[type, ...]] = {
+    "int": (int,),
+    "float": (int, float),
+    "str": (str,),
+    "bool": (bool,),
+    "list[float]": (list,),
+    "bool | str": (bool, str),
+    "int | None": (int, type(None)),
+}
+
+
+def _section(cls: type, values: Any, where: str, source: object) -> Any:
+    if not isinstance(values, dict):
+        raise FormatError(source, f"{where} must be a table")
+    known = {f.name: f for f in fields(cls)}
+    unknown = sorted(set(values) - set(known))
+    if unknown:
+        raise FormatError(source, f"{where}: unknown key(s) {unknown}; known: {sorted(known)}")
+    out = {}
+    for k, v in values.items():
+        tname = str(known[k].type)
+        ok = _TYPES.get(tname, (object,))
+        bad = not isinstance(v, ok) or (isinstance(v, bool) and bool not in ok)
+        if tname == "list[float]" and not bad:
+            bad = not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
+            v = [float(x) for x in v] if not bad else v
+        if bad:
+            raise FormatError(source, f"{where} {k} = {v!r}: expected {tname}")
+        if tname == "float":
+            v = float(v)
+        out[k] = v
+    return cls(**out)
+
+
+def load_config(path: str | os.PathLike | None) -> TrainConfig:
+    """The config in a TOML file, or all defaults when ``path`` is None."""
+    return TrainConfig() if path is None else TrainConfig.from_toml(path)

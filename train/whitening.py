@@ -1,0 +1,98 @@
+"""Learned discriminative whitening (Radenovic et al., cirtorch ``whitenlearn``).
+
+From descriptors of matching image pairs: ``m`` is the mean of the query-side descriptors,
+``S_w`` the covariance of the positive-pair differences. ``S_w^{-1/2}`` whitens the
+intra-class (matching) variation; a PCA rotation of the whitened data then orders the
+dimensions by inter-class variance, so keeping the first ``d`` rows is a discriminative
+reduction. ``S_w`` is shrunk towards its mean eigenvalue and its eigenvalues are floored,
+so too few pairs (a near-singular ``S_w``, e.g. fewer pairs than dimensions) still give a
+finite, usable projection.
+
+The result is the checkpoint/export dict ``{"mean": (D,), "proj": (d, D)}`` (float32);
+apply it with ``y = l2n(proj @ (x - mean))``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from nightloc.runtime.preprocess import l2n
+
+
+def learn_whitening(
+    X: np.ndarray,
+    qidx: np.ndarray,
+    pidx: np.ndarray,
+    dim: int | None = None,
+    shrinkage: float = 0.1,
+    eig_floor: float = 1e-6,
+) -> dict[str, np.ndarray]:
+    """Fit whitening on descriptors ``X`` (N, D) and positive pairs ``(X[qidx[k]], X[pidx[k]])``.
+
+    ``dim`` keeps the first ``dim`` output dimensions (None: all ``D``), ``shrinkage`` in
+    [0, 1] blends ``S_w`` with ``mean_eig * I``; eigenvalues below ``eig_floor * max_eig``
+    are raised to it.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    qidx = np.asarray(qidx, dtype=np.int64)
+    pidx = np.asarray(pidx, dtype=np.int64)
+    if X.ndim != 2:
+        raise ValueError(f"descriptors must be (N, D), got shape {X.shape}")
+    if qidx.shape != pidx.shape or qidx.ndim != 1 or len(qidx) == 0:
+        raise ValueError("whitening needs at least one positive pair (qidx and pidx of equal length)")
+    if not np.all(np.isfinite(X)):
+        raise ValueError("descriptors contain NaN or inf")
+    if not 0.0 <= shrinkage <= 1.0:
+        raise ValueError(f"shrinkage must be in [0, 1], got {shrinkage}")
+    n, D = X.shape
+    d = D if dim is None else int(dim)
+    if not 1 <= d <= D:
+        raise ValueError(f"whitening dimension must be in 1..{D}, got {dim}")
+
+    m = X[qidx].mean(axis=0)
+    df = X[qidx] - X[pidx]
+    Sw = df.T @ df / len(df)
+    P = _inv_sqrt(_shrink(Sw, shrinkage), eig_floor)  # (D, D), P Sw P^T ~ I
+
+    Xw = (X - m) @ P.T
+    Sb = Xw.T @ Xw / n
+    evals, evecs = np.linalg.eigh((Sb + Sb.T) / 2)
+    order = np.argsort(evals)[::-1]
+    P = evecs[:, order].T @ P
+    return {"mean": m.astype(np.float32), "proj": np.ascontiguousarray(P[:d]).astype(np.float32)}
+
+
+def apply_whitening(x: np.ndarray, whitening: dict[str, np.ndarray]) -> np.ndarray:
+    """``l2n(proj @ (x - mean))`` for one descriptor (D,) or a batch (N, D)."""
+    check_whitening(whitening)
+    x = np.asarray(x, dtype=np.float32)
+    mean = np.asarray(whitening["mean"], dtype=np.float32)
+    proj = np.asarray(whitening["proj"], dtype=np.float32)
+    if x.shape[-1] != mean.shape[0]:
+        raise ValueError(f"descriptor dimension {x.shape[-1]} does not match whitening {mean.shape[0]}")
+    return l2n((x - mean) @ proj.T).astype(np.float32)
+
+
+def check_whitening(whitening: dict) -> None:
+    """Raise ValueError unless ``whitening`` is a finite ``{"mean": (D,), "proj": (d, D)}``."""
+    if not isinstance(whitening, dict) or not {"mean", "proj"} <= set(whitening):
+        raise ValueError("whitening must be a dict with 'mean' and 'proj'")
+    mean, proj = np.asarray(whitening["mean"]), np.asarray(whitening["proj"])
+    if mean.ndim != 1 or proj.ndim != 2 or proj.shape[1] != mean.shape[0]:
+        raise ValueError(f"whitening shapes do not fit: mean {mean.shape}, proj {proj.shape}")
+    if not (np.all(np.isfinite(mean)) and np.all(np.isfinite(proj))):
+        raise ValueError("whitening contains NaN or inf")
+
+
+def _shrink(S: np.ndarray, alpha: float) -> np.ndarray:
+    S = (S + S.T) / 2
+    mu = np.trace(S) / S.shape[0]
+    if mu <= 0:  # all pairs identical: fall back to the identity
+        return np.eye(S.shape[0])
+    return (1 - alpha) * S + alpha * mu * np.eye(S.shape[0])
+
+
+def _inv_sqrt(S: np.ndarray, floor: float) -> np.ndarray:
+    evals, evecs = np.linalg.eigh(S)
+    evals = np.maximum(evals, max(floor * float(evals.max()), 1e-12))
+    return (evecs / np.sqrt(evals)).T
