@@ -42,7 +42,9 @@ def train_config(world, out, **optim) -> TrainConfig:
                 "n_pos": 2, "n_neg": 3, "n_ref_per_epoch": 12, "n_query_per_epoch": 12,
                 "neg_pool_size": 80, "neg_min_m": 12.0, "neg_place_m": 5.0,
             },
-            "optim": {"lr": 1e-4, "epochs": 3, "batch_tuples": 1, "seed": 0, "device": "cpu", **optim},
+            "optim": {
+                "lr": 1e-4, "epochs": 3, "batch_tuples": 1, "seed": 0, "device": "cpu", "threads": 1, **optim
+            },
             "whitening": {"dim": 64},
             "output": {"dir": str(out)},
         }

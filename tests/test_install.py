@@ -42,4 +42,7 @@ def test_runtime_install_has_no_torch(tmp_path: Path) -> None:
     assert "torch==" not in listed
     # the console scripts are installed; torch-side commands refuse politely without torch
     assert (env_dir / "bin" / "nightloc-run").exists()
+    r = subprocess.run([env_dir / "bin" / "nightloc-train", "params"], capture_output=True, text=True)
+    assert r.returncode == 3 and "pip install 'nightloc[train]'" in r.stderr
+    assert "Traceback" not in r.stderr
     assert sys.executable != str(py)

@@ -140,6 +140,8 @@ class Trainer:
         self.cfg, self.out_dir, self.log, self.show = cfg, out_dir, log, show_progress
         self.device = resolve_device(cfg.optim.device)
         torch.set_num_threads(cfg.optim.threads)
+        # denormal activations slow CPU training >10x once Adam has moved the weights
+        torch.set_flush_denormal(True)
         if self.device.type == "cuda":
             torch.backends.cudnn.deterministic = True
             torch.backends.cudnn.benchmark = False

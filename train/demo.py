@@ -1,0 +1,157 @@
+"""nightloc-demo: the whole pipeline on the built-in synthetic day/night world.
+
+synthesize -> train (fit) -> export -> index -> run -> eval, each step through the same
+command a user would type, printed before it runs; the off-the-shelf ImageNet model goes
+through the same export/index/run/eval path as the baseline.
+"""
+
+from __future__ import annotations
+
+import json
+import shlex
+import time
+from pathlib import Path
+
+import click
+
+from nightloc.runtime.io_utils import write_text_atomic
+
+DEMO_TRAIN_TOML = """\
+# nightloc-demo training config (every other field keeps its default; see train/config.py)
+[data]
+path = "{world}"
+val_fraction = 0.25
+
+[model]
+arch = "efficientnet_lite0"
+n_specific = {n_specific}
+max_side = {max_side}
+scales = [1.0, 0.7071]
+
+[tuples]
+n_pos = 2
+n_neg = 4
+n_ref_per_epoch = 60
+n_query_per_epoch = 60
+neg_pool_size = 160
+neg_min_m = 15.0
+neg_place_m = 5.0
+
+[optim]
+lr = 1e-4
+epochs = {epochs}
+batch_tuples = 2
+seed = 0
+
+[whitening]
+dim = 256
+
+[output]
+dir = "{out}"
+"""
+
+
+def _step(name: str, command: click.Command, args: list[str]) -> None:
+    """Run a click command in-process, printing it as a shell line first."""
+    click.secho(f"$ {name} {shlex.join(args)}", fg="cyan", err=True)
+    command.main(args=args, prog_name=name, standalone_mode=False)
+
+
+def _test_queries(world: Path, out: Path) -> Path:
+    """A list file of the held-out rear test queries (robotcar_v2_test.txt)."""
+    from nightloc.runtime.readers.robotcar import split_names
+
+    names = sorted(split_names(world)["test"])
+    lst = out / "test_queries.txt"
+    write_text_atomic(lst, "".join(f"{n}\n" for n in names))  # relative to world/images
+    return lst
+
+
+@click.command()
+@click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path), default="runs/demo")
+@click.option("--epochs", default=4, show_default=True, help="training epochs")
+@click.option("--n-specific", default=1, show_default=True, help="condition-specific blocks N_S")
+@click.option("--max-side", default=160, show_default=True, help="image side used for training and runtime")
+@click.option("--seed", default=0, show_default=True, help="synthetic world seed")
+def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) -> None:
+    """Run the whole pipeline on a synthetic RobotCar-Seasons-style world in OUT_DIR."""
+    from nightloc.export.cli import main as export_cli
+    from nightloc.runtime.evaluate import cli as eval_cli
+    from nightloc.runtime.index import cli as index_cli
+    from nightloc.runtime.run import cli as run_cli
+    from nightloc.runtime.synth import cli as synth_cli
+
+    from .cli import main as train_cli
+
+    t0 = time.perf_counter()
+    out_dir.mkdir(parents=True, exist_ok=True)
+    world, base, run = out_dir / "world", out_dir / "offtheshelf", out_dir / "train"
+    _step("nightloc-synth", synth_cli, [str(world), "--seed", str(seed), "--overwrite"])
+    toml = out_dir / "train.toml"
+    write_text_atomic(
+        toml,
+        DEMO_TRAIN_TOML.format(world=world, n_specific=n_specific, max_side=max_side, epochs=epochs, out=run),
+    )
+    _step("nightloc-train", train_cli, ["fit", "--config", str(toml), "--overwrite", "--quiet"])
+    _step(
+        "nightloc-train",
+        train_cli,
+        [
+            "init",
+            "--arch",
+            "efficientnet_lite0",
+            "--n-specific",
+            "0",
+            "--max-side",
+            str(max_side),
+            "--scales",
+            "1,0.7071",
+            "-o",
+            str(base / "model.pt"),
+        ],
+    )
+    queries = _test_queries(world, out_dir)
+    reports = {}
+    for label, ckpt, work in (("off-the-shelf", base / "model.pt", base), ("trained", run / "model.pt", run)):
+        model, index, results = work / "onnx", work / "index", work / "results.txt"
+        _step("nightloc-export", export_cli, [str(ckpt), "-o", str(model), "--overwrite"])
+        _step(
+            "nightloc-index",
+            index_cli,
+            ["--model", str(model), "--db", str(world), "-o", str(index), "--overwrite", "-q"],
+        )
+        _step(
+            "nightloc-run",
+            run_cli,
+            [
+                str(queries),
+                "--condition-from-path",
+                "--root",
+                str(world / "images"),
+                "--model",
+                str(model),
+                "--index",
+                str(index),
+                "-o",
+                str(results),
+                "-q",
+            ],
+        )
+        _step(
+            "nightloc-eval", eval_cli, [str(results), "--gt", str(world), "--json", str(work / "eval.json")]
+        )
+        reports[label] = json.loads((work / "eval.json").read_text())
+    click.echo("\nheld-out rear test queries, % localized at (0.25m,2deg) / (0.5m,5deg) / (5m,10deg):")
+    for label, rep in reports.items():
+        summ = rep["poses"]["summary"]
+        cells = "   ".join(
+            f"{k}: " + " / ".join(f"{v:.1f}" for v in summ[k]["localized_pct"])
+            for k in ("day-all", "night-all")
+            if k in summ
+        )
+        click.echo(f"  {label:>13}  {cells}")
+    click.echo(f"demo finished in {time.perf_counter() - t0:.0f} s; outputs in {out_dir}")
+
+
+if __name__ == "__main__":
+    main()
