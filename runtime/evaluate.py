@@ -10,6 +10,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import os
@@ -246,6 +247,15 @@ def _open_gt(path: Path) -> Dataset:
     return open_dataset(path, test_poses=True)
 
 
+def _only_split(ds: Dataset, split: str) -> Dataset:
+    from .readers.robotcar import split_names
+
+    keep = split_names(ds.root).get(split)
+    if not keep:
+        raise FormatError(ds.root, f"no {split} split here (robotcar_v2_{split}.txt is missing or empty)")
+    return dataclasses.replace(ds, queries=[q for q in ds.queries if q.name in keep])
+
+
 def format_table(report: dict[str, Any]) -> str:
     """A plain-text table of the pose percentages (and the recall when present)."""
     lines = []
@@ -275,10 +285,16 @@ def evaluate(
     gt: str | os.PathLike | Dataset,
     jsonl: str | os.PathLike | None = None,
     plots: str | os.PathLike | None = None,
+    split: str = "all",
 ) -> dict[str, Any]:
-    """Everything ``nightloc-eval`` reports, as a dict."""
+    """Everything ``nightloc-eval`` reports, as a dict.
+
+    ``split`` ("all", "train" or "test") keeps only the queries of that RobotCar v2 split list.
+    """
     results = Path(results)
     ds = gt if isinstance(gt, Dataset) else _open_gt(Path(gt))
+    if split != "all":
+        ds = _only_split(ds, split)
     report: dict[str, Any] = {"results": str(results), "gt": str(ds.root)}
     poses = read_result_file(results)
     if any(q.pose is not None for q in ds.queries):
@@ -319,12 +335,21 @@ def evaluate(
 )
 @click.option("--plots", type=click.Path(path_type=Path), default=None, help="folder for the CDF plots (PNG)")
 @click.option(
+    "--split",
+    type=click.Choice(["all", "train", "test"]),
+    default="all",
+    show_default=True,
+    help="score only the queries of this RobotCar v2 split list",
+)
+@click.option(
     "--json", "json_out", type=click.Path(path_type=Path), default=None, help="write the report as JSON"
 )
 @friendly_errors
-def cli(results: Path, gt: Path, jsonl: Path | None, plots: Path | None, json_out: Path | None) -> None:
+def cli(
+    results: Path, gt: Path, jsonl: Path | None, plots: Path | None, split: str, json_out: Path | None
+) -> None:
     """Score RESULTS (a nightloc-run / benchmark result file) against the ground truth of --gt."""
-    report = evaluate(results, gt, jsonl, plots)
+    report = evaluate(results, gt, jsonl, plots, split)
     click.echo(format_table(report))
     if "plots_skipped" in report:
         click.echo(f"plots skipped: {report['plots_skipped']}", err=True)

@@ -210,6 +210,13 @@ def test_synthetic_world_end_to_end(tmp_path):
     rep = evaluate(res, world)
     # evaluation also scores the held-out test split, whose poses only the synthetic world publishes
     gt = [q for q in open_dataset(world, test_poses=True).queries if q.pose is not None]
+    # --split test keeps the held-out split only (the train queries then do not count as failures)
+    from nightloc.runtime.readers.robotcar import split_names
+
+    test_names = split_names(world)["test"]
+    rep_test = evaluate(res, world, split="test")
+    assert rep_test["poses"]["summary"]["all"]["n"] == len(test_names) > 0
+    assert rep_test["poses"]["summary"]["all"]["n"] < rep["poses"]["summary"]["all"]["n"]
     assert rep["poses"]["queries_with_gt"] == len(gt) and rep["poses"]["results_not_in_gt"] == len(
         ds.queries
     ) - len(gt)

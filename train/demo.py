@@ -14,13 +14,13 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.io_utils import write_text_atomic
+from nightloc.runtime.io_utils import write_json_atomic, write_text_atomic
 
 DEMO_TRAIN_TOML = """\
 # nightloc-demo training config (every other field keeps its default; see train/config.py)
 [data]
 path = "{world}"
-val_fraction = 0.25
+val_fraction = 0.0  # the held-out test split (robotcar_v2_test.txt) is what the demo scores
 
 [model]
 arch = "efficientnet_lite0"
@@ -138,7 +138,9 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) 
             ],
         )
         _step(
-            "nightloc-eval", eval_cli, [str(results), "--gt", str(world), "--json", str(work / "eval.json")]
+            "nightloc-eval",
+            eval_cli,
+            [str(results), "--gt", str(world), "--split", "test", "--json", str(work / "eval.json")],
         )
         reports[label] = json.loads((work / "eval.json").read_text())
     click.echo("\nheld-out rear test queries, % localized at (0.25m,2deg) / (0.5m,5deg) / (5m,10deg):")
@@ -150,6 +152,7 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) 
             if k in summ
         )
         click.echo(f"  {label:>13}  {cells}")
+    write_json_atomic(out_dir / "demo.json", reports)
     click.echo(f"demo finished in {time.perf_counter() - t0:.0f} s; outputs in {out_dir}")
 
 
