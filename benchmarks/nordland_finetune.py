@@ -72,17 +72,28 @@ def train_config(args: dict, n_specific: int, out: Path) -> TrainConfig:
     return TrainConfig.from_dict(
         {
             "model": {
-                "arch": "efficientnet_lite0", "n_specific": n_specific, "bins": "conditions",
-                "max_side": args["max_side"], "scales": [1.0],
+                "arch": "efficientnet_lite0",
+                "n_specific": n_specific,
+                "bins": "conditions",
+                "max_side": args["max_side"],
+                "scales": [1.0],
             },
             "tuples": {
-                "n_pos": 3, "n_neg": args["n_neg"], "n_ref_per_epoch": args["tuples"] // 2,
-                "n_query_per_epoch": args["tuples"] // 2, "neg_pool_size": args["pool"],
+                "n_pos": 3,
+                "n_neg": args["n_neg"],
+                "n_ref_per_epoch": args["tuples"] // 2,
+                "n_query_per_epoch": args["tuples"] // 2,
+                "neg_pool_size": args["pool"],
                 "neg_min_places": 10,
             },
             "optim": {
-                "lr": args["lr"], "epochs": args["epochs"], "batch_tuples": args["batch"],
-                "seed": args["seed"], "device": "cpu", "threads": args["threads"], "eval_batch": 256,
+                "lr": args["lr"],
+                "epochs": args["epochs"],
+                "batch_tuples": args["batch"],
+                "seed": args["seed"],
+                "device": "cpu",
+                "threads": args["threads"],
+                "eval_batch": 256,
             },
             "whitening": {"enable": True, "dim": None, "shrinkage": 0.1},
             "output": {"dir": str(out)},
@@ -91,12 +102,26 @@ def train_config(args: dict, n_specific: int, out: Path) -> TrainConfig:
 
 
 @click.command()
-@click.option("--data", "data", type=click.Path(file_okay=False), default=str(DEFAULT_DATA),
-              show_default=True)
-@click.option("-o", "--out", "out", type=click.Path(file_okay=False), default="runs/nordland_finetune",
-              show_default=True)
-@click.option("--n-specific", "n_specific", multiple=True, type=int, default=[1], show_default=True,
-              help="condition-expert variants to train besides N_S=0 (repeatable)")
+@click.option(
+    "--data", "data", type=click.Path(file_okay=False), default=str(DEFAULT_DATA), show_default=True
+)
+@click.option(
+    "-o",
+    "--out",
+    "out",
+    type=click.Path(file_okay=False),
+    default="runs/nordland_finetune",
+    show_default=True,
+)
+@click.option(
+    "--n-specific",
+    "n_specific",
+    multiple=True,
+    type=int,
+    default=[1],
+    show_default=True,
+    help="condition-expert variants to train besides N_S=0 (repeatable)",
+)
 @click.option("--epochs", default=2, show_default=True)
 @click.option("--tuples", default=300, show_default=True, help="tuples per epoch (half summer, half winter)")
 @click.option("--n-neg", "n_neg", default=5, show_default=True)
@@ -106,8 +131,12 @@ def train_config(args: dict, n_specific: int, out: Path) -> TrainConfig:
 @click.option("--max-side", "max_side", default=64, show_default=True)
 @click.option("--dark", default=20.0, show_default=True, help="tunnel frame: mean intensity below this")
 @click.option("--seed", default=0, show_default=True)
-@click.option("--threads", default=1, show_default=True,
-              help="torch threads (1 is far faster than 2 when other processes share the 2 cores)")
+@click.option(
+    "--threads",
+    default=1,
+    show_default=True,
+    help="torch threads (1 is far faster than 2 when other processes share the 2 cores)",
+)
 def main(**args) -> None:
     """Nordland summer/winter: off-the-shelf vs N_S=0 vs N_S>=1 fine-tuning."""
     torch.set_num_threads(args["threads"])
@@ -159,11 +188,13 @@ def main(**args) -> None:
     miner = TupleMiner(train.database, train.queries, train_config(args, 0, out / "tmp").tuples, 1)
     pairs = miner.pairs(np.random.default_rng(args["seed"]), 5000)
     imgs = sorted({i for p in pairs for i in p})
-    ex = extract_descriptors(model, [miner.records[i] for i in imgs], ms, [1.0], batch_size=256,
-                             loader=loader, show_progress=False)
+    ex = extract_descriptors(
+        model, [miner.records[i] for i in imgs], ms, [1.0], batch_size=256, loader=loader, show_progress=False
+    )
     row = {imgs[k]: j for j, k in enumerate(ex.index)}
-    white = learn_whitening(ex.descriptors, np.array([row[a] for a, _ in pairs]),
-                            np.array([row[b] for _, b in pairs]), None, 0.1)
+    white = learn_whitening(
+        ex.descriptors, np.array([row[a] for a, _ in pairs]), np.array([row[b] for _, b in pairs]), None, 0.1
+    )
     res["whitened"] = recalls(apply_whitening(q, white), apply_whitening(d, white), qp, dp, keep)
     res["seconds_train"] = 0.0
     results["models"]["off-the-shelf"] = res

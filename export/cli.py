@@ -11,24 +11,42 @@ from nightloc.runtime.cli_common import friendly_errors
 
 @click.command()
 @click.argument("checkpoint", type=click.Path(path_type=Path))
-@click.option("-o", "--output", "out_dir", type=click.Path(file_okay=False, path_type=Path), required=True,
-              help="model directory to write (<bin>.onnx, whitening.npz, manifest.json)")
+@click.option(
+    "-o",
+    "--output",
+    "out_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    required=True,
+    help="model directory to write (<bin>.onnx, whitening.npz, manifest.json)",
+)
 @click.option("--int8", is_flag=True, help="also write static int8 (QDQ) graphs <bin>.int8.onnx")
-@click.option("--calibration", type=click.Path(path_type=Path), default=None,
-              help="folder of representative images for --int8 (every 5th is held out for the cosine check)")
+@click.option(
+    "--calibration",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="folder of representative images for --int8 (every 5th is held out for the cosine check)",
+)
 @click.option("--opset", type=click.IntRange(13, 21), default=17, show_default=True, help="ONNX opset")
 @click.option("--overwrite", is_flag=True, help="replace OUTPUT once the new one is complete")
 @friendly_errors
-def main(checkpoint: Path, out_dir: Path, int8: bool, calibration: Path | None, opset: int,
-         overwrite: bool) -> None:
+def main(
+    checkpoint: Path, out_dir: Path, int8: bool, calibration: Path | None, opset: int, overwrite: bool
+) -> None:
     """Export CHECKPOINT (model.pt) to ONNX: normalisation -> branch -> GeM -> L2 -> whitening -> L2."""
     import torch
 
     from .onnx_export import export_model
 
     torch.set_num_threads(min(2, torch.get_num_threads()))
-    m = export_model(checkpoint, out_dir, opset=opset, int8=int8, calibration=calibration,
-                     overwrite=overwrite, progress=lambda msg: click.echo(msg, err=True))
+    m = export_model(
+        checkpoint,
+        out_dir,
+        opset=opset,
+        int8=int8,
+        calibration=calibration,
+        overwrite=overwrite,
+        progress=lambda msg: click.echo(msg, err=True),
+    )
     summary = f"wrote {out_dir}: {len(m.branches)} graphs ({', '.join(m.branches)}), "
     summary += f"{m.arch} N_S={m.n_specific}, "
     summary += f"descriptor {m.descriptor_dim}-D" + (" whitened" if m.whitening else " (no whitening)")

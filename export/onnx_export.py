@@ -79,8 +79,15 @@ def export_graph(graph: nn.Module, path: str | os.PathLike, opset: int = DEFAULT
     with warnings.catch_warnings(), torch.no_grad():
         warnings.simplefilter("ignore")
         torch.onnx.export(
-            graph, (dummy,), str(path), dynamo=False, opset_version=opset, input_names=[INPUT_NAME],
-            output_names=list(OUTPUT_NAMES), dynamic_axes=dyn, do_constant_folding=True,
+            graph,
+            (dummy,),
+            str(path),
+            dynamo=False,
+            opset_version=opset,
+            input_names=[INPUT_NAME],
+            output_names=list(OUTPUT_NAMES),
+            dynamic_axes=dyn,
+            do_constant_folding=True,
         )
     onnx.checker.check_model(str(path), full_check=True)
     return path
@@ -207,9 +214,12 @@ def export_model(
             from .quantize import QUANTIZED_OPS, quantize_branch
 
             extra["int8"] = {
-                "calibration": str(calibration), "calibration_inputs": len(calib.calibrate),
-                "held_out_images": len(calib.held_out), "skipped": calib.skipped,
-                "quantized_ops": list(QUANTIZED_OPS), "format": "QDQ (static, per-channel weights)",
+                "calibration": str(calibration),
+                "calibration_inputs": len(calib.calibrate),
+                "held_out_images": len(calib.held_out),
+                "skipped": calib.skipped,
+                "quantized_ops": list(QUANTIZED_OPS),
+                "format": "QDQ (static, per-channel weights)",
             }
             done: dict[str, tuple[str, str, float]] = {}
             for b in names:
@@ -245,14 +255,4 @@ def export_model(
             extra=extra,
         )
         write_json_atomic(tmp / MANIFEST_NAME, manifest.to_dict())
-        _publishable(tmp)
     return manifest
-
-
-def _publishable(folder: Path) -> None:
-    """Give the (mkdtemp, 0700) model folder and its files ordinary umask permissions."""
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(folder, 0o777 & ~umask)
-    for p in folder.iterdir():
-        os.chmod(p, 0o666 & ~umask)

@@ -93,13 +93,20 @@ def quantize_branch(fp32: str | os.PathLike, out: str | os.PathLike, calib: Cali
             pre = fp32
         with _quiet():
             quantize_static(
-                str(pre), str(out), _Reader(calib.calibrate, INPUT_NAME),
-                quant_format=QuantFormat.QDQ, activation_type=QuantType.QUInt8, weight_type=QuantType.QInt8,
-                per_channel=True, op_types_to_quantize=list(QUANTIZED_OPS),
+                str(pre),
+                str(out),
+                _Reader(calib.calibrate, INPUT_NAME),
+                quant_format=QuantFormat.QDQ,
+                activation_type=QuantType.QUInt8,
+                weight_type=QuantType.QInt8,
+                per_channel=True,
+                op_types_to_quantize=list(QUANTIZED_OPS),
             )
     ref, q = session(fp32), session(out)
-    cos = [float(cosine(*(s.run(["descriptor"], {INPUT_NAME: x})[0] for s in (ref, q)))[0])
-           for x in calib.held_out]
+    cos = [
+        float(cosine(*(s.run(["descriptor"], {INPUT_NAME: x})[0] for s in (ref, q)))[0])
+        for x in calib.held_out
+    ]
     return float(np.mean(cos))
 
 

@@ -100,9 +100,7 @@ class BinTable:
             raise FormatError(path, f"not valid TOML ({e})") from None
         bins = data.get("bins")
         if not isinstance(bins, dict) or not bins:
-            raise FormatError(
-                path, "expected a [bins] table such as night = ['night', 'night-rain']"
-            )
+            raise FormatError(path, "expected a [bins] table such as night = ['night', 'night-rain']")
         for b, cs in bins.items():
             if not isinstance(cs, list) or not all(isinstance(c, str) for c in cs):
                 raise FormatError(path, f"bin {b!r} must be a list of condition names")

@@ -80,9 +80,7 @@ def _jpeg_size(data: np.ndarray) -> tuple[int, int]:
             continue
         seg = int.from_bytes(buf[i + 2 : i + 4], "big")
         if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
-            return int.from_bytes(buf[i + 7 : i + 9], "big"), int.from_bytes(
-                buf[i + 5 : i + 7], "big"
-            )
+            return int.from_bytes(buf[i + 7 : i + 9], "big"), int.from_bytes(buf[i + 5 : i + 7], "big")
         i += 2 + seg
     return 0, 0
 

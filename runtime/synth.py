@@ -90,8 +90,9 @@ class SynthConfig:
 
     @classmethod
     def quick(cls, seed: int = 0) -> SynthConfig:
-        return cls(seed=seed, image_size=96, n_reference=16, n_queries=4, n_wall_points=600,
-                   n_ground_points=300)
+        return cls(
+            seed=seed, image_size=96, n_reference=16, n_queries=4, n_wall_points=600, n_ground_points=300
+        )
 
 
 # -- camera rig -------------------------------------------------------------------------------------
@@ -246,8 +247,11 @@ def build_world(cfg: SynthConfig) -> World:
     ypx = int(2 * cfg.half_width * PPM)
     yy = (np.arange(ypx) + 0.5) / PPM - cfg.half_width
     xx = (np.arange(xpx) + 0.5) / PPM + x0
-    lowf = cv2.resize(rng.normal(0, 1, (ypx // 10 + 2, xpx // 10 + 2)).astype(np.float32), (xpx, ypx),
-                      interpolation=cv2.INTER_CUBIC)
+    lowf = cv2.resize(
+        rng.normal(0, 1, (ypx // 10 + 2, xpx // 10 + 2)).astype(np.float32),
+        (xpx, ypx),
+        interpolation=cv2.INTER_CUBIC,
+    )
     ground = np.empty((ypx, xpx, 3), np.float32)
     ground[:] = 0.27 + 0.04 * lowf[..., None] + rng.normal(0, 0.03, (ypx, xpx, 1)).astype(np.float32)
     road = np.abs(yy) < cfg.half_width - 2.0
@@ -280,8 +284,19 @@ def build_world(cfg: SynthConfig) -> World:
         for i, x in enumerate(np.arange(x0 + 5.0, x0 + xpx / PPM - 5.0, 14.0))
     ]
     blur = lambda a: cv2.GaussianBlur(a, (0, 0), 2.5)  # noqa: E731
-    return World(x0, length, cfg.half_width, walls, blur(walls), emit, heights, ground, blur(ground),
-                 snow.astype(np.float32), np.asarray(lamps))
+    return World(
+        x0,
+        length,
+        cfg.half_width,
+        walls,
+        blur(walls),
+        emit,
+        heights,
+        ground,
+        blur(ground),
+        snow.astype(np.float32),
+        np.asarray(lamps),
+    )
 
 
 # -- conditions -------------------------------------------------------------------------------------
@@ -314,21 +329,83 @@ LOOKS: dict[str, Look] = {
     "overcast-reference": Look(),
     "overcast-summer": Look(tint=(1.03, 1.02, 0.92), gain=0.95, sky_horizon=(0.8, 0.8, 0.76)),
     "overcast-winter": Look(tint=(0.93, 0.98, 1.07), saturation=0.6, gain=0.88, fog=60.0),
-    "sun": Look(ambient=0.32, sun=1.1, sun_dir=(-0.45, -0.55, 0.7), sky_horizon=(0.65, 0.8, 0.97),
-                sky_zenith=(0.25, 0.45, 0.9), gamma=0.9, saturation=1.25),
-    "dawn": Look(ambient=0.32, sun=0.75, sun_dir=(0.9, 0.3, 0.2), sky_horizon=(1.0, 0.65, 0.4),
-                 sky_zenith=(0.35, 0.45, 0.7), tint=(1.2, 0.92, 0.7), gain=0.85),
-    "dusk": Look(ambient=0.28, sun=0.25, sun_dir=(-0.9, 0.2, 0.12), sky_horizon=(0.6, 0.45, 0.6),
-                 sky_zenith=(0.15, 0.15, 0.35), tint=(0.9, 0.82, 1.08), gain=0.7, fog=70.0),
-    "rain": Look(ambient=0.62, sun=0.0, sky_horizon=(0.55, 0.57, 0.6), sky_zenith=(0.42, 0.44, 0.48),
-                 saturation=0.6, gain=0.75, wet=0.45, fog=38.0, blur=0.6, streaks=60),
-    "snow": Look(ambient=0.92, sun=0.05, sky_horizon=(0.9, 0.9, 0.92), sky_zenith=(0.82, 0.84, 0.88),
-                 saturation=0.75, snow=1.0, fog=32.0, flakes=160, gamma=0.95),
-    "night": Look(ambient=0.025, sun=0.0, sky_horizon=(0.05, 0.05, 0.08), sky_zenith=(0.01, 0.01, 0.03),
-                  fog=1e9, tint=(1.15, 0.9, 0.6), night=True, noise=0.035, blur=1.1, gain=1.0),
-    "night-rain": Look(ambient=0.03, sun=0.0, sky_horizon=(0.07, 0.06, 0.08), sky_zenith=(0.02, 0.02, 0.03),
-                       fog=1e9, tint=(1.1, 0.92, 0.7), night=True, wet=0.6, noise=0.045, blur=1.7,
-                       streaks=40, saturation=0.8),
+    "sun": Look(
+        ambient=0.32,
+        sun=1.1,
+        sun_dir=(-0.45, -0.55, 0.7),
+        sky_horizon=(0.65, 0.8, 0.97),
+        sky_zenith=(0.25, 0.45, 0.9),
+        gamma=0.9,
+        saturation=1.25,
+    ),
+    "dawn": Look(
+        ambient=0.32,
+        sun=0.75,
+        sun_dir=(0.9, 0.3, 0.2),
+        sky_horizon=(1.0, 0.65, 0.4),
+        sky_zenith=(0.35, 0.45, 0.7),
+        tint=(1.2, 0.92, 0.7),
+        gain=0.85,
+    ),
+    "dusk": Look(
+        ambient=0.28,
+        sun=0.25,
+        sun_dir=(-0.9, 0.2, 0.12),
+        sky_horizon=(0.6, 0.45, 0.6),
+        sky_zenith=(0.15, 0.15, 0.35),
+        tint=(0.9, 0.82, 1.08),
+        gain=0.7,
+        fog=70.0,
+    ),
+    "rain": Look(
+        ambient=0.62,
+        sun=0.0,
+        sky_horizon=(0.55, 0.57, 0.6),
+        sky_zenith=(0.42, 0.44, 0.48),
+        saturation=0.6,
+        gain=0.75,
+        wet=0.45,
+        fog=38.0,
+        blur=0.6,
+        streaks=60,
+    ),
+    "snow": Look(
+        ambient=0.92,
+        sun=0.05,
+        sky_horizon=(0.9, 0.9, 0.92),
+        sky_zenith=(0.82, 0.84, 0.88),
+        saturation=0.75,
+        snow=1.0,
+        fog=32.0,
+        flakes=160,
+        gamma=0.95,
+    ),
+    "night": Look(
+        ambient=0.025,
+        sun=0.0,
+        sky_horizon=(0.05, 0.05, 0.08),
+        sky_zenith=(0.01, 0.01, 0.03),
+        fog=1e9,
+        tint=(1.15, 0.9, 0.6),
+        night=True,
+        noise=0.035,
+        blur=1.1,
+        gain=1.0,
+    ),
+    "night-rain": Look(
+        ambient=0.03,
+        sun=0.0,
+        sky_horizon=(0.07, 0.06, 0.08),
+        sky_zenith=(0.02, 0.02, 0.03),
+        fog=1e9,
+        tint=(1.1, 0.92, 0.7),
+        night=True,
+        wet=0.6,
+        noise=0.045,
+        blur=1.7,
+        streaks=40,
+        saturation=0.8,
+    ),
 }
 
 
@@ -342,8 +419,15 @@ def _rays(cam: str, size: int) -> np.ndarray:
     return d / np.linalg.norm(d, axis=1, keepdims=True)
 
 
-def render(world: World, cam: str, T_wc: np.ndarray, size: int, look: Look, rng: np.random.Generator,
-           rays: np.ndarray | None = None) -> np.ndarray:
+def render(
+    world: World,
+    cam: str,
+    T_wc: np.ndarray,
+    size: int,
+    look: Look,
+    rng: np.random.Generator,
+    rays: np.ndarray | None = None,
+) -> np.ndarray:
     """Ray cast one RGB uint8 image of ``size`` x ``size`` from camera-to-world ``T_wc``."""
     f32 = np.float32
     D = ((rays if rays is not None else _rays(cam, size)) @ T_wc[:3, :3].T).astype(f32)
@@ -464,11 +548,15 @@ def _glare(world: World, cam: str, T_wc: np.ndarray, size: int, wet: float) -> n
         if not (-4 * r < u < size + 4 * r and -4 * r < v < size + 4 * r):
             continue
         d2 = (xx - u) ** 2 + (yy - v) ** 2
-        out += (np.exp(-d2 / (2 * r * r)) * 1.3 + np.exp(-d2 / (2 * (4 * r) ** 2)) * 0.15)[..., None] * \
-            np.array([1.0, 0.8, 0.5], np.float32)
+        out += (np.exp(-d2 / (2 * r * r)) * 1.3 + np.exp(-d2 / (2 * (4 * r) ** 2)) * 0.15)[
+            ..., None
+        ] * np.array([1.0, 0.8, 0.5], np.float32)
         if wet > 0:  # a vertical streak on the road below the lamp
-            streak = np.exp(-((xx - u) ** 2) / (2 * (1.5 * r) ** 2)) * (yy > v + 2 * r) * \
-                np.exp(-np.clip(yy - v, 0, None) / (0.6 * size))
+            streak = (
+                np.exp(-((xx - u) ** 2) / (2 * (1.5 * r) ** 2))
+                * (yy > v + 2 * r)
+                * np.exp(-np.clip(yy - v, 0, None) / (0.6 * size))
+            )
             out += (0.5 * wet * streak)[..., None] * np.array([1.0, 0.7, 0.35], np.float32)
     return out
 
@@ -544,8 +632,9 @@ def make_points(cfg: SynthConfig, world: World) -> tuple[np.ndarray, np.ndarray,
     return P, (col * 255).round().astype(np.uint8), N
 
 
-def visibility(cfg: SynthConfig, P: np.ndarray, N: np.ndarray, T_wc: np.ndarray, cam: str,
-               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+def visibility(
+    cfg: SynthConfig, P: np.ndarray, N: np.ndarray, T_wc: np.ndarray, cam: str, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray]:
     """Indices of the points an image sees and their (x, y) relative to the principal point."""
     fx, fy, cx, cy = intrinsics(cam, cfg.image_size)
     R, c = T_wc[:3, :3].T, T_wc[:3, 3]
@@ -596,8 +685,9 @@ def _c2w_line(name: str, T: np.ndarray) -> str:
     return name + " " + " ".join(f"{v:.10g}" for v in T.reshape(-1)) + "\n"
 
 
-def _write(root: Path, cfg: SynthConfig, world: World, frames: list[Frame],
-           progress: Callable[[int], None] | None) -> None:
+def _write(
+    root: Path, cfg: SynthConfig, world: World, frames: list[Frame], progress: Callable[[int], None] | None
+) -> None:
     size = cfg.image_size
     rays = {cam: _rays(cam, size) for cam in CAMERAS}
     params = [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality]
@@ -618,11 +708,15 @@ def _write(root: Path, cfg: SynthConfig, world: World, frames: list[Frame],
 
     for cam in CAMERAS:
         fx, fy, cx, cy = intrinsics(cam, size)
-        write_text_atomic(root / "intrinsics" / f"{cam}_intrinsics.txt",
-                          f"fx: {fx:.6f}\nfy: {fy:.6f}\ncx: {cx:.6f}\ncy: {cy:.6f}\n")
+        write_text_atomic(
+            root / "intrinsics" / f"{cam}_intrinsics.txt",
+            f"fx: {fx:.6f}\nfy: {fy:.6f}\ncx: {cx:.6f}\ncy: {cy:.6f}\n",
+        )
         E = extrinsics(cam)
-        write_text_atomic(root / "extrinsics" / f"{cam}_extrinsics.txt",
-                          "".join(",".join(f"{v:.6f}" for v in row) + "\n" for row in E))
+        write_text_atomic(
+            root / "extrinsics" / f"{cam}_extrinsics.txt",
+            "".join(",".join(f"{v:.6f}" for v in row) + "\n" for row in E),
+        )
 
     # reference model: cameras of the reference traversal, points and their visibility
     P, colors, N = make_points(cfg, world)
@@ -633,8 +727,13 @@ def _write(root: Path, cfg: SynthConfig, world: World, frames: list[Frame],
             T = f.cam_to_world(cam)
             idx, xy = visibility(cfg, P, N, T, cam, rng)
             im = len(cams)
-            cams.append((f"./{REFERENCE_CONDITION}/{cam}/{f.ts}.png", intrinsics(cam, size)[0],
-                         Pose.from_cam_to_world(T)))
+            cams.append(
+                (
+                    f"./{REFERENCE_CONDITION}/{cam}/{f.ts}.png",
+                    intrinsics(cam, size)[0],
+                    Pose.from_cam_to_world(T),
+                )
+            )
             for i, (x, y) in zip(idx, xy, strict=True):
                 obs[i].append((im, float(x), float(y)))
     keep = [i for i in range(len(P)) if len(obs[i]) >= 2]
@@ -642,8 +741,11 @@ def _write(root: Path, cfg: SynthConfig, world: World, frames: list[Frame],
     write_nvm(nvm, cams, P[keep], colors[keep], [obs[i] for i in keep])
 
     queries = [f for f in frames if f.condition != REFERENCE_CONDITION]
-    train = "".join(_c2w_line(f"{f.condition}/rear/{f.ts}.jpg", f.cam_to_world("rear"))
-                    for f in queries if f.split == "train")
+    train = "".join(
+        _c2w_line(f"{f.condition}/rear/{f.ts}.jpg", f.cam_to_world("rear"))
+        for f in queries
+        if f.split == "train"
+    )
     test = [f for f in queries if f.split == "test"]
     write_text_atomic(root / "robotcar_v2_train.txt", train)
     write_text_atomic(root / "robotcar_v2_test.txt", "".join(f"rear/{f.ts}.png\n" for f in test))
@@ -653,8 +755,12 @@ def _write(root: Path, cfg: SynthConfig, world: World, frames: list[Frame],
     loc_dir = root / "3D-models" / "individual" / "queries_per_location"
     for loc in range(n_loc):
         lo, hi = world.length * loc / n_loc, world.length * (loc + 1) / n_loc
-        names = [f"{f.condition}/{cam}/{f.ts}.jpg" for f in queries for cam in CAMERAS
-                 if lo <= f.car[0, 3] < hi or (loc == n_loc - 1 and f.car[0, 3] >= hi)]
+        names = [
+            f"{f.condition}/{cam}/{f.ts}.jpg"
+            for f in queries
+            for cam in CAMERAS
+            if lo <= f.car[0, 3] < hi or (loc == n_loc - 1 and f.car[0, 3] >= hi)
+        ]
         write_text_atomic(loc_dir / f"queries_location_{loc + 1:03d}.txt", "".join(n + "\n" for n in names))
     info = asdict(cfg)
     info["conditions"] = list(cfg.conditions)

@@ -111,8 +111,21 @@ def test_init_cli_writes_a_loadable_checkpoint(tmp_path) -> None:
     bins = tmp_path / "bins.toml"
     bins.write_text('[bins]\nday = ["overcast-reference", "sun"]\nnight = ["night", "night-rain"]\n')
     out = tmp_path / "model.pt"
-    args = ["init", "--arch", "efficientnet_lite0", "--n-specific", "1", "--bins", str(bins),
-            "--max-side", "640", "--scales", "1,0.5", "-o", str(out)]
+    args = [
+        "init",
+        "--arch",
+        "efficientnet_lite0",
+        "--n-specific",
+        "1",
+        "--bins",
+        str(bins),
+        "--max-side",
+        "640",
+        "--scales",
+        "1,0.5",
+        "-o",
+        str(out),
+    ]
     res = CliRunner().invoke(train_cli, args)
     assert res.exit_code == 0, res.output
     model, cfg, white = load_checkpoint(out)

@@ -26,9 +26,9 @@ def test_partial_toml_keeps_other_defaults(tmp_path):
     p = tmp_path / "train.toml"
     p.write_text(
         '[data]\npath = "world"\nval_fraction = 0.2\n'
-        '[model]\nn_specific = 2\nscales = [1, 0.5]\n'
-        '[optim]\nlr = 1e-4\nepochs = 3\n'
-        '[whitening]\ndim = 512\n'
+        "[model]\nn_specific = 2\nscales = [1, 0.5]\n"
+        "[optim]\nlr = 1e-4\nepochs = 3\n"
+        "[whitening]\ndim = 512\n"
     )
     cfg = TrainConfig.from_toml(p)
     assert cfg.data.path == "world" and cfg.data.val_fraction == 0.2

@@ -35,8 +35,10 @@ def _perturb(module: torch.nn.Module, seed: int) -> None:
 
 def _whitening(dim: int, out: int, seed: int = 0) -> dict[str, np.ndarray]:
     rng = np.random.default_rng(seed)
-    return {"mean": rng.normal(0, 0.01, dim).astype(np.float32),
-            "proj": rng.normal(0, 1, (out, dim)).astype(np.float32)}
+    return {
+        "mean": rng.normal(0, 0.01, dim).astype(np.float32),
+        "proj": rng.normal(0, 1, (out, dim)).astype(np.float32),
+    }
 
 
 @pytest.mark.parametrize("arch", ["efficientnet_lite0", "resnet50"])

@@ -27,8 +27,13 @@ pytestmark = pytest.mark.slow
 def world(tmp_path_factory):
     """A 150 m street, 64 px images, night and sun queries (60 posed rear queries)."""
     cfg = SynthConfig(
-        seed=0, image_size=64, n_reference=60, n_queries=60, conditions=("night", "sun"),
-        n_wall_points=1500, n_ground_points=600,
+        seed=0,
+        image_size=64,
+        n_reference=60,
+        n_queries=60,
+        conditions=("night", "sun"),
+        n_wall_points=1500,
+        n_ground_points=600,
     )
     return synthesize(tmp_path_factory.mktemp("synth") / "world", config=cfg)
 
@@ -39,11 +44,22 @@ def train_config(world, out, **optim) -> TrainConfig:
             "data": {"path": str(world), "val_fraction": 0.5},
             "model": {"arch": "efficientnet_lite0", "n_specific": 1, "max_side": 64, "scales": [1.0, 0.7071]},
             "tuples": {
-                "n_pos": 2, "n_neg": 3, "n_ref_per_epoch": 12, "n_query_per_epoch": 12,
-                "neg_pool_size": 80, "neg_min_m": 12.0, "neg_place_m": 5.0,
+                "n_pos": 2,
+                "n_neg": 3,
+                "n_ref_per_epoch": 12,
+                "n_query_per_epoch": 12,
+                "neg_pool_size": 80,
+                "neg_min_m": 12.0,
+                "neg_place_m": 5.0,
             },
             "optim": {
-                "lr": 1e-4, "epochs": 3, "batch_tuples": 1, "seed": 0, "device": "cpu", "threads": 1, **optim
+                "lr": 1e-4,
+                "epochs": 3,
+                "batch_tuples": 1,
+                "seed": 0,
+                "device": "cpu",
+                "threads": 1,
+                **optim,
             },
             "whitening": {"dim": 64},
             "output": {"dir": str(out)},

@@ -66,8 +66,9 @@ def test_role_camera_and_place_columns(folder):
 
 
 def test_conditions_checked_against_bins(folder):
-    (folder / "poses.csv").write_text(f"{HEADER}\nday/0001.jpg,overcast-reference,1,0,0,0,0,0,0\n"
-                                      "night/0001.jpg,fog,1,0,0,0,0,0,0\n")
+    (folder / "poses.csv").write_text(
+        f"{HEADER}\nday/0001.jpg,overcast-reference,1,0,0,0,0,0,0\nnight/0001.jpg,fog,1,0,0,0,0,0,0\n"
+    )
     assert len(open_dataset(folder).queries) == 1  # user names are fine without a bin table
     with pytest.raises(FormatError) as e:
         open_dataset(folder, bins=BinTable.paper())
@@ -88,8 +89,11 @@ def test_conditions_checked_against_bins(folder):
         (f"{HEADER}\nday/0001.jpg,,1,0,0,0,0,0,0\n", 2, "empty condition"),
         (f"{HEADER}\n,sun,1,0,0,0,0,0,0\n", 2, "empty name"),
         (f"{HEADER}\nday/0009.jpg,sun,1,0,0,0,0,0,0\n", 2, "not found"),
-        (f"{HEADER}\n#c\nday/0001.jpg,sun,,,,,,,\nday/0001.jpg,sun,,,,,,,\n", 4,
-         "listed twice (first on line 3)"),
+        (
+            f"{HEADER}\n#c\nday/0001.jpg,sun,,,,,,,\nday/0001.jpg,sun,,,,,,,\n",
+            4,
+            "listed twice (first on line 3)",
+        ),
         (f"{HEADER},role\nday/0001.jpg,sun,,,,,,,,ref-ish\n", 2, "role must be db or query"),
         (f"{HEADER},place\nday/0001.jpg,sun,,,,,,,,x\n", 2, "place must be an integer"),
         (f"{HEADER}\n", None, "no image rows"),
@@ -104,8 +108,9 @@ def test_bad_csv_names_file_and_line(folder, text, line, problem):
 
 
 def test_missing_images_can_be_skipped(folder):
-    (folder / "poses.csv").write_text(f"{HEADER}\nday/0001.jpg,overcast-reference,,,,,,,\n"
-                                      "day/0404.jpg,overcast-reference,,,,,,,\n")
+    (folder / "poses.csv").write_text(
+        f"{HEADER}\nday/0001.jpg,overcast-reference,,,,,,,\nday/0404.jpg,overcast-reference,,,,,,,\n"
+    )
     ds = open_dataset(folder, missing="skip")
     assert [r.name for r in ds.database] == ["day/0001.jpg"]
 

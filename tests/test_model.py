@@ -80,8 +80,9 @@ def test_routing_backpropagates_only_into_the_samples_bins() -> None:
     model = build_model("efficientnet_lite0", 1, BINS).eval()
     x = torch.rand(3, 3, 64, 64)
     model(x, torch.tensor([0, 2, 0])).sum().backward()
-    grads = [any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters())
-             for m in model.specific]
+    grads = [
+        any(p.grad is not None and p.grad.abs().sum() > 0 for p in m.parameters()) for m in model.specific
+    ]
     assert grads == [True, False, True]
 
 

@@ -21,8 +21,15 @@ POINTS = [
 
 
 def nvm_text(cameras=(R1, R2, AACHEN), points=POINTS, tail="\n0\n"):
-    return "NVM_V3\n\n" + f"{len(cameras)}\n" + "\n".join(cameras) + f"\n\n{len(points)}\n" + \
-        "\n".join(points) + "\n" + tail
+    return (
+        "NVM_V3\n\n"
+        + f"{len(cameras)}\n"
+        + "\n".join(cameras)
+        + f"\n\n{len(points)}\n"
+        + "\n".join(points)
+        + "\n"
+        + tail
+    )
 
 
 @pytest.fixture
@@ -31,6 +38,7 @@ def nvm(tmp_path):
         p = tmp_path / name
         p.write_text(text)
         return p
+
     return make
 
 
@@ -122,8 +130,10 @@ def test_missing_file(tmp_path):
 
 def test_write_read_round_trip(tmp_path):
     rng = np.random.default_rng(0)
-    cams = [(f"./overcast-reference/rear/{i:016d}.png", 62.5, Pose(rng.normal(size=4), rng.normal(size=3)))
-            for i in range(4)]
+    cams = [
+        (f"./overcast-reference/rear/{i:016d}.png", 62.5, Pose(rng.normal(size=4), rng.normal(size=3)))
+        for i in range(4)
+    ]
     P = rng.normal(size=(5, 3))
     obs = [[(0, 1.0, 2.0), (3, -1.0, 0.5)], [(1, 0, 0)], [], [(2, 3, 3), (1, 0, 0)], [(0, 0, 0)]]
     write_nvm(tmp_path / "m.nvm", cams, P, np.zeros((5, 3), np.uint8), obs)

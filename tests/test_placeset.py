@@ -25,8 +25,9 @@ def test_nordland_real():
 
 def test_nordland_options():
     root = data_dir("nordland-64x32")
-    ds = load_nordland(root, db="winter", query="summer", place_tolerance=2, places=(1788, 3576),
-                       query_condition="snow")
+    ds = load_nordland(
+        root, db="winter", query="summer", place_tolerance=2, places=(1788, 3576), query_condition="snow"
+    )
     assert len(ds.database) == 1788 and ds.database[0].place == 1788 and ds.place_tolerance == 2
     assert ds.database[0].condition == "winter" and ds.queries[0].condition == "snow"
     with pytest.raises(FormatError, match="no such image folder"):
@@ -60,8 +61,11 @@ def test_robotcar_demo_pairs():
     ds = open_dataset(root, db_condition="overcast-reference", query_condition="night")
     db = {r.place: r.name for r in ds.database}
     got = {q.name: db[q.place] for q in ds.queries}
-    assert got == {"query/query1.jpg": "db/db4.jpg", "query/query2.jpg": "db/db1.jpg",
-                   "query/query3.jpg": "db/db3.jpg"}
+    assert got == {
+        "query/query1.jpg": "db/db4.jpg",
+        "query/query2.jpg": "db/db1.jpg",
+        "query/query3.jpg": "db/db3.jpg",
+    }
     assert len(set(db)) == 5  # the two distractors have their own places
 
 

@@ -107,8 +107,10 @@ def test_rotation_error_equals_quaternion_formula():
 def test_thresholds_and_localized():
     assert THRESHOLDS == ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
     gt = Pose.from_center([1, 0, 0, 0], [0, 0, 0])
-    est = Pose.from_center(rot_to_quat(quat_to_rot([math.cos(math.radians(1.5)), 0, 0,
-                                                     math.sin(math.radians(1.5))])), [0.3, 0, 0])
+    est = Pose.from_center(
+        rot_to_quat(quat_to_rot([math.cos(math.radians(1.5)), 0, 0, math.sin(math.radians(1.5))])),
+        [0.3, 0, 0],
+    )
     dt, dr = pose_errors(est, gt)
     assert dt == pytest.approx(0.3) and dr == pytest.approx(3.0)
     assert [localized(dt, dr, th) for th in THRESHOLDS] == [False, True, True]

@@ -9,8 +9,10 @@ from nightloc.runtime.errors import FormatError
 from nightloc.runtime.pose import Pose
 from nightloc.runtime.results import read_results, submission_name, write_results
 
-SPEC = ("rear/1417178853389469.jpg 0.655230866337965 -0.536609290501044 -0.340346549997501 "
-        "-0.408516459863989 24.0944 24.8552 -120.244")
+SPEC = (
+    "rear/1417178853389469.jpg 0.655230866337965 -0.536609290501044 -0.340346549997501 "
+    "-0.408516459863989 24.0944 24.8552 -120.244"
+)
 
 
 def test_spec_example_round_trip(tmp_path):

@@ -22,13 +22,25 @@ from nightloc.runtime.readers.robotcar import (
 )
 
 LIST = DATA / "robotcar-seasons-lists" / "queries_with_intrinsics.txt"
-SPEC_COUNTS = {"dawn": 483, "dusk": 394, "night": 438, "night-rain": 440, "overcast-summer": 463,
-               "overcast-winter": 390, "rain": 421, "snow": 489, "sun": 460}
+SPEC_COUNTS = {
+    "dawn": 483,
+    "dusk": 394,
+    "night": 438,
+    "night-rain": 440,
+    "overcast-summer": 463,
+    "overcast-winter": 390,
+    "rain": 421,
+    "snow": 489,
+    "sun": 460,
+}
 PICKED: dict = {}
 CAM1 = "./overcast-reference/rear/1.png 400 1 0 0 0 0 0 0 0 0"
 REF_TS = ["1417176458999821", "1417176459999821", "1417176460999821"]
-INTRINSICS = {"rear": (400, 400, 508.222931, 498.187378), "left": (400, 400, 500.107605, 511.461426),
-              "right": (400, 400, 502.503754, 490.259033)}
+INTRINSICS = {
+    "rear": (400, 400, 508.222931, 498.187378),
+    "left": (400, 400, 500.107605, 511.461426),
+    "right": (400, 400, 502.503754, 490.259033),
+}
 JPEG = bytes.fromhex(
     "ffd8ffe000104a46494600010100000100010000ffdb004300080606070605080707070909080a0c140d0c0b0b0c1912130f141d1a"
     "1f1e1d1a1c1c20242e2720222c231c1c2837292c30313434341f27393d38323c2e333432ffc0000b080001000101011100ffc4001f"
@@ -86,20 +98,30 @@ def root(tmp_path):
         e = r / "extrinsics" / f"{cam}_extrinsics.txt"
         e.parent.mkdir(exist_ok=True)
         e.write_text("0,0,-1,-2\n1,0,0,0\n0,-1,0,1.5\n0,0,0,1\n")
-    cams = [f"./overcast-reference/{cam}/{ts}.png 400 1 0 0 0 {i} 0 0 0 0"
-            for i, ts in enumerate(REF_TS) for cam in ("left", "rear", "right")]
+    cams = [
+        f"./overcast-reference/{cam}/{ts}.png 400 1 0 0 0 {i} 0 0 0 0"
+        for i, ts in enumerate(REF_TS)
+        for cam in ("left", "rear", "right")
+    ]
     pts = ["0 0 5 1 2 3 2 0 0 1 1 1 0 1 1", "0 1 5 1 2 3 2 1 0 0 0 4 0 0 0", "1 1 1 0 0 0 1 8 0 0 0"]
     nvm = r / "3D-models" / "all-merged" / "all.nvm"
     nvm.parent.mkdir(parents=True)
-    nvm.write_text("NVM_V3\n\n" + f"{len(cams)}\n" + "\n".join(cams) + f"\n\n{len(pts)}\n" + "\n".join(pts)
-                   + "\n\n0\n\n1\nall.ply\n")
+    nvm.write_text(
+        "NVM_V3\n\n"
+        + f"{len(cams)}\n"
+        + "\n".join(cams)
+        + f"\n\n{len(pts)}\n"
+        + "\n".join(pts)
+        + "\n\n0\n\n1\nall.ply\n"
+    )
     train = [c2w(f"{cond}/rear/{tss[0]}.jpg", [10.0, -5.0, 2.0]) for cond, tss in picked.items()]
     (r / "robotcar_v2_train.txt").write_text("\n".join(train) + "\n")
     (r / "robotcar_v2_test.txt").write_text("".join(f"rear/{tss[1]}.png\n" for tss in picked.values()))
     loc = r / "3D-models" / "individual" / "queries_per_location"
     loc.mkdir(parents=True)
     (loc / "queries_location_001.txt").write_text(
-        "".join(f"{c}/{cam}/{t[0]}.jpg\n" for c, t in picked.items() for cam in ("left", "rear", "right")))
+        "".join(f"{c}/{cam}/{t[0]}.jpg\n" for c, t in picked.items() for cam in ("left", "rear", "right"))
+    )
     PICKED[r] = picked
     return r
 
@@ -195,26 +217,50 @@ def _bad(root, rel, text):
     [
         ("robotcar_v2_train.txt", "", None, "empty file"),
         ("robotcar_v2_train.txt", "night/rear/1418235223450115.jpg 1 0 0 10\n", 1, "got 5 tokens"),
-        ("robotcar_v2_train.txt", "\nnite/rear/1418235223450115.jpg" + " 0" * 16 + "\n", 2,
-         "unknown condition 'nite'"),
+        (
+            "robotcar_v2_train.txt",
+            "\nnite/rear/1418235223450115.jpg" + " 0" * 16 + "\n",
+            2,
+            "unknown condition 'nite'",
+        ),
         ("robotcar_v2_train.txt", "night/top/1418235223450115.jpg" + " 0" * 16 + "\n", 1, "unknown camera"),
         ("robotcar_v2_train.txt", "night/rear/1418235223450115.jpg" + " x" * 16 + "\n", 1, "bad number"),
-        ("robotcar_v2_train.txt", "night/rear/1418235223450115.jpg 1 0 0 0 0 1 0 0 0 0 1 0 0 0 1 1\n", 1,
-         "not [R c; 0 0 0 1]"),
-        ("robotcar_v2_train.txt", "night/rear/1418235223450115.jpg" + " 1 0 0 0 0 1 0 0 0 0 -1 0 0 0 0 1"
-         + "\n", 1, "invalid rotation"),
-        ("robotcar_v2_train.txt", "night/rear/1418235223450999.jpg 1 0 0 10.0 0 1 0 -5.0 0 0 1 2.0 0 0 0 1\n",
-         1, "image night/rear/1418235223450999.jpg not found"),
+        (
+            "robotcar_v2_train.txt",
+            "night/rear/1418235223450115.jpg 1 0 0 0 0 1 0 0 0 0 1 0 0 0 1 1\n",
+            1,
+            "not [R c; 0 0 0 1]",
+        ),
+        (
+            "robotcar_v2_train.txt",
+            "night/rear/1418235223450115.jpg" + " 1 0 0 0 0 1 0 0 0 0 -1 0 0 0 0 1" + "\n",
+            1,
+            "invalid rotation",
+        ),
+        (
+            "robotcar_v2_train.txt",
+            "night/rear/1418235223450999.jpg 1 0 0 10.0 0 1 0 -5.0 0 0 1 2.0 0 0 0 1\n",
+            1,
+            "image night/rear/1418235223450999.jpg not found",
+        ),
         ("robotcar_v2_test.txt", "", None, "empty file"),
         ("robotcar_v2_test.txt", "rear/1418235223450999.png\n", 1, "under no images/<condition>/rear/"),
         ("robotcar_v2_test.txt", "rear/a b\n", 1, "one name per line"),
         ("robotcar_v2_test.txt", "top/1418235223450115.png\n", 1, "expected camera/<timestamp>.png"),
         ("3D-models/all-merged/all.nvm", "NVM_V3\n\n2\n" + CAM1 + "\n", 4, "camera line 2 of 2"),
         ("3D-models/all-merged/all.nvm", "", None, "empty file"),
-        ("3D-models/all-merged/all.nvm", "NVM_V3\n\n1\n" + CAM1 + "\n\n0\n",
-         None, "image ./overcast-reference/rear/1.png (camera 1) not found"),
-        ("3D-models/all-merged/all.nvm", "NVM_V3\n\n1\n./night/rear/1.png 400 1 0 0 0 0 0 0 0 0\n\n0\n",
-         None, "is not overcast-reference/<camera>/<ts>"),
+        (
+            "3D-models/all-merged/all.nvm",
+            "NVM_V3\n\n1\n" + CAM1 + "\n\n0\n",
+            None,
+            "image ./overcast-reference/rear/1.png (camera 1) not found",
+        ),
+        (
+            "3D-models/all-merged/all.nvm",
+            "NVM_V3\n\n1\n./night/rear/1.png 400 1 0 0 0 0 0 0 0 0\n\n0\n",
+            None,
+            "is not overcast-reference/<camera>/<ts>",
+        ),
     ],
 )
 def test_bad_input_names_file_and_line(root, rel, text, line, problem):

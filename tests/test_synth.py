@@ -43,8 +43,9 @@ def test_layout_and_counts(world):
     rear = [p.stem for p in (world / "images").glob("*/rear/*.jpg")]
     assert len(rear) == len(set(rear))  # a timestamp is in one condition only
     for cam in ("left", "rear", "right"):
-        assert {p.stem for p in (world / "images" / REFERENCE_CONDITION / cam).iterdir()} == \
-            {p.stem for p in (world / "images" / REFERENCE_CONDITION / "rear").iterdir()}
+        assert {p.stem for p in (world / "images" / REFERENCE_CONDITION / cam).iterdir()} == {
+            p.stem for p in (world / "images" / REFERENCE_CONDITION / "rear").iterdir()
+        }
     cal = read_calibration(world)
     k = cal["rear"][0]
     s = cfg.image_size / 1024

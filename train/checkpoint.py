@@ -116,9 +116,11 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
         first = (str(e).splitlines() or [type(e).__name__])[0][:100]
         raise FormatError(path, f"corrupt or not a torch checkpoint ({first})") from None
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
-        what = "a bare state_dict" if isinstance(raw, dict) and raw and all(
-            isinstance(v, torch.Tensor) for v in raw.values()
-        ) else type(raw).__name__
+        what = (
+            "a bare state_dict"
+            if isinstance(raw, dict) and raw and all(isinstance(v, torch.Tensor) for v in raw.values())
+            else type(raw).__name__
+        )
         raise FormatError(path, f"not a nightloc checkpoint (found {what}; make one with nightloc-train)")
     if raw.get("format_version") != FORMAT_VERSION:
         raise FormatError(path, f"unsupported checkpoint format_version {raw.get('format_version')!r}")

@@ -17,7 +17,11 @@ arch_option = click.option(
     "--arch", type=click.Choice(ARCHS), default="efficientnet_lite0", show_default=True, help="backbone"
 )
 n_specific_option = click.option(
-    "--n-specific", "n_specific", type=click.IntRange(0, 4), default=0, show_default=True,
+    "--n-specific",
+    "n_specific",
+    type=click.IntRange(0, 4),
+    default=0,
+    show_default=True,
     help="number of condition-specific blocks N_S (0 = condition-agnostic)",
 )
 
@@ -58,18 +62,44 @@ def params(arch: str, n_specific: int) -> None:
 @main.command()
 @arch_option
 @n_specific_option
-@click.option("--bins", "bins_file", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="TOML bin table ([bins] name = [conditions]); default: the paper's 6 bins")
-@click.option("--max-side", type=click.IntRange(16, 8192), default=1024, show_default=True,
-              help="longest image side at scale 1")
+@click.option(
+    "--bins",
+    "bins_file",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="TOML bin table ([bins] name = [conditions]); default: the paper's 6 bins",
+)
+@click.option(
+    "--max-side",
+    type=click.IntRange(16, 8192),
+    default=1024,
+    show_default=True,
+    help="longest image side at scale 1",
+)
 @click.option("--scales", default="1,0.7071,0.5", show_default=True, help="multi-scale factors")
-@click.option("--weights", type=click.Path(dir_okay=False, path_type=Path), default=None,
-              help="local backbone weights (torchvision resnet50 / efficientnet-lite0 package layout)")
-@click.option("-o", "--output", type=click.Path(dir_okay=False, path_type=Path), required=True,
-              help="checkpoint to write (model.pt)")
+@click.option(
+    "--weights",
+    type=click.Path(dir_okay=False, path_type=Path),
+    default=None,
+    help="local backbone weights (torchvision resnet50 / efficientnet-lite0 package layout)",
+)
+@click.option(
+    "-o",
+    "--output",
+    type=click.Path(dir_okay=False, path_type=Path),
+    required=True,
+    help="checkpoint to write (model.pt)",
+)
 @friendly_errors
-def init(arch: str, n_specific: int, bins_file: Path | None, max_side: int, scales: str,
-         weights: Path | None, output: Path) -> None:
+def init(
+    arch: str,
+    n_specific: int,
+    bins_file: Path | None,
+    max_side: int,
+    scales: str,
+    weights: Path | None,
+    output: Path,
+) -> None:
     """Write an untrained checkpoint from the pretrained weights (the off-the-shelf baseline)."""
     from .checkpoint import save_checkpoint
     from .model import build_model, parameter_counts

@@ -182,8 +182,10 @@ class TrainConfig:
             (self.data.val_split in ("tail", "random"), "data.val_split must be 'tail' or 'random'"),
             (0 <= self.model.n_specific <= 4, "model.n_specific must be 0..4"),
             (self.model.max_side >= 16, "model.max_side must be >= 16"),
-            (len(self.model.scales) > 0 and all(s > 0 for s in self.model.scales),
-             "model.scales must be positive numbers"),
+            (
+                len(self.model.scales) > 0 and all(s > 0 for s in self.model.scales),
+                "model.scales must be positive numbers",
+            ),
             (self.tuples.n_pos >= 1 and self.tuples.n_neg >= 1, "tuples.n_pos/n_neg must be >= 1"),
             (0.0 < self.tuples.pos_covis <= 1.0, "tuples.pos_covis must be in (0, 1]"),
             (self.optim.epochs >= 0, "optim.epochs must be >= 0"),

@@ -45,7 +45,12 @@ LOG_NAME = "train_log.json"
 STATE_FORMAT = "nightloc-train-state"
 #: config keys that may change between a run and its --resume
 RESUMABLE = {
-    "optim.epochs", "optim.device", "optim.threads", "optim.eval_batch", "data.path", "data.cache_mib"
+    "optim.epochs",
+    "optim.device",
+    "optim.threads",
+    "optim.eval_batch",
+    "data.path",
+    "data.cache_mib",
 }
 
 

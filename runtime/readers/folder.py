@@ -97,8 +97,12 @@ def _from_csv(root: Path, path: Path, db_condition: str, bins: BinTable | None, 
                 header = [c.strip().lower() for c in row]
                 miss = [c for c in REQUIRED if c not in header]
                 if miss:
-                    raise FormatError(path, f"header lacks column(s) {', '.join(miss)}; expected "
-                                            f"{','.join(REQUIRED)}[,{','.join(OPTIONAL)}]", lineno)
+                    raise FormatError(
+                        path,
+                        f"header lacks column(s) {', '.join(miss)}; expected "
+                        f"{','.join(REQUIRED)}[,{','.join(OPTIONAL)}]",
+                        lineno,
+                    )
                 unknown = [c for c in header if c not in REQUIRED + OPTIONAL]
                 if unknown:
                     raise FormatError(path, f"unknown column(s) {', '.join(unknown)}", lineno)
@@ -139,8 +143,9 @@ def _from_csv(root: Path, path: Path, db_condition: str, bins: BinTable | None, 
             img = root / name
             if not img.is_file():
                 if missing == "error":
-                    raise FormatError(path, f"image {img} not found (pass missing='skip' to leave it out)",
-                                      lineno)
+                    raise FormatError(
+                        path, f"image {img} not found (pass missing='skip' to leave it out)", lineno
+                    )
                 skipped += 1
                 continue
             rec = ImageRecord(name, img, cond, cell.get("camera", ""), pose, place)

@@ -201,15 +201,17 @@ def _read(lines: _Lines, with_points: bool, keep_xyz: bool) -> NvmModel:
     for pid in range(n_pts):
         lineno, toks = _next(it, lines, f"point line {pid + 1} of {n_pts}")
         if len(toks) < 7:
-            raise FormatError(path, f"point line needs at least 7 tokens (X Y Z R G B n), got {len(toks)}",
-                              lineno)
+            raise FormatError(
+                path, f"point line needs at least 7 tokens (X Y Z R G B n), got {len(toks)}", lineno
+            )
         try:
             n_obs = int(toks[6])
         except ValueError:
             raise FormatError(path, f"bad observation count {toks[6]!r}", lineno) from None
         if len(toks) != 7 + 4 * n_obs:
             raise FormatError(
-                path, f"point line with {n_obs} observations needs {7 + 4 * n_obs} tokens, got {len(toks)}",
+                path,
+                f"point line with {n_obs} observations needs {7 + 4 * n_obs} tokens, got {len(toks)}",
                 lineno,
             )
         if xyz is not None:
@@ -224,8 +226,11 @@ def _read(lines: _Lines, with_points: bool, keep_xyz: bool) -> NvmModel:
     pids = np.repeat(np.arange(n_pts), np.frombuffer(obs_count, dtype=np.int64)) if n_pts else imgs
     bad = np.flatnonzero((imgs < 0) | (imgs >= n_cams))
     if len(bad):
-        raise FormatError(path, f"observation of image {imgs[bad[0]]}, but the model has {n_cams} cameras",
-                          point_line[int(pids[bad[0]])])
+        raise FormatError(
+            path,
+            f"observation of image {imgs[bad[0]]}, but the model has {n_cams} cameras",
+            point_line[int(pids[bad[0]])],
+        )
     order = np.argsort(imgs, kind="stable")
     bounds = np.searchsorted(imgs[order], np.arange(n_cams + 1))
     sorted_pids = pids[order]

@@ -128,9 +128,7 @@ def read_calibration(root: str | os.PathLike) -> dict[str, tuple[Intrinsics, np.
 
 def _check_condition(cond: str, path: object, line: int | None = None) -> None:
     if cond not in ROBOTCAR_CONDITIONS:
-        raise FormatError(
-            path, f"unknown condition {cond!r}; known: {', '.join(ROBOTCAR_CONDITIONS)}", line
-        )
+        raise FormatError(path, f"unknown condition {cond!r}; known: {', '.join(ROBOTCAR_CONDITIONS)}", line)
 
 
 def scan_images(root: str | os.PathLike, cameras: tuple[str, ...] = CAMERAS) -> dict[str, Path]:
@@ -210,8 +208,9 @@ def read_pose_list(path: str | os.PathLike) -> PoseList:
     for i, s in _lines(path):
         toks = s.split()
         if len(toks) != 17:
-            raise FormatError(path, f"expected a name and 16 numbers (a 4x4 matrix), got {len(toks)} tokens",
-                              i)
+            raise FormatError(
+                path, f"expected a name and 16 numbers (a 4x4 matrix), got {len(toks)} tokens", i
+            )
         cond, cam, ts = _parse_name(toks[0], path, i)
         exts.add("." + toks[0].rsplit(".", 1)[1].lower())
         try:
@@ -349,8 +348,9 @@ def load_robotcar(
             miss.add(nvm_path, None, f"{cam.raw_name} (camera {i + 1})")
             continue
         database.append(
-            ImageRecord(cam.name, path, REFERENCE_CONDITION, parts[1], cam.pose, None,
-                        pts if with_points else None)
+            ImageRecord(
+                cam.name, path, REFERENCE_CONDITION, parts[1], cam.pose, None, pts if with_points else None
+            )
         )
 
     poses: dict[str, Pose] = {}

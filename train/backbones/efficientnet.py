@@ -17,7 +17,7 @@ from torch import nn
 
 from nightloc.runtime.errors import FormatError
 
-from .resnet import Normalize, load_state_file
+from .resnet import Normalize, load_matching
 
 #: (kernel, stride, expand ratio, in, out, repeats) of EfficientNet-Lite0's 7 stages
 LITE0_STAGES: tuple[tuple[int, int, int, int, int, int], ...] = (
@@ -160,21 +160,7 @@ def imagenet_weights_path() -> str:
 
 def load_weights(model: EfficientNetLite0, path: str | os.PathLike) -> EfficientNetLite0:
     """Load a state_dict in the package's key layout (strict)."""
-    sd = load_state_file(path)
-    own = model.state_dict()
-    missing, unexpected = sorted(set(own) - set(sd)), sorted(set(sd) - set(own))
-    if missing or unexpected:
-        raise FormatError(
-            path,
-            f"not an EfficientNet-Lite0 state_dict ({len(missing)} missing keys e.g. {missing[:2]}, "
-            f"{len(unexpected)} unexpected e.g. {unexpected[:2]})",
-        )
-    bad = [k for k in own if own[k].shape != sd[k].shape]
-    if bad:
-        k = bad[0]
-        raise FormatError(path, f"shape mismatch for {k}: {tuple(sd[k].shape)} vs {tuple(own[k].shape)}")
-    model.load_state_dict(sd, strict=True)
-    return model
+    return load_matching(model, path, "an EfficientNet-Lite0")
 
 
 def efficientnet_lite0(weights: str | os.PathLike | bool | None = True) -> EfficientNetLite0:

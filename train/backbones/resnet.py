@@ -138,8 +138,8 @@ def load_state_file(path: str | os.PathLike) -> dict[str, torch.Tensor]:
     return {k.removeprefix("module."): v for k, v in sd.items()}
 
 
-def load_torchvision_weights(model: ResNet50, path: str | os.PathLike) -> ResNet50:
-    """Load a local torchvision-format ResNet-50 file by key name (strict, shapes checked)."""
+def load_matching(model: nn.Module, path: str | os.PathLike, what: str) -> nn.Module:
+    """Load a state_dict file whose key names and shapes must match ``model`` exactly."""
     sd = load_state_file(path)
     own = model.state_dict()
     missing = sorted(set(own) - set(sd))
@@ -147,7 +147,7 @@ def load_torchvision_weights(model: ResNet50, path: str | os.PathLike) -> ResNet
     if missing or unexpected:
         raise FormatError(
             path,
-            f"not a torchvision resnet50 state_dict ({len(missing)} missing keys e.g. {missing[:2]}, "
+            f"not {what} state_dict ({len(missing)} missing keys e.g. {missing[:2]}, "
             f"{len(unexpected)} unexpected e.g. {unexpected[:2]})",
         )
     bad = [k for k in own if own[k].shape != sd[k].shape]
@@ -156,6 +156,11 @@ def load_torchvision_weights(model: ResNet50, path: str | os.PathLike) -> ResNet
         raise FormatError(path, f"shape mismatch for {k}: {tuple(sd[k].shape)} vs {tuple(own[k].shape)}")
     model.load_state_dict(sd, strict=True)
     return model
+
+
+def load_torchvision_weights(model: ResNet50, path: str | os.PathLike) -> ResNet50:
+    """Load a local torchvision-format ResNet-50 file by key name (strict, shapes checked)."""
+    return load_matching(model, path, "a torchvision resnet50")
 
 
 def resnet50(weights: str | os.PathLike | None = None) -> ResNet50:
