@@ -13,7 +13,9 @@ path: ``--trained-ns0 PATH`` (N_S = 0) and ``--trained PATH`` (N_S >= 1; repeata
 model runs in torch eager and, exported, in onnxruntime fp32 and int8 (the Recall@1 difference
 and descriptor cosine to torch are reported). Queries use the branch of their condition:
 winter -> ``snow``, SPED queries -> ``overcast-summer`` (night ones -> ``night``), RobotCar
-queries -> ``night``; databases -> ``overcast-reference`` (mapped onto each model's bins).
+queries -> ``night``; databases -> ``overcast-reference`` (mapped onto each model's bins; for a
+model with season bins, ``snow`` -> ``winter`` and the overcast ones -> ``summer``; a condition
+the model has no bin for uses its first bin).
 
     python benchmarks/accuracy.py --json benchmarks/results/accuracy.json \\
         --trained-ns0 runs/ns0/model.pt --trained runs/ns1/model.pt
@@ -163,11 +165,18 @@ def recalls(qd: np.ndarray, dd: np.ndarray, qp: np.ndarray, dp: np.ndarray, tol:
     return {f"recall@{k}": float(ok[:, :k].any(1).mean()) for k in (1, 5, 10)}
 
 
+#: season names of models trained with their own bins (e.g. Nordland's summer | winter)
+ALIASES = {"snow": ("winter",), "overcast-reference": ("summer", "day"), "overcast-summer": ("summer", "day")}
+
+
 def _bin(bins: Any, cond: str) -> str:
-    try:
-        return bins.bin_of(cond)
-    except UnknownConditionError:
-        return bins.names[0]
+    """The model's bin for ``cond``, else for a season alias of it, else its first bin."""
+    for name in (cond, *ALIASES.get(cond, ())):
+        try:
+            return bins.bin_of(name)
+        except UnknownConditionError:
+            continue
+    return bins.names[0]
 
 
 def _variant(model_dir: Path, dst: Path, max_side: int) -> Path:
