@@ -210,7 +210,7 @@ def main(**args) -> None:
         res, q, d = evaluate(model, name)
         res["whitened"] = recalls(apply_whitening(q, white), apply_whitening(d, white), qp, dp, keep)
         res["seconds_train"] = took
-        res["gem_p"] = float(model.gem.p)
+        res["gem_p"] = float(model.gem.p.detach())
         results["models"][name] = res
         click.echo(f"{name}: {json.dumps(res)}", err=True)
 

@@ -1,0 +1,74 @@
+"""manifest.json: round trip, sha256 verification, clear errors for foreign or broken files."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from nightloc.runtime.conditions import BinTable, UnknownConditionError
+from nightloc.runtime.errors import FormatError, MismatchError
+from nightloc.runtime.io_utils import sha256_file
+from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest, load_manifest, manifest_sha256
+
+
+def _model_dir(tmp_path):
+    d = tmp_path / "model"
+    d.mkdir()
+    bins = BinTable.from_mapping({"night": ["night", "night-rain"], "day": ["overcast-reference", "sun"]})
+    branches = {}
+    for b in bins.names:
+        (d / f"{b}.onnx").write_bytes(f"graph of {b}".encode())
+        branches[b] = BranchFile(file=f"{b}.onnx", sha256=sha256_file(d / f"{b}.onnx"))
+    np.savez(d / "whitening.npz", mean=np.zeros(8, np.float32), proj=np.eye(4, 8, dtype=np.float32))
+    m = Manifest(
+        arch="efficientnet_lite0",
+        n_specific=1,
+        bins=bins.to_dict(),
+        branches=branches,
+        descriptor_dim=4,
+        pooled_dim=8,
+        max_side=160,
+        scales=[1.0, 0.7071],
+        gem_p=3.0,
+        whitening={"file": "whitening.npz", "sha256": sha256_file(d / "whitening.npz"), "dim": 4},
+        source_checkpoint={"file": "model.pt", "sha256": "0" * 64},
+    )
+    (d / MANIFEST_NAME).write_text(json.dumps(m.to_dict()))
+    return d, m
+
+
+def test_round_trip_and_bins(tmp_path):
+    d, m = _model_dir(tmp_path)
+    got = load_manifest(d)
+    assert got == m
+    assert (
+        got.bin_for("night-rain") == "night" and got.bin_for("sun") == "day" and got.bin_for("day") == "day"
+    )
+    with pytest.raises(UnknownConditionError, match="known bins: night = night \\+ night-rain"):
+        got.bin_for("snow")
+    assert manifest_sha256(d) == sha256_file(d / MANIFEST_NAME)
+
+
+def test_tampered_graph_is_refused(tmp_path):
+    d, _ = _model_dir(tmp_path)
+    (d / "night.onnx").write_bytes(b"another graph")
+    with pytest.raises(MismatchError, match="night.onnx: bin 'night': sha256"):
+        load_manifest(d)
+    load_manifest(d, verify=False)  # an explicit opt-out still reads it
+
+
+def test_missing_file_and_foreign_manifest(tmp_path):
+    d, _ = _model_dir(tmp_path)
+    (d / "whitening.npz").unlink()
+    with pytest.raises(FormatError, match="whitening.npz: whitening: file named in manifest.json is missing"):
+        load_manifest(d)
+    (d / MANIFEST_NAME).write_text(json.dumps({"format": "something-else"}))
+    with pytest.raises(FormatError, match="not a nightloc model manifest"):
+        load_manifest(d)
+    (d / MANIFEST_NAME).write_text("{ not json")
+    with pytest.raises(FormatError, match=f"{MANIFEST_NAME}:1: not valid JSON"):
+        load_manifest(d)
+    with pytest.raises(FormatError, match="model directory not found"):
+        load_manifest(tmp_path / "nowhere")
