@@ -36,7 +36,7 @@ from .conditions import ROBOTCAR_CONDITIONS
 from .describe import Describer
 from .errors import FormatError, ImageError, MismatchError, NightlocError, UnknownConditionError
 from .images import list_images
-from .io_utils import atomic_dir, atomic_open, sha256_file, write_json_atomic
+from .io_utils import atomic_dir, atomic_open, read_json, sha256_file, write_json_atomic
 from .manifest import Manifest, load_manifest, manifest_sha256
 from .pose import Pose
 from .prefetch import prefetch_images
@@ -412,12 +412,7 @@ def _read_meta(index_dir: Path) -> dict[str, Any]:
     mpath = index_dir / META_NAME
     if not index_dir.is_dir():
         raise FormatError(index_dir, "index directory not found")
-    try:
-        meta = json.loads(mpath.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise FormatError(mpath, "no index.json: is this a nightloc-index output?") from None
-    except json.JSONDecodeError as e:
-        raise FormatError(mpath, f"not valid JSON ({e.msg})", e.lineno) from None
+    meta = read_json(mpath, "no index.json: is this a nightloc-index output?")
     if not isinstance(meta, dict) or meta.get("format") != INDEX_FORMAT:
         raise FormatError(mpath, "not a nightloc index")
     if meta.get("format_version") != INDEX_VERSION:

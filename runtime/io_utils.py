@@ -12,6 +12,8 @@ from collections.abc import Iterator
 from pathlib import Path
 from typing import IO, Any
 
+from .errors import FormatError
+
 
 def _umask() -> int:
     """The process umask (read by setting and restoring it)."""
@@ -85,3 +87,14 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
         while block := f.read(chunk):
             h.update(block)
     return h.hexdigest()
+
+
+def read_json(path: str | os.PathLike, missing: str = "file not found") -> Any:
+    """Parse a JSON file; a missing or malformed file is a FormatError naming it (and the line)."""
+    path = Path(path)
+    try:
+        return json.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FormatError(path, missing) from None
+    except json.JSONDecodeError as e:
+        raise FormatError(path, f"not valid JSON ({e.msg})", e.lineno) from None

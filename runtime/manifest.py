@@ -6,7 +6,6 @@ Every file it names carries a sha256 that :func:`load_manifest` verifies.
 
 from __future__ import annotations
 
-import json
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -14,7 +13,7 @@ from typing import Any
 
 from .conditions import BinTable
 from .errors import FormatError, MismatchError
-from .io_utils import sha256_file
+from .io_utils import read_json, sha256_file
 
 MANIFEST_NAME = "manifest.json"
 FORMAT = "nightloc-model"
@@ -104,12 +103,7 @@ def load_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
     path = model_dir / MANIFEST_NAME
     if not model_dir.is_dir():
         raise FormatError(model_dir, "model directory not found")
-    try:
-        raw = json.loads(path.read_text(encoding="utf-8"))
-    except FileNotFoundError:
-        raise FormatError(path, "no manifest.json: is this a nightloc-export output?") from None
-    except json.JSONDecodeError as e:
-        raise FormatError(path, f"not valid JSON ({e.msg})", e.lineno) from None
+    raw = read_json(path, "no manifest.json: is this a nightloc-export output?")
     if raw.get("format") != FORMAT:
         raise FormatError(path, f"not a nightloc model manifest (format={raw.get('format')!r})")
     if raw.get("format_version") != FORMAT_VERSION:
