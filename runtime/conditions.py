@@ -7,12 +7,8 @@ from collections.abc import Iterable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 
-try:  # Python 3.11+
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib  # type: ignore[no-redef]
-
 from .errors import FormatError, UnknownConditionError
+from .io_utils import read_toml
 
 REFERENCE_CONDITION = "overcast-reference"
 
@@ -92,12 +88,7 @@ class BinTable:
     def from_toml(cls, path: str | os.PathLike) -> BinTable:
         """Read ``[bins]`` tables: ``night = ["night", "night-rain"]``."""
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise FormatError(path, "bin file not found") from None
-        except tomllib.TOMLDecodeError as e:
-            raise FormatError(path, f"not valid TOML ({e})") from None
+        data = read_toml(path, "bin file not found")
         bins = data.get("bins")
         if not isinstance(bins, dict) or not bins:
             raise FormatError(path, "expected a [bins] table such as night = ['night', 'night-rain']")

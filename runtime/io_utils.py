@@ -14,6 +14,11 @@ from typing import IO, Any
 
 from .errors import FormatError
 
+try:  # Python 3.11+
+    import tomllib
+except ModuleNotFoundError:  # pragma: no cover
+    import tomli as tomllib  # type: ignore[no-redef]
+
 
 def _umask() -> int:
     """The process umask (read by setting and restoring it)."""
@@ -98,3 +103,14 @@ def read_json(path: str | os.PathLike, missing: str = "file not found") -> Any:
         raise FormatError(path, missing) from None
     except json.JSONDecodeError as e:
         raise FormatError(path, f"not valid JSON ({e.msg})", e.lineno) from None
+
+
+def read_toml(path: str | os.PathLike, missing: str = "file not found") -> dict[str, Any]:
+    """Parse a TOML file; a missing or malformed file is a FormatError naming it."""
+    path = Path(path)
+    try:
+        return tomllib.loads(path.read_text(encoding="utf-8"))
+    except FileNotFoundError:
+        raise FormatError(path, missing) from None
+    except tomllib.TOMLDecodeError as e:
+        raise FormatError(path, f"not valid TOML ({e})") from None

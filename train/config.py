@@ -26,12 +26,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-try:  # Python 3.11+
-    import tomllib
-except ModuleNotFoundError:  # pragma: no cover
-    import tomli as tomllib  # type: ignore[no-redef]
-
 from nightloc.runtime.errors import FormatError
+from nightloc.runtime.io_utils import read_toml
 
 
 @dataclass
@@ -204,12 +200,7 @@ class TrainConfig:
     @classmethod
     def from_toml(cls, path: str | os.PathLike) -> TrainConfig:
         path = Path(path)
-        try:
-            data = tomllib.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise FormatError(path, "config file not found") from None
-        except tomllib.TOMLDecodeError as e:
-            raise FormatError(path, f"not valid TOML ({e})") from None
+        data = read_toml(path, "config file not found")
         return cls.from_dict(data, path)
 
     def to_toml(self) -> str:
