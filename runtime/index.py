@@ -54,6 +54,20 @@ _HNSW_HEADER = struct.Struct("<6QiI3QdQ")
 
 
 # -- datasets --------------------------------------------------------------------------
+#: (largest database size, search ef) chosen from benchmarks/index_scale.py (M=16, efC=200):
+#: recall@1 against exact search stays >= ~0.975 at 2048-D and >= ~0.98 at whitened 512-D.
+EF_BY_SIZE: tuple[tuple[int, int], ...] = ((50_000, 64), (500_000, 128))
+EF_LARGE = 256
+
+
+def default_ef(n: int) -> int:
+    """Search ef for a database of ``n`` descriptors when the user gives none."""
+    for limit, ef in EF_BY_SIZE:
+        if n <= limit:
+            return ef
+    return EF_LARGE
+
+
 def folder_dataset(root: str | os.PathLike, condition: str) -> Dataset:
     """A plain folder of images (recursive) as a database of one condition, without poses."""
     root = Path(root)
@@ -199,7 +213,7 @@ def build_index(
     threads: int | None = None,
     M: int = 16,
     ef_construction: int = 200,
-    ef: int = 64,
+    ef: int | None = None,
     shard_size: int = 256,
     strict: bool = False,
     overwrite: bool = False,
@@ -213,7 +227,7 @@ def build_index(
     out_dir = Path(out_dir)
     if out_dir.exists() and not overwrite:
         raise FileExistsError(f"{out_dir}: already exists (use --overwrite to replace it)")
-    if shard_size < 1 or M < 2 or ef_construction < 1 or ef < 1:
+    if shard_size < 1 or M < 2 or ef_construction < 1 or (ef is not None and ef < 1):
         raise ValueError("shard_size, ef_construction and ef must be >= 1 and M >= 2")
     describer = describer or Describer(model_dir, precision=precision, threads=threads)
     label, recs = load_database(dataset, condition)
@@ -272,6 +286,7 @@ def build_index(
     ok = [int(i) for s in shards for i in s["ok"]]
     if not ok:
         raise NightlocError(f"{label}: no database image could be described ({len(skipped)} failed)")
+    ef = ef or default_ef(len(ok))
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         index = hnswlib.Index(space="ip", dim=dim)
         index.init_index(max_elements=len(ok), ef_construction=ef_construction, M=M, random_seed=seed)
@@ -385,6 +400,8 @@ class ImageIndex:
     meta: dict[str, Any]
     records: list[ImageRecord]
     hnsw: hnswlib.Index
+    #: search ef overriding index.json's (set by ``load_index(ef=...)``)
+    ef_override: int | None = None
 
     @property
     def dim(self) -> int:
@@ -392,7 +409,7 @@ class ImageIndex:
 
     @property
     def ef(self) -> int:
-        return int(self.meta["ef"])
+        return int(self.ef_override or self.meta["ef"])
 
     def __len__(self) -> int:
         return len(self.records)
@@ -455,12 +472,15 @@ def load_index(
     manifest_hash: str | None = None,
     threads: int | None = None,
     verify: bool = True,
+    ef: int | None = None,
 ) -> ImageIndex:
     """Load ``INDEX_DIR``; with ``manifest`` (a Manifest or a model dir) check it belongs to that model.
 
     Every check (model match, records count, hnsw.bin size, header, sha256) runs before
-    hnswlib reads the file.
+    hnswlib reads the file. ``ef`` overrides the search ef stored in index.json.
     """
+    if ef is not None and ef < 1:
+        raise ValueError(f"ef must be >= 1, got {ef}")
     index_dir = Path(index_dir)
     meta = _read_meta(index_dir)
     if isinstance(manifest, (str, os.PathLike)):
@@ -487,9 +507,9 @@ def load_index(
         hnsw.load_index(str(hpath), max_elements=int(meta["count"]))
     except RuntimeError as e:
         raise FormatError(hpath, f"hnswlib cannot load the index ({e})") from None
-    hnsw.set_ef(int(meta["ef"]))
+    hnsw.set_ef(int(ef or meta["ef"]))
     hnsw.set_num_threads(int(threads) if threads else 1)
-    return ImageIndex(index_dir, meta, records, hnsw)
+    return ImageIndex(index_dir, meta, records, hnsw, ef_override=ef)
 
 
 # -- CLI ---------------------------------------------------------------------------------
@@ -517,7 +537,13 @@ def load_index(
 @click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
 @click.option("--hnsw-m", "M", type=int, default=16, show_default=True, help="HNSW M (graph degree)")
 @click.option("--ef-construction", type=int, default=200, show_default=True)
-@click.option("--ef", type=int, default=64, show_default=True, help="search ef, stored in index.json")
+@click.option(
+    "--ef",
+    type=int,
+    default=None,
+    help="search ef, stored in index.json [default: by size, 64 up to 50,000 images, "
+    "128 up to 500,000, 256 beyond]",
+)
 @click.option("--shard-size", type=int, default=256, show_default=True, help="images per resumable shard")
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
 @click.option(
@@ -535,7 +561,7 @@ def cli(
     threads: int | None,
     M: int,
     ef_construction: int,
-    ef: int,
+    ef: int | None,
     shard_size: int,
     strict: bool,
     overwrite: bool,

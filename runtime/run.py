@@ -196,10 +196,11 @@ class Localizer:
         k: int = 10,
         fuse_topk: int = 1,
         verify: bool = True,
+        ef: int | None = None,
     ) -> None:
         self.describer = Describer(model_dir, precision=precision, threads=threads, verify=verify)
         self.index: ImageIndex = load_index(
-            index_dir, self.describer.manifest, self.describer.manifest_hash, threads=1, verify=verify
+            index_dir, self.describer.manifest, self.describer.manifest_hash, threads=1, verify=verify, ef=ef
         )
         if k < 1 or fuse_topk < 1:
             raise ValueError("k and fuse_topk must be >= 1")
@@ -404,6 +405,7 @@ def run_queries(
 )
 @click.option("--precision", type=click.Choice(["fp32", "int8"]), default="fp32", show_default=True)
 @click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
+@click.option("--ef", type=int, default=None, help="HNSW search ef [default: the index's, see index.json]")
 @click.option("--queue", "queue_size", type=int, default=8, show_default=True, help="images decoded ahead")
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
 @click.option("-q", "--quiet", is_flag=True, help="no progress bar")
@@ -421,6 +423,7 @@ def cli(
     fuse_topk: int,
     precision: str,
     threads: int | None,
+    ef: int | None,
     queue_size: int,
     strict: bool,
     quiet: bool,
@@ -428,7 +431,9 @@ def cli(
     """Localize IMAGES (folders, globs, list files or image files) against INDEX with MODEL."""
     if (condition is None) == (not condition_from_path):
         raise NightlocError("give exactly one of --condition NAME or --condition-from-path")
-    loc = Localizer(model_dir, index_dir, precision=precision, threads=threads, k=k, fuse_topk=fuse_topk)
+    loc = Localizer(
+        model_dir, index_dir, precision=precision, threads=threads, k=k, fuse_topk=fuse_topk, ef=ef
+    )
     table = loc.describer.manifest.bin_table
     items = resolve_inputs(images, root)
     if condition_from_path:

@@ -189,3 +189,29 @@ def test_header_layout_matches_hnswlib(world):
     """The struct we parse is hnswlib's: count and M read back as written."""
     h = index_mod._read_header(world["idx"] / "hnsw.bin")
     assert (h[2], h[10], h[12]) == (N, 16, 200)
+
+
+def test_default_ef_grows_with_database_size():
+    assert [index_mod.default_ef(n) for n in (1, 20_862, 50_000, 50_001, 200_000, 500_001, 1_000_000)] == [
+        64,
+        64,
+        64,
+        128,
+        128,
+        256,
+        256,
+    ]
+
+
+def test_build_picks_ef_from_size_and_run_can_override(world, tmp_path, monkeypatch):
+    monkeypatch.setattr(index_mod, "EF_BY_SIZE", ((10, 16), (20, 32)))  # N=24 images -> the large ef
+    build_index(world["model"], world["db"], tmp_path / "i", threads=1)
+    assert json.loads((tmp_path / "i" / "index.json").read_text())["ef"] == index_mod.EF_LARGE
+    ix = load_index(tmp_path / "i", world["model"], ef=7)
+    assert ix.ef == 7 and ix.hnsw.ef == 7
+    d = Describer(world["model"], threads=1)
+    ids, _ = ix.search(d.describe(noisy(world["images"][2], seed=5), "night"), k=3)
+    assert ix.hnsw.ef == 7 and ix.records[ids[0, 0]].name == "db/002.png"  # k=3 < ef: ef kept
+    assert load_index(tmp_path / "i", world["model"]).ef == index_mod.EF_LARGE
+    with pytest.raises(ValueError, match="ef must be >= 1"):
+        load_index(tmp_path / "i", world["model"], ef=0)

@@ -49,6 +49,7 @@ def test_localizer_api(world):
     assert loc.describer.sessions.loaded == ("night",)
     r2 = loc.localize(world["q"] / "night" / "rear" / "004.png", "night")
     assert r2.topk_names[0] == "db/004.png" and r2.name == "004.png"
+    assert loc.index.ef == 64 and Localizer(world["model"], world["idx"], ef=300).index.hnsw.ef == 300
 
 
 def test_result_file_format_exactly(world, tmp_path):
