@@ -164,6 +164,28 @@ def _git_commit() -> str | None:
     return None
 
 
+def cpu_times() -> list[int] | None:
+    """Aggregate /proc/stat CPU jiffies (user .. steal), or None off Linux."""
+    try:
+        with open("/proc/stat", encoding="ascii") as f:
+            return [int(v) for v in f.readline().split()[1:9]]
+    except (OSError, ValueError):
+        return None
+
+
+def steal_fraction(before: list[int] | None, after: list[int] | None) -> float | None:
+    """Share of CPU time the hypervisor took (``steal``) between two :func:`cpu_times` samples.
+
+    On a shared VM a high value (say > 0.1) means absolute times are inflated; ratios measured
+    side by side in the same run stay comparable.
+    """
+    if not before or not after:
+        return None
+    d = [b - a for a, b in zip(before, after, strict=True)]
+    total = sum(d)
+    return round(d[7] / total, 3) if total > 0 else None
+
+
 def machine_info() -> dict[str, Any]:
     """CPU model, cores, affinity, RAM, load, python and library versions, thread settings."""
     mem = _meminfo()

@@ -420,7 +420,9 @@ def render(results_dir: str | Path, run_info: dict[str, Any] | None = None) -> s
             f"total {fmt(run_info.get('duration_s'), 0)} s; "
             + "; ".join(
                 f"{b['name']}: {'ok' if b.get('rc') == 0 else 'FAILED rc=' + str(b.get('rc'))} "
-                f"({fmt(b.get('duration_s'), 0)} s)"
+                f"({fmt(b.get('duration_s'), 0)} s"
+                + (f", cpu steal {b['cpu_steal']:.0%}" if b.get("cpu_steal") is not None else "")
+                + ")"
                 for b in run_info.get("benchmarks", [])
             ),
             "",

@@ -22,7 +22,14 @@ if __package__ in (None, ""):
 
 import click  # noqa: E402
 
-from benchmarks.common import ROOT, command_line, machine_info, machine_line  # noqa: E402
+from benchmarks.common import (  # noqa: E402
+    ROOT,
+    command_line,
+    cpu_times,
+    machine_info,
+    machine_line,
+    steal_fraction,
+)
 
 HERE = Path(__file__).resolve().parent
 
@@ -170,7 +177,7 @@ def main(
     runs = []
     for name, argv in steps:
         print(f"\n=== {name}: {shlex.join(argv)}", flush=True)
-        t0 = time.time()
+        t0, cpu0 = time.time(), cpu_times()
         err = None
         try:
             proc = subprocess.run(
@@ -183,9 +190,19 @@ def main(
                 err = tail[-1] if tail else f"exit status {rc}"
         except subprocess.TimeoutExpired:
             rc, err = 124, f"timed out after {timeout:.0f} s"
-        dur = time.time() - t0
-        print(f"=== {name}: {'ok' if rc == 0 else 'FAILED: ' + str(err)} in {dur:.0f} s", flush=True)
-        runs.append({"name": name, "argv": argv, "rc": rc, "duration_s": round(dur, 1), "error": err})
+        dur, steal = time.time() - t0, steal_fraction(cpu0, cpu_times())
+        status = "ok" if rc == 0 else "FAILED: " + str(err)
+        print(f"=== {name}: {status} in {dur:.0f} s (cpu steal {steal})", flush=True)
+        runs.append(
+            {
+                "name": name,
+                "argv": argv,
+                "rc": rc,
+                "duration_s": round(dur, 1),
+                "cpu_steal": steal,
+                "error": err,
+            }
+        )
     info = {
         "command": command_line(),
         "quick": quick,

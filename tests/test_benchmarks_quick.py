@@ -14,7 +14,8 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
 from benchmarks import index_scale  # noqa: E402
-from benchmarks.common import percentile, round_robin, summarize  # noqa: E402
+from benchmarks.common import cpu_times, percentile, round_robin, steal_fraction, summarize  # noqa: E402
+from benchmarks.report import render  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -135,3 +136,21 @@ def test_recall_and_stats_helpers() -> None:
     assert len(times["a"]) == len(times["b"]) == 3
     # interleaved, rotating order after the warm-up pass
     assert calls[2:] == ["a0", "b0", "b1", "a1", "a2", "b2"]
+
+
+def test_cpu_steal_is_measured_and_reported(index_json: Path, tmp_path: Path) -> None:
+    before = [100, 0, 20, 500, 0, 0, 0, 30]
+    after = [400, 0, 40, 700, 0, 0, 0, 230]  # 200 of 720 jiffies stolen
+    assert steal_fraction(before, after) == pytest.approx(200 / 720, abs=1e-3)
+    assert steal_fraction(None, after) is None and steal_fraction(before, before) is None
+    now = cpu_times()
+    if now is not None:  # Linux: eight non-negative counters, steal within [0, 1]
+        assert len(now) == 8 and min(now) >= 0
+        assert 0.0 <= (steal_fraction(now, [v + 1 for v in now]) or 0.0) <= 1.0
+    (tmp_path / "index_scale.json").write_text(index_json.read_text())
+    run = {
+        "command": "x",
+        "duration_s": 9,
+        "benchmarks": [{"name": "index_scale", "rc": 0, "duration_s": 9, "cpu_steal": 0.43}],
+    }
+    assert "index_scale: ok (9 s, cpu steal 43%)" in render(tmp_path, run)
