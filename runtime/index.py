@@ -68,6 +68,12 @@ def default_ef(n: int) -> int:
     return EF_LARGE
 
 
+def _default_ef_text() -> str:
+    """The size rule of :func:`default_ef` in words, for the CLI help."""
+    steps = ", ".join(f"{ef} up to {limit:,} images" for limit, ef in EF_BY_SIZE)
+    return f"{steps}, {EF_LARGE} beyond"
+
+
 def folder_dataset(root: str | os.PathLike, condition: str) -> Dataset:
     """A plain folder of images (recursive) as a database of one condition, without poses."""
     root = Path(root)
@@ -507,9 +513,10 @@ def load_index(
         hnsw.load_index(str(hpath), max_elements=int(meta["count"]))
     except RuntimeError as e:
         raise FormatError(hpath, f"hnswlib cannot load the index ({e})") from None
-    hnsw.set_ef(int(ef or meta["ef"]))
+    ix = ImageIndex(index_dir, meta, records, hnsw, ef_override=ef)
+    hnsw.set_ef(ix.ef)
     hnsw.set_num_threads(int(threads) if threads else 1)
-    return ImageIndex(index_dir, meta, records, hnsw, ef_override=ef)
+    return ix
 
 
 # -- CLI ---------------------------------------------------------------------------------
@@ -541,8 +548,7 @@ def load_index(
     "--ef",
     type=int,
     default=None,
-    help="search ef, stored in index.json [default: by size, 64 up to 50,000 images, "
-    "128 up to 500,000, 256 beyond]",
+    help=f"search ef, stored in index.json [default: by size, {_default_ef_text()}]",
 )
 @click.option("--shard-size", type=int, default=256, show_default=True, help="images per resumable shard")
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
