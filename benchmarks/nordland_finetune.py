@@ -1,14 +1,16 @@
 """Fine-tune EfficientNet-Lite0 on Nordland 64x32 and evaluate winter -> summer retrieval.
 
-Train on places 1..1788 (file order; summer + winter), test winter queries against the
-summer database on places 1789..3576 (disjoint). Compares the off-the-shelf ImageNet GeM
-network, a fine-tuned condition-agnostic network (N_S = 0) and fine-tuned condition-expert
-networks (N_S >= 1, bins summer | winter), each without and with learned whitening (fitted on
-training-place pairs). Recall@1/5 at +-1 and +-2 frames, on all test queries and without
-tunnel frames (a place whose summer or winter frame has mean intensity below --dark; blank
-frames are counted too).
+Train on places 1..1788 (file order; summer + winter; the last 10 % of them are the
+validation places for early stopping), test winter queries against the summer database on
+places 1789..3576 (disjoint). Compares the off-the-shelf ImageNet GeM network, fine-tuned
+condition-agnostic networks (N_S = 0) and condition-expert networks (N_S >= 1, bins summer |
+winter) for each ``--seeds``, each without and with learned whitening (the trainer's own,
+fitted on training-place pairs; for the off-the-shelf network the same procedure). Recall@1/5
+at +-1 and +-2 frames, on all test queries and without tunnel frames (a place whose summer or
+winter frame has mean intensity below --dark; blank frames are counted too); mean and
+standard deviation over the seeds.
 
-    .venv/bin/python benchmarks/nordland_finetune.py            # about 30 min on 2 CPU cores
+    .venv/bin/python benchmarks/nordland_finetune.py            # about 1 h on 2 CPU cores
 
 Writes ``<out>/results.json`` and prints a markdown table.
 """
@@ -68,16 +70,17 @@ def recalls(q: np.ndarray, d: np.ndarray, qp: np.ndarray, dp: np.ndarray, keep: 
     return out
 
 
-def train_config(args: dict, n_specific: int, out: Path) -> TrainConfig:
+def train_config(args: dict, n_specific: int, out: Path, seed: int) -> TrainConfig:
     return TrainConfig.from_dict(
         {
+            "data": {"val_fraction": 0.1, "val_split": "tail"},
             "model": {
                 "arch": "efficientnet_lite0",
                 "n_specific": n_specific,
                 "bins": "conditions",
                 "max_side": args["max_side"],
-                "scales": [1.0],
             },
+            "test": {"max_side": args["max_side"], "scales": [1.0]},
             "tuples": {
                 "n_pos": 3,
                 "n_neg": args["n_neg"],
@@ -90,12 +93,13 @@ def train_config(args: dict, n_specific: int, out: Path) -> TrainConfig:
                 "lr": args["lr"],
                 "epochs": args["epochs"],
                 "batch_tuples": args["batch"],
-                "seed": args["seed"],
+                "seed": seed,
+                "patience": 2,
                 "device": "cpu",
                 "threads": args["threads"],
                 "eval_batch": 256,
             },
-            "whitening": {"enable": True, "dim": None, "shrinkage": 0.1},
+            "whitening": {"enable": True, "dim": None},
             "output": {"dir": str(out)},
         }
     )
@@ -118,11 +122,12 @@ def train_config(args: dict, n_specific: int, out: Path) -> TrainConfig:
     "n_specific",
     multiple=True,
     type=int,
-    default=[1],
+    default=[1, 2],
     show_default=True,
     help="condition-expert variants to train besides N_S=0 (repeatable)",
 )
-@click.option("--epochs", default=2, show_default=True)
+@click.option("--seeds", default="0,1,2", show_default=True)
+@click.option("--epochs", default=3, show_default=True)
 @click.option("--tuples", default=300, show_default=True, help="tuples per epoch (half summer, half winter)")
 @click.option("--n-neg", "n_neg", default=5, show_default=True)
 @click.option("--pool", default=800, show_default=True, help="negative pool per epoch")
@@ -130,7 +135,6 @@ def train_config(args: dict, n_specific: int, out: Path) -> TrainConfig:
 @click.option("--batch", default=4, show_default=True, help="tuples per optimiser step")
 @click.option("--max-side", "max_side", default=64, show_default=True)
 @click.option("--dark", default=20.0, show_default=True, help="tunnel frame: mean intensity below this")
-@click.option("--seed", default=0, show_default=True)
 @click.option(
     "--threads",
     default=1,
@@ -180,39 +184,54 @@ def main(**args) -> None:
         res = {"raw": recalls(q.descriptors, d.descriptors, qp, dp, keep)}
         return res, q.descriptors, d.descriptors
 
-    results: dict = {"data": data_info, "args": args, "models": {}}
+    seeds = [int(x) for x in str(args["seeds"]).split(",")]
+    results: dict = {"data": data_info, "args": args, "models": {}, "runs": {}}
 
-    # off-the-shelf ImageNet GeM (p = 3), whitening learned on training pairs
+    # off-the-shelf ImageNet GeM (p = 3), whitening learned on training pairs by the trainer's procedure
     model = build_model("efficientnet_lite0", 0, BINS, True).eval()
     res, q, d = evaluate(model, "off-the-shelf")
-    miner = TupleMiner(train.database, train.queries, train_config(args, 0, out / "tmp").tuples, 1)
-    pairs = miner.pairs(np.random.default_rng(args["seed"]), 5000)
+    cfg0 = train_config(args, 0, out / "tmp", seeds[0])
+    miner = TupleMiner(train.database, train.queries, cfg0.tuples, 1)
+    pairs = miner.pairs(np.random.default_rng([seeds[0], 104729]), cfg0.whitening.n_pairs)
     imgs = sorted({i for p in pairs for i in p})
     ex = extract_descriptors(
         model, [miner.records[i] for i in imgs], ms, [1.0], batch_size=256, loader=loader, show_progress=False
     )
     row = {imgs[k]: j for j, k in enumerate(ex.index)}
-    white = learn_whitening(
-        ex.descriptors, np.array([row[a] for a, _ in pairs]), np.array([row[b] for _, b in pairs]), None, 0.1
-    )
+    qi, pi = np.array([row[a] for a, _ in pairs]), np.array([row[b] for _, b in pairs])
+    white = learn_whitening(ex.descriptors, qi, pi, None, cfg0.whitening.shrinkage)
     res["whitened"] = recalls(apply_whitening(q, white), apply_whitening(d, white), qp, dp, keep)
     res["seconds_train"] = 0.0
-    results["models"]["off-the-shelf"] = res
+    results["runs"]["off-the-shelf"] = [res]
     click.echo(f"off-the-shelf: {json.dumps(res)}", err=True)
 
     for ns in [0, *args["n_specific"]]:
         name = f"fine-tuned N_S={ns}" + (" (bins summer, winter)" if ns else "")
-        cfg = train_config(args, ns, out / f"ns{ns}")
-        t0 = time.time()
-        path = fit(cfg, dataset=train, overwrite=True, show_progress=False)
-        took = time.time() - t0
-        model, _, white = load_checkpoint(path)
-        res, q, d = evaluate(model, name)
-        res["whitened"] = recalls(apply_whitening(q, white), apply_whitening(d, white), qp, dp, keep)
-        res["seconds_train"] = took
-        res["gem_p"] = float(model.gem.p.detach())
-        results["models"][name] = res
-        click.echo(f"{name}: {json.dumps(res)}", err=True)
+        for seed in seeds:
+            cfg = train_config(args, ns, out / f"ns{ns}" / f"seed{seed}", seed)
+            t0 = time.time()
+            path = fit(cfg, dataset=train, overwrite=True, show_progress=False)
+            took = time.time() - t0
+            model, ck, white = load_checkpoint(path)
+            res, q, d = evaluate(model, name)
+            res["whitened"] = recalls(apply_whitening(q, white), apply_whitening(d, white), qp, dp, keep)
+            res["seconds_train"] = took
+            res["gem_p"] = float(model.gem.p.detach())
+            res["kept_epoch"] = ck.get("epoch")
+            res["seed"] = seed
+            results["runs"].setdefault(name, []).append(res)
+            click.echo(f"{name} seed {seed}: {json.dumps(res)}", err=True)
+    for name, runs in results["runs"].items():
+        results["models"][name] = {
+            w: {
+                k: [
+                    float(np.mean([r[w][k] for r in runs])),
+                    float(np.std([r[w][k] for r in runs], ddof=1)) if len(runs) > 1 else 0.0,
+                ]
+                for k in runs[0][w]
+            }
+            for w in ("raw", "whitened")
+        }
 
     results["seconds_total"] = time.time() - t_start
     write_json_atomic(out / "results.json", results)
@@ -225,7 +244,7 @@ def markdown(results: dict) -> str:
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for name, res in results["models"].items():
         for w in ("raw", "whitened"):
-            vals = [f"{100 * res[w][c]:.1f}" for c in cols]
+            vals = [f"{100 * res[w][c][0]:.1f} ± {100 * res[w][c][1]:.1f}" for c in cols]
             lines.append(f"| {name} | {'yes' if w == 'whitened' else 'no'} | " + " | ".join(vals) + " |")
     d = results["data"]
     lines.append("")
@@ -234,8 +253,8 @@ def markdown(results: dict) -> str:
         f"{N_TRAIN + d['test_places']}); tunnel places (mean intensity < {d['dark_threshold']:g} in either "
         f"season): {d['tunnel_test_places']} (summer {d['dark_summer_test']}, winter {d['dark_winter_test']} "
         f"frames), leaving {d['queries_without_tunnels']} queries; blank (duplicate) frames: summer "
-        f"{d['blank_summer_all']}, winter {d['blank_winter_all']} (all places). "
-        f"Total {results['seconds_total'] / 60:.1f} min."
+        f"{d['blank_summer_all']}, winter {d['blank_winter_all']} (all places). Mean ± std over seeds "
+        f"{results['args']['seeds']}. Total {results['seconds_total'] / 60:.1f} min."
     )
     return "\n".join(lines)
 

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.cli_common import friendly_errors
+from nightloc.runtime.cli_common import friendly_errors, parse_scales
 
 
 @click.command()
@@ -26,17 +26,36 @@ from nightloc.runtime.cli_common import friendly_errors
     default=None,
     help="folder of representative images for --int8 (every 5th is held out for the cosine check)",
 )
+@click.option(
+    "--max-side",
+    type=click.IntRange(16, 8192),
+    default=None,
+    help="longest image side at scale 1 of the deployed descriptor (default: the checkpoint's test recipe)",
+)
+@click.option(
+    "--scales",
+    default=None,
+    help="multi-scale factors such as 1,0.7071,0.5 (default: the checkpoint's test recipe)",
+)
 @click.option("--opset", type=click.IntRange(13, 21), default=17, show_default=True, help="ONNX opset")
 @click.option("--overwrite", is_flag=True, help="replace OUTPUT once the new one is complete")
 @friendly_errors
 def main(
-    checkpoint: Path, out_dir: Path, int8: bool, calibration: Path | None, opset: int, overwrite: bool
+    checkpoint: Path,
+    out_dir: Path,
+    int8: bool,
+    calibration: Path | None,
+    max_side: int | None,
+    scales: str | None,
+    opset: int,
+    overwrite: bool,
 ) -> None:
     """Export CHECKPOINT (model.pt) to ONNX: normalisation -> branch -> GeM -> L2 -> whitening -> L2."""
     import torch
 
     from .onnx_export import export_model
 
+    scale_list = parse_scales(scales) if scales is not None else None
     torch.set_num_threads(min(2, torch.get_num_threads()))
     m = export_model(
         checkpoint,
@@ -46,10 +65,13 @@ def main(
         calibration=calibration,
         overwrite=overwrite,
         progress=lambda msg: click.echo(msg, err=True),
+        max_side=max_side,
+        scales=scale_list,
     )
     summary = f"wrote {out_dir}: {len(m.branches)} graphs ({', '.join(m.branches)}), "
     summary += f"{m.arch} N_S={m.n_specific}, "
     summary += f"descriptor {m.descriptor_dim}-D" + (" whitened" if m.whitening else " (no whitening)")
+    summary += f", {m.max_side} px at scales {', '.join(f'{s:g}' for s in m.scales)}"
     if int8:
         cos = ", ".join(f"{b} {br.int8_cosine:.4f}" for b, br in m.branches.items())
         summary += f"; int8 cosine to fp32 on held-out images: {cos}"

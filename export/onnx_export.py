@@ -147,11 +147,15 @@ def export_model(
     overwrite: bool = False,
     progress: Progress | None = None,
     max_calibration: int = 64,
+    max_side: int | None = None,
+    scales: list[float] | None = None,
 ) -> Manifest:
     """Write ``out_dir`` (atomically): ``<bin>.onnx`` per bin, ``whitening.npz``, ``manifest.json``.
 
     With ``int8`` also ``<bin>.int8.onnx`` (static QDQ, calibrated on images of ``calibration``),
     and the manifest records each bin's mean cosine to fp32 on held-out calibration images.
+    ``max_side`` / ``scales`` override the checkpoint's test recipe (its ``max_side`` and
+    ``scales``: the deployed descriptor, by default the paper's 1024 px at 1, 1/sqrt2, 1/2).
     Nothing is written when the checkpoint or calibration folder is bad.
     """
     say = progress or (lambda _msg: None)
@@ -165,7 +169,12 @@ def export_model(
     ckpt_sha = sha256_file(checkpoint)
     names = model.bins.names
     _check_bin_names(names)
-    max_side, scales = int(cfg.get("max_side", 1024)), [float(s) for s in cfg.get("scales", [1.0])]
+    if max_side is not None and max_side < 16:
+        raise ValueError(f"max_side must be >= 16, got {max_side}")
+    if scales is not None and (not scales or any(s <= 0 for s in scales)):
+        raise ValueError(f"scales must be positive numbers, got {scales}")
+    max_side = int(max_side if max_side is not None else cfg.get("max_side", 1024))
+    scales = [float(s) for s in (scales if scales is not None else cfg.get("scales", [1.0]))]
     calib = None
     if int8:
         from .quantize import load_calibration
@@ -208,6 +217,8 @@ def export_model(
             "exporter": f"torch.onnx legacy exporter; torch {torch.__version__}, onnx {onnx.__version__}",
             "export_check": {"input": list(check_x.shape), **{b: c for b, c in checks.items()}},
             "train": cfg.get("train"),
+            "train_max_side": cfg.get("train_max_side"),
+            "checkpoint_recipe": {"max_side": cfg.get("max_side"), "scales": cfg.get("scales")},
             "pretrained": cfg.get("pretrained"),
         }
         if calib is not None:

@@ -34,3 +34,14 @@ def not_landed(command: str, issue: int) -> Callable[[], None]:
         sys.exit(3)
 
     return main
+
+
+def parse_scales(text: str) -> list[float]:
+    """``"1,0.7071,0.5"`` -> ``[1.0, 0.7071, 0.5]`` (positive numbers)."""
+    try:
+        scales = [float(s) for s in text.split(",") if s.strip()]
+    except ValueError:
+        raise click.BadParameter(f"{text!r}: expected comma-separated numbers such as 1,0.7071,0.5") from None
+    if not scales or any(s <= 0 for s in scales):
+        raise click.BadParameter(f"{text!r}: scales must be positive")
+    return scales

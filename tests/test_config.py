@@ -15,7 +15,12 @@ def test_defaults_are_the_papers(tmp_path):
     t = cfg.tuples
     got = (t.n_pos, t.n_neg, t.pos_covis, t.pos_max_deg, t.pos_max_m, t.n_ref_per_epoch)
     assert got == (8, 8, 0.6, 10.0, 8.0, 2000)
-    assert cfg.model.scales == [1.0, 0.7071, 0.5]
+    # the deployed descriptor is the paper's test recipe, apart from the training size
+    assert (cfg.test.max_side, cfg.test.scales) == (1024, [1.0, 0.7071, 0.5])
+    assert cfg.model.max_side == 362
+    assert cfg.whitening.shrinkage == "auto"  # Ledoit-Wolf: the exact Lw when pairs are plenty
+    assert cfg.tuples.neg_pool_size == 20000 and cfg.tuples.mixed_positives
+    assert (cfg.optim.gem_lr_mult, cfg.optim.train_bn_affine) == (10.0, True)
     assert cfg.optim.device == "auto"
     empty = tmp_path / "empty.toml"
     empty.write_text("")
@@ -26,13 +31,13 @@ def test_partial_toml_keeps_other_defaults(tmp_path):
     p = tmp_path / "train.toml"
     p.write_text(
         '[data]\npath = "world"\nval_fraction = 0.2\n'
-        "[model]\nn_specific = 2\nscales = [1, 0.5]\n"
+        "[model]\nn_specific = 2\n[test]\nscales = [1, 0.5]\n"
         "[optim]\nlr = 1e-4\nepochs = 3\n"
         "[whitening]\ndim = 512\n"
     )
     cfg = TrainConfig.from_toml(p)
     assert cfg.data.path == "world" and cfg.data.val_fraction == 0.2
-    assert cfg.model.n_specific == 2 and cfg.model.scales == [1.0, 0.5]
+    assert cfg.model.n_specific == 2 and cfg.test.scales == [1.0, 0.5]
     assert cfg.optim.lr == 1e-4 and cfg.optim.epochs == 3 and isinstance(cfg.optim.lr, float)
     assert cfg.whitening.dim == 512
     assert cfg.tuples.n_pos == 8 and cfg.model.arch == "efficientnet_lite0"
@@ -56,8 +61,12 @@ def test_round_trips_through_json_and_toml(tmp_path):
         ("[optim]\nlr = true\n", r"expected float"),
         ("[model]\nn_specific = 5\n", r"n_specific must be 0..4"),
         ("[data]\nval_fraction = 1.0\n", r"val_fraction"),
-        ("[model]\nscales = [1, 'a']\n", r"expected list\[float\]"),
+        ("[test]\nscales = [1, 'a']\n", r"expected list\[float\]"),
         ("[optim\n", r"not valid TOML"),
+        ("[model]\nscales = [1, 0.5]\n", r"\[model\]: unknown key\(s\) \['scales'\]"),
+        ('[model]\narch = "resnet50"\n', r"resnet50.*weights = \"PATH\".*pretrained = false"),
+        ('[optim]\nkeep = "first"\n', r"optim.keep"),
+        ('[augment]\nsynthetic_night = "yes"\n', r"augment.synthetic_night"),
     ],
 )
 def test_bad_configs_name_file_and_problem(tmp_path, text, match):
@@ -66,6 +75,14 @@ def test_bad_configs_name_file_and_problem(tmp_path, text, match):
     with pytest.raises(FormatError, match=match) as e:
         TrainConfig.from_toml(p)
     assert str(p) in str(e.value)
+
+
+def test_resnet50_needs_weights_or_an_explicit_random_init(tmp_path):
+    cfg = TrainConfig().override({"model.arch": "resnet50", "model.pretrained": False})
+    assert cfg.backbone_weights is False
+    cfg = TrainConfig().override({"model.arch": "resnet50", "model.weights": "/w/r50.pth"})
+    assert cfg.backbone_weights == "/w/r50.pth"
+    assert TrainConfig().backbone_weights is True  # EfficientNet-Lite0: the offline ImageNet weights
 
 
 def test_missing_file_and_bad_override(tmp_path):

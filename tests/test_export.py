@@ -181,3 +181,21 @@ def test_existing_output_needs_overwrite(tmp_path) -> None:
     res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--overwrite"])
     assert res.exit_code == 0, res.output
     assert not (out / "keep.txt").exists() and load_manifest(out).n_specific == 0
+
+
+def test_deployed_recipe_is_the_checkpoints_unless_overridden(tmp_path) -> None:
+    """A checkpoint carries its test recipe; nightloc-export --max-side/--scales overrides it."""
+    model = build_model("efficientnet_lite0", 0, BINS).eval()
+    ckpt = tmp_path / "model.pt"  # trained and described at 160 px (e.g. the demo's recipe)
+    save_checkpoint(ckpt, model, {"max_side": 160, "scales": [1.0, 0.7071], "train_max_side": 160})
+    m = export_model(ckpt, tmp_path / "default")
+    assert (m.max_side, m.scales) == (160, [1.0, 0.7071]) and m.extra["train_max_side"] == 160
+    args = [str(ckpt), "-o", str(tmp_path / "paper"), "--max-side", "1024", "--scales", "1,0.7071,0.5"]
+    res = CliRunner().invoke(export_cli, args)
+    assert res.exit_code == 0, res.output
+    m = load_manifest(tmp_path / "paper")
+    assert (m.max_side, m.scales) == (1024, [1.0, 0.7071, 0.5])
+    assert "1024 px at scales 1, 0.7071, 0.5" in res.output
+    assert m.extra["checkpoint_recipe"] == {"max_side": 160, "scales": [1.0, 0.7071]}
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(tmp_path / "bad"), "--scales", "1,x"])
+    assert res.exit_code != 0 and "scales" in res.output and not (tmp_path / "bad").exists()

@@ -12,11 +12,13 @@ from click.testing import CliRunner
 
 from nightloc.runtime.readers import open_dataset
 from nightloc.runtime.synth import SynthConfig, synthesize
+from nightloc.train import fit as fit_module
+from nightloc.train.augment import SYNTHETIC_NIGHT
 from nightloc.train.checkpoint import load_checkpoint
 from nightloc.train.cli import main
 from nightloc.train.config import TrainConfig
 from nightloc.train.extract import ImageLoader, extract_descriptors
-from nightloc.train.fit import STATE_NAME, fit, resolve_bins, tuple_loss
+from nightloc.train.fit import STATE_NAME, Trainer, best_epoch, fit, resolve_bins, tuple_loss
 from nightloc.train.model import build_model, freeze_batchnorm
 from nightloc.train.tuples import TupleMiner, split_dataset
 
@@ -42,7 +44,8 @@ def train_config(world, out, **optim) -> TrainConfig:
     return TrainConfig.from_dict(
         {
             "data": {"path": str(world), "val_fraction": 0.5},
-            "model": {"arch": "efficientnet_lite0", "n_specific": 1, "max_side": 64, "scales": [1.0, 0.7071]},
+            "model": {"arch": "efficientnet_lite0", "n_specific": 1, "max_side": 64},
+            "test": {"max_side": 64, "scales": [1.0, 0.7071]},
             "tuples": {
                 "n_pos": 2,
                 "n_neg": 3,
@@ -99,15 +102,18 @@ def test_fit_lowers_loss_and_raises_validation_recall(trained, world):
     log = json.loads((path.parent / "train_log.json").read_text())
     hist = log["history"]
     assert [h["epoch"] for h in hist] == [0, 1, 2, 3]
-    assert all(h["val"]["n"] > 20 for h in hist)
-    assert hist[-1]["val"]["R@1"] > hist[0]["val"]["R@1"]  # validation Recall@1 rises
+    assert all(h["val"]["n"] > 20 and "raw R@1" in h["val"] for h in hist)  # whitened and raw
+    best = best_epoch(hist)
+    assert best[0] > 0 and best[1]["R@1"] > hist[0]["val"]["R@1"]  # training beats the untrained net
     assert hist[-1]["loss"] < hist[1]["loss"]
     assert all(h["tuples"] == 24 for h in hist[1:])
 
     model, ck_cfg, white = load_checkpoint(path)
+    assert ck_cfg["epoch"] == best[0]  # the best validation epoch is the final model
+    last, _, _ = load_checkpoint(path.parent / "last.pt")
     init = build_model("efficientnet_lite0", 1, model.bins, True)
     freeze_batchnorm(init)
-    assert fixed_tuple_loss(model, cfg, world) < fixed_tuple_loss(init, cfg, world)
+    assert fixed_tuple_loss(last, cfg, world) < fixed_tuple_loss(init, cfg, world)
 
 
 def test_checkpoint_reloads_weights_only_with_config_and_whitening(trained):
@@ -117,6 +123,7 @@ def test_checkpoint_reloads_weights_only_with_config_and_whitening(trained):
     ck = json.loads(raw["config"])
     assert ck["train"] == cfg.to_dict()
     assert ck["max_side"] == 64 and ck["scales"] == [1.0, 0.7071] and ck["n_specific"] == 1
+    assert ck["train_max_side"] == cfg.model.max_side
     assert ck["bins"] == resolve_bins("paper", []).to_dict()
     assert abs(ck["gem_p"] - float(raw["state_dict"]["gem.p"])) < 1e-6
     assert raw["whitening"]["proj"].shape == (64, 1280) and raw["whitening"]["mean"].shape == (1280,)
@@ -183,3 +190,85 @@ def test_cli_fit_and_errors(world, tmp_path):
     assert res.exit_code == 2 and "unknown key" in res.output and str(bad) in res.output
     res = runner.invoke(main, ["fit", "--data", str(tmp_path / "missing"), "-o", str(tmp_path / "x")])
     assert res.exit_code == 2 and "not found" in res.output
+
+
+def test_resnet50_without_weights_is_refused(world, tmp_path):
+    toml = tmp_path / "r50.toml"
+    toml.write_text(f'[data]\npath = "{world}"\n[model]\narch = "resnet50"\n')
+    res = CliRunner().invoke(main, ["fit", "--config", str(toml), "-o", str(tmp_path / "r50")])
+    assert res.exit_code == 2 and "weights" in res.output and "pretrained = false" in res.output
+    assert not (tmp_path / "r50").exists()
+
+
+def test_trainer_recipe(world, tmp_path, monkeypatch):
+    """GeM p in its own group, specific BN affine trains, tuples mix conditions, synthetic night
+    twins go to the night bin, validation describes with the deployed recipe."""
+    cfg = train_config(world, tmp_path / "t").override(
+        {
+            "test.max_side": 80,
+            "test.val_max_side": 56,
+            "test.scales": [1.0, 0.5],
+            "augment.synthetic_night": "on",
+        }
+    )
+    tr = Trainer(cfg, open_dataset(world), tmp_path / "t", lambda s: None, False)
+    g0, g1 = tr.opt.param_groups
+    assert [id(p) for p in g1["params"]] == [id(tr.model.gem.p)]
+    assert g1["lr"] == pytest.approx(10 * cfg.optim.lr) and g1["weight_decay"] == 0.0
+    assert g0["weight_decay"] == cfg.optim.weight_decay
+    spec_bn = [m for m in tr.model.specific.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert all(m.weight.requires_grad for m in spec_bn)
+    assert not any(
+        m.weight.requires_grad for m in tr.model.shared.modules() if isinstance(m, torch.nn.BatchNorm2d)
+    )
+    twins = [i for i, r in enumerate(tr.miner.records) if r.condition == SYNTHETIC_NIGHT]
+    assert twins and all(tr.bin_of(tr.miner.records[i]) == tr.bins.index_of("night") for i in twins)
+    tuples = tr.mine(np.random.default_rng(0))
+    conds = [tr.miner.records[t.anchor].condition for t in tuples]
+    assert SYNTHETIC_NIGHT in conds and len({*conds}) >= 3
+    assert sum(a != b for a, b in zip(conds, conds[1:], strict=False)) > len(conds) / 3  # shuffled
+    # positives of one tuple come from several conditions (mixed-condition positives)
+    assert any(len({tr.miner.records[p].condition for p in t.positives}) > 1 for t in tuples)
+    calls = []
+    real = fit_module.extract_descriptors
+
+    def spy(model, records, max_side, scales=(1.0,), **kw):
+        calls.append((kw.get("label"), max_side, list(scales)))
+        return real(model, records, max_side, scales, **kw)
+
+    monkeypatch.setattr(fit_module, "extract_descriptors", spy)
+    val = tr.validate()
+    assert {"R@1", "R@5", "raw R@1", "n"} <= set(val)
+    assert {c[1:] for c in calls} == {(56, [1.0, 0.5])}  # val_max_side, the test scales
+    assert {c[0] for c in calls} == {"validation queries", "validation database", "whitening"}
+    calls.clear()
+    tr.fit_whitening()
+    assert {c[1:] for c in calls} == {(80, [1.0, 0.5])}  # the final whitening at the deployed size
+
+
+def test_best_epoch_and_early_stop(world, tmp_path):
+    hist = [
+        {"epoch": 0, "val": {"R@1": 0.5, "R@5": 0.8}},
+        {"epoch": 1, "val": {"R@1": 0.6, "R@5": 0.7}},
+        {"epoch": 2, "val": {"R@1": 0.6, "R@5": 0.9}},
+        {"epoch": 3, "val": {"R@1": 0.6, "R@5": 0.9}},
+    ]
+    assert best_epoch(hist)[0] == 2 and best_epoch([{"epoch": 0, "val": None}]) is None
+    # a learning rate that wrecks the network: validation never beats epoch 0, training stops
+    # after `patience` epochs and the untrained network is kept
+    cfg = train_config(world, tmp_path / "es", lr=0.05, epochs=6, patience=2)
+    cfg = cfg.override({"tuples.n_ref_per_epoch": 6, "tuples.n_query_per_epoch": 6})
+    lines = []
+    path = fit(cfg, show_progress=False, log=lines.append)
+    hist = json.loads((path.parent / "train_log.json").read_text())["history"]
+    assert len(hist) == 3 and any("early stop" in s for s in lines)
+    assert json.loads(torch.load(path, weights_only=True)["config"])["epoch"] == 0
+
+
+def test_day_night_bins_from_condition_names():
+    bins = resolve_bins("day-night", ["day_left", "day_right", "night_right"])
+    assert bins.to_dict() == {"day": ["day_left", "day_right"], "night": ["night_right"]}
+    rc = resolve_bins("day-night", ["overcast-reference", "night", "night-rain", "dusk"])
+    assert rc.members("night") == ("night", "night-rain") and rc.bin_of("dusk") == "day"
+    with pytest.raises(Exception, match="day-night"):
+        resolve_bins("day-night", ["summer", "winter"])

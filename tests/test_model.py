@@ -142,3 +142,20 @@ def test_frozen_batchnorm_keeps_statistics_in_training() -> None:
     assert torch.equal(bn.running_mean, before)
     conv = model.shared.block3._conv_head
     assert conv.weight.requires_grad
+
+
+def test_specific_batchnorm_affine_trains_while_statistics_stay_frozen() -> None:
+    model = freeze_batchnorm(build_model("efficientnet_lite0", 1, BINS), train_specific_affine=True)
+    model.train()
+    spec = [m for m in model.specific.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    shared = [m for m in model.shared.modules() if isinstance(m, torch.nn.BatchNorm2d)]
+    assert spec and shared
+    assert all(m.weight.requires_grad and m.bias.requires_grad and not m.training for m in spec)
+    assert not any(m.weight.requires_grad for m in shared)
+    before = [m.running_var.clone() for m in spec]
+    weights = [m.weight.detach().clone() for m in spec]
+    opt = torch.optim.SGD([p for p in model.parameters() if p.requires_grad], lr=0.1)
+    model(torch.rand(2, 3, 64, 64), torch.tensor([0, 1])).sum().backward()
+    opt.step()
+    assert all(torch.equal(m.running_var, b) for m, b in zip(spec, before, strict=True))
+    assert any(not torch.equal(m.weight, w) for m, w in zip(spec, weights, strict=True))

@@ -23,6 +23,20 @@ def test_nordland_real():
     assert all(d.place == q.place and d.path.name == q.path.name for d, q in pairs)
 
 
+def test_gardens_point_layout_as_shipped():
+    """Three traversals in condition folders (day_left, day_right, night_right): place-aligned."""
+    root = data_dir("gardens-point-100-199")
+    ds = open_dataset(root, place_tolerance=2)
+    assert {r.condition for r in ds.database} == {"day_left"}
+    assert {r.condition for r in ds.queries} == {"day_right", "night_right"}
+    assert len(ds.database) == 100 and len(ds.queries) == 200 and ds.place_tolerance == 2
+    by = {(r.condition, r.path.name): r.place for r in ds.all_records()}
+    assert by[("night_right", "Image100.jpg")] == by[("day_left", "Image100.jpg")] == 0
+    assert by[("day_right", "Image199.jpg")] == 99
+    val = open_dataset(root, places=(70, 100))  # places 170..199
+    assert {r.path.name for r in val.database} == {f"Image{i}.jpg" for i in range(170, 200)}
+
+
 def test_nordland_options():
     root = data_dir("nordland-64x32")
     ds = load_nordland(

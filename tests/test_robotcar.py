@@ -143,13 +143,19 @@ def test_dataset_from_a_spec_root(root):
     assert db[f"overcast-reference/rear/{REF_TS[1]}.jpg"].points == frozenset({1})
     assert db[f"overcast-reference/right/{REF_TS[2]}.jpg"].points == frozenset({2})
     assert rec.submission_name == f"rear/{REF_TS[0]}.jpg"
-    # queries: 9 conditions x 2 timestamps x 3 cameras; poses only for the train names
+    # queries: 9 conditions x 2 timestamps x 3 cameras; poses for the train timestamps, the
+    # rear one from the list, left and right through the extrinsics
     assert len(ds.queries) == 54
     assert Counter(q.condition for q in ds.queries) == {c: 6 for c in SPEC_COUNTS}
-    with_pose = [q for q in ds.queries if q.pose is not None]
-    assert sorted(q.name for q in with_pose) == sorted(f"{c}/rear/{t[0]}.jpg" for c, t in picked.items())
-    np.testing.assert_allclose(with_pose[0].pose.center, [10, -5, 2])
-    np.testing.assert_allclose(with_pose[0].pose.t, [-10, 5, -2])
+    with_pose = {q.name: q.pose for q in ds.queries if q.pose is not None}
+    want = {f"{c}/{cam}/{t[0]}.jpg" for c, t in picked.items() for cam in ("left", "rear", "right")}
+    assert set(with_pose) == want
+    night_rear = with_pose[f"night/rear/{picked['night'][0]}.jpg"]
+    np.testing.assert_allclose(night_rear.center, [10, -5, 2])
+    np.testing.assert_allclose(night_rear.t, [-10, 5, -2])
+    # all three extrinsics are the same rig matrix here, so every camera of a timestamp has its pose
+    left = with_pose[f"night/left/{picked['night'][0]}.jpg"]
+    np.testing.assert_allclose(left.cam_to_world(), night_rear.cam_to_world(), atol=1e-9)
     only_rear = open_dataset(root, cameras=["rear"], with_points=False)
     assert len(only_rear.database) == 3 and len(only_rear.queries) == 18
     assert all(r.points is None for r in only_rear.database)
@@ -172,7 +178,7 @@ def test_png_train_names_and_pose_convention(root):
     lines = (root / "robotcar_v2_train.txt").read_text().replace(".jpg", ".png")
     (root / "robotcar_v2_train.txt").write_text(lines)
     ds = open_dataset(root)
-    assert sum(q.pose is not None for q in ds.queries) == 9
+    assert sum(q.pose is not None for q in ds.queries) == 27  # 9 rear + their left and right
     assert all(q.name.endswith(".jpg") for q in ds.queries)
 
 

@@ -16,8 +16,16 @@ from nightloc.runtime.conditions import NIGHT_CONDITIONS, REFERENCE_CONDITION, R
 from nightloc.runtime.io_utils import sha256_file
 from nightloc.runtime.readers import open_dataset
 from nightloc.runtime.readers.nvm import read_nvm
-from nightloc.runtime.readers.robotcar import read_calibration, read_query_locations
-from nightloc.runtime.synth import QUERY_CONDITIONS, SynthConfig, cli, synthesize
+from nightloc.runtime.readers.robotcar import read_calibration, read_query_locations, rig_poses
+from nightloc.runtime.synth import (
+    CAMERAS,
+    QUERY_CONDITIONS,
+    SynthConfig,
+    build_world,
+    cli,
+    make_frames,
+    synthesize,
+)
 
 
 @pytest.fixture(scope="module")
@@ -65,9 +73,10 @@ def test_reads_back_through_the_robotcar_reader(world):
     assert len(ds.queries) == 27 * cfg.n_queries
     assert Counter(q.condition for q in ds.queries) == {c: 3 * cfg.n_queries for c in QUERY_CONDITIONS}
     posed = [q for q in ds.queries if q.pose is not None]
-    assert len(posed) == 9 * cfg.n_queries // 2 and all(q.camera == "rear" for q in posed)
+    # rear poses from robotcar_v2_train.txt, left and right ones through the rig
+    assert Counter(q.camera for q in posed) == {c: 9 * cfg.n_queries // 2 for c in ("left", "rear", "right")}
     full = open_dataset(world, test_poses=True)
-    assert sum(q.pose is not None for q in full.queries) == 9 * cfg.n_queries
+    assert sum(q.pose is not None for q in full.queries) == 3 * 9 * cfg.n_queries
     raw = [c.raw_name for c in read_nvm(world / "3D-models/all-merged/all.nvm", with_points=False).cameras]
     assert all(re.fullmatch(r"\./overcast-reference/(left|rear|right)/\d{16}\.png", n) for n in raw)
     # every query has a reference image of its camera within a few metres (it can be localized)
@@ -75,6 +84,26 @@ def test_reads_back_through_the_robotcar_reader(world):
     for q in full.queries:
         if q.pose is not None:
             assert np.linalg.norm(db - q.pose.center, axis=1).min() < cfg.spacing
+
+
+def test_derived_left_right_poses_equal_the_renderers(world):
+    cfg = SynthConfig.quick()
+    frames = make_frames(cfg, build_world(cfg))
+    truth = {f"{f.condition}/{cam}/{f.ts}.jpg": f.cam_to_world(cam) for f in frames for cam in CAMERAS}
+    ds = open_dataset(world, test_poses=True)
+    side = [q for q in ds.queries if q.camera != "rear"]
+    assert len(side) == 2 * 9 * cfg.n_queries and all(q.pose is not None for q in side)
+    for q in side:
+        T = truth[q.name]
+        np.testing.assert_allclose(q.pose.cam_to_world(), T, atol=1e-6)
+    # the same rig maps the reference model's rear cameras onto its left and right ones
+    db = {r.name: r.pose for r in ds.database}
+    rig = {cam: E for cam, (_, E) in read_calibration(world).items()}
+    rear = {n: p for n, p in db.items() if "/rear/" in n}
+    derived = rig_poses(rear, rig, set(db))
+    assert len(derived) == 2 * len(rear)
+    for n, p in derived.items():
+        np.testing.assert_allclose(p.cam_to_world(), db[n].cam_to_world(), atol=1e-4)
 
 
 def test_nearby_poses_share_more_points_than_far_ones(world):

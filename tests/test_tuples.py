@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 from pathlib import Path
 
 import numpy as np
@@ -75,11 +76,28 @@ def test_relaxed_inlier_positives_follow_covisibility():
     pos = set(miner.positives[i].tolist())
     # overlap with a camera s metres ahead is (20 - s) / 20 of the points: > 0.6 iff s < 8 m
     expected = {j for j in range(len(refs)) if j != i and abs(j - i) * STEP < 8.0}
-    assert pos == expected
-    for j in pos:
+    assert {j for j in pos if j < len(refs)} == expected
+    for j in expected:
         ratio = len(refs[i].points & refs[j].points) / len(refs[i].points)
         assert ratio > 0.6
     assert i not in pos
+    # mixed-condition positives: the query images posed near the reference anchor join them
+    near = {j for j in range(len(refs), len(miner.records)) if _pose_close(miner.records[j], refs[i])}
+    assert near and {j for j in pos if j >= len(refs)} == near
+    assert set(miner.positive_groups[i]) == {"overcast-reference"} | {
+        miner.records[j].condition for j in near
+    }
+    # the recipe before issue 10: references only
+    old = TupleMiner(refs, queries, TupleConfig(mixed_positives=False))
+    assert set(old.positives[i].tolist()) == expected
+
+
+def _pose_close(a: ImageRecord, b: ImageRecord, max_m: float = 8.0, max_deg: float = 10.0) -> bool:
+    if a.pose is None or b.pose is None:
+        return False
+    dist = np.linalg.norm(a.pose.center - b.pose.center)
+    ang = np.degrees(np.arccos(np.clip((np.trace(a.pose.R.T @ b.pose.R) - 1) / 2, -1, 1)))
+    return bool(dist < max_m and ang < max_deg)
 
 
 def test_pose_positives_for_query_images():
@@ -93,16 +111,36 @@ def test_pose_positives_for_query_images():
             assert i not in miner.positives
             continue
         got = set(miner.positives.get(i, np.zeros(0)).tolist())
-        want = set()
-        for j, r in enumerate(refs):
-            dist = np.linalg.norm(r.pose.center - q.pose.center)
-            ang = np.degrees(np.arccos(np.clip((np.trace(r.pose.R.T @ q.pose.R) - 1) / 2, -1, 1)))
-            if dist < cfg.pos_max_m and ang < cfg.pos_max_deg:
-                want.add(j)
+        want = {j for j, r in enumerate(miner.records) if j != i and _pose_close(r, q)}
         assert got == want
-        assert all(j < len(refs) for j in got)  # positives come from the reference images
         n_checked += bool(want)
+        # positives of every condition that has them (night anchors: night and dawn ones too)
+        conds = {miner.records[j].condition for j in want}
+        assert set(miner.positive_groups.get(i, {})) == conds
     assert n_checked > 10
+    night = [len(refs) + k for k, q in enumerate(queries) if q.condition == "night" and q.pose is not None]
+    assert any("night" in miner.positive_groups.get(i, {}) for i in night)
+    assert any("dawn" in miner.positive_groups.get(i, {}) for i in night)
+
+
+def test_positives_are_sampled_equally_per_condition():
+    refs, queries = route_world()
+    miner = TupleMiner(refs, queries, TupleConfig(n_pos=4))
+    rng = np.random.default_rng(0)
+    checked = 0
+    for a, groups in miner.positive_groups.items():
+        if len(groups) < 2 or sum(len(g) for g in groups.values()) < 4:
+            continue
+        pos = miner.sample_positives(a, rng)
+        assert len(pos) == 4 and len(set(pos)) == 4
+        per = {c: sum(miner.records[j].condition == c for j in pos) for c in groups}
+        # one from each condition in turn: counts differ by at most one unless a group ran out
+        for c, n in per.items():
+            assert n == min(len(groups[c]), max(per.values())) or n >= max(per.values()) - 1
+        if all(len(g) >= 2 for g in groups.values()) and len(groups) == 2:
+            assert sorted(per.values()) == [2, 2]
+        checked += 1
+    assert checked > 10
 
 
 def test_rotated_query_has_no_pose_positive():
@@ -132,6 +170,13 @@ def test_epoch_sampling_caps_and_balances_conditions():
         assert len(set(v)) == len(v)
     # deterministic for a seed, different for another
     assert miner.sample_anchors(np.random.default_rng(0)) == anchors
+    # shuffled: consecutive anchors mix conditions instead of running one condition after another
+    qpos = [k for k, a in enumerate(anchors) if a >= len(refs)]
+    assert len(anchors) / 4 < np.mean(qpos) < 3 * len(anchors) / 4  # not all at the end
+    bal = TupleMiner(refs, queries, TupleConfig(n_ref_per_epoch=15, n_query_per_epoch=45))
+    conds = [bal.records[a].condition for a in bal.sample_anchors(np.random.default_rng(0))]
+    runs = [len(list(g)) for _, g in itertools.groupby(conds)]
+    assert len(conds) > 30 and max(runs) <= 5 and len(runs) > len(conds) / 2
     cfg2 = TupleConfig(n_ref_per_epoch=10, n_query_per_epoch=0)
     m2 = TupleMiner(refs, queries, cfg2)
     a1, a2 = m2.sample_anchors(np.random.default_rng(0)), m2.sample_anchors(np.random.default_rng(1))
@@ -166,6 +211,53 @@ def test_hard_negatives_are_valid_hardest_and_one_per_place():
     rneg = miner.random_negatives(anchor, 4, rng)
     assert len(rneg) == 4
     assert all(miner.far_mask(anchor, np.array(rneg)))
+
+
+def test_query_negatives_share_no_point_with_its_positives():
+    refs, queries = route_world()
+    cfg = TupleConfig(neg_min_m=10.0)
+    miner = TupleMiner(refs, queries, cfg)
+    q = next(
+        i
+        for i, g in miner.positive_groups.items()
+        if i >= len(refs) and len(g.get("overcast-reference", [])) >= 3
+    )
+    pos_points = set().union(*(miner.records[j].points or frozenset() for j in miner.positives[q]))
+    ok = miner.far_mask(q, np.arange(len(refs)))
+    far = (
+        np.linalg.norm(np.array([r.pose.center for r in refs]) - miner.records[q].pose.center, axis=1) > 10.0
+    )
+    overlapping = [j for j in range(len(refs)) if far[j] and refs[j].points & pos_points]
+    assert overlapping  # far enough by distance alone, yet they see what the positives see
+    assert not ok[overlapping].any()
+    assert all(not (refs[j].points & pos_points) for j in np.flatnonzero(ok))
+    assert ok.sum() > 20
+
+
+def test_whitening_pairs_are_balanced_across_conditions():
+    refs, queries = route_world()
+    miner = TupleMiner(refs, queries, TupleConfig())
+    pairs = miner.pairs(np.random.default_rng(0), 40)
+    assert len(pairs) == 40 and len(set(pairs)) == 40
+    for a, p in pairs:
+        assert p in set(miner.positives[a].tolist())
+    anchor_conds = [miner.records[a].condition for a, _ in pairs]
+    counts = {c: anchor_conds.count(c) for c in set(anchor_conds)}
+    avail = {c: sum(miner.records[a].condition == c for a in miner.positives) for c in counts}
+    assert set(counts) == {"overcast-reference", "night", "dawn", "snow"}
+    for c, n in counts.items():  # equal shares, capped by what a condition has
+        assert n >= min(avail[c], 40 // 4) - 1
+    assert counts["overcast-reference"] < 0.5 * len(pairs)  # not mostly day-day
+    # more pairs than anchors: several per anchor (nearly every anchor gives one), no pair twice
+    many = miner.pairs(np.random.default_rng(0), 10 * len(miner.positives))
+    keys = {(min(a, b), max(a, b)) for a, b in many}
+    assert len(keys) == len(many) > 2 * len(miner.positives)
+    per_anchor = np.bincount([a for a, _ in many], minlength=len(miner.records))
+    assert np.mean(per_anchor[list(miner.positives)] >= 1) > 0.9
+    none = miner.pairs(np.random.default_rng(0), 40, exclude_conditions=["night"])
+    assert all(
+        miner.records[a].condition != "night" and miner.records[p].condition != "night" for a, p in none
+    )
 
 
 def test_tuples_fall_back_to_random_negatives_without_descriptors():
@@ -219,10 +311,11 @@ def test_nordland_place_positives_and_negatives():
     assert miner.mode == "place" and miner.tolerance == 1
     i = 100  # a summer image
     rec = miner.records[i]
-    pos = miner.positives[i]
-    assert len(pos) == 3  # winter images of places p-1, p, p+1
-    assert all(miner.records[j].condition != rec.condition for j in pos)
-    assert sorted(abs(miner.records[j].place - rec.place) for j in pos) == [0, 1, 1]
+    groups = miner.positive_groups[i]
+    # winter images of places p-1, p, p+1 and the summer neighbours p-1, p+1
+    assert sorted(abs(miner.records[j].place - rec.place) for j in groups["winter"]) == [0, 1, 1]
+    assert sorted(abs(miner.records[j].place - rec.place) for j in groups["summer"]) == [1, 1]
+    assert i not in miner.positives[i]
     rng = np.random.default_rng(0)
     neg = miner.random_negatives(i, 4, rng)
     places = np.array([miner.records[j].place for j in neg])

@@ -106,3 +106,24 @@ def test_bad_inputs():
     w = learn_whitening(X, np.arange(10), np.arange(10) + 10)
     with pytest.raises(ValueError, match="does not match"):
         apply_whitening(np.ones((2, 9), np.float32), w)
+
+
+def test_ledoit_wolf_shrinkage_vanishes_with_many_pairs_and_rescues_few():
+    D = 96
+    X, pid = world(3000, D=D, seed=5)
+    many = learn_whitening(X, np.arange(3000), np.arange(3000) + 3000, shrinkage="auto")
+    assert many["shrinkage"] < 0.05  # plenty of pairs: close to the exact Lw
+    exact = learn_whitening(X, np.arange(3000), np.arange(3000) + 3000, shrinkage=0.0)
+    Xt, pt = world(300, D=D, seed=6)
+    r_auto, r_exact = (
+        recall1(apply_whitening(Xt, many), pt, 300),
+        recall1(apply_whitening(Xt, exact), pt, 300),
+    )
+    assert abs(r_auto - r_exact) < 0.03
+    # fewer pairs than dimensions: a large intensity, still better than no whitening
+    q, p = np.arange(40), np.arange(40) + 3000
+    few = learn_whitening(X, q, p, shrinkage="auto")
+    assert 0.2 < few["shrinkage"] <= 1.0
+    assert recall1(apply_whitening(Xt, few), pt, 300) > recall1(Xt, pt, 300)
+    with pytest.raises(ValueError, match="auto"):
+        learn_whitening(X, q, p, shrinkage="lots")

@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.cli_common import friendly_errors
+from nightloc.runtime.cli_common import friendly_errors, parse_scales
 from nightloc.runtime.conditions import load_bins
 
 from .backbones import ARCHS
@@ -24,17 +24,6 @@ n_specific_option = click.option(
     show_default=True,
     help="number of condition-specific blocks N_S (0 = condition-agnostic)",
 )
-
-
-def parse_scales(text: str) -> list[float]:
-    """``"1,0.7071,0.5"`` -> ``[1.0, 0.7071, 0.5]`` (positive numbers)."""
-    try:
-        scales = [float(s) for s in text.split(",") if s.strip()]
-    except ValueError:
-        raise click.BadParameter(f"{text!r}: expected comma-separated numbers such as 1,0.7071,0.5") from None
-    if not scales or any(s <= 0 for s in scales):
-        raise click.BadParameter(f"{text!r}: scales must be positive")
-    return scales
 
 
 @click.group()

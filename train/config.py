@@ -8,6 +8,11 @@ val_fraction = 0.1
 [model]
 arch = "efficientnet_lite0"
 n_specific = 1
+max_side = 362          # training images
+
+[test]                  # the deployed descriptor, written into the checkpoint
+max_side = 1024
+scales = [1.0, 0.7071, 0.5]
 
 [optim]
 epochs = 30
@@ -57,15 +62,31 @@ class ModelConfig:
     #: number of condition-specific blocks N_S (0..4)
     n_specific: int = 1
     #: "auto" (the paper's table when it covers the data, else one bin per condition),
-    #: "paper", "single", "conditions" (one bin per condition) or a TOML bin file
+    #: "paper", "single", "conditions" (one bin per condition), "day-night" (conditions
+    #: named *night* in a ``night`` bin, the rest in ``day``) or a TOML bin file
     bins: str = "auto"
-    #: True: ImageNet weights (EfficientNet) / random init (ResNet-50); False: random;
-    #: a path: a local weights file for the backbone
+    #: True: the offline ImageNet weights (EfficientNet-Lite0 only; resnet50 needs ``weights``);
+    #: False: random init (a path here is read like ``weights``)
     pretrained: bool | str = True
-    #: longest image side at scale 1, used for training images and descriptors
+    #: a local backbone weights file (torchvision resnet50 / efficientnet-lite0 package layout)
+    weights: str = ""
+    #: longest image side of the training images (the deployed size is ``[test] max_side``)
     max_side: int = 362
-    #: scales of the multi-scale descriptor (relative to max_side)
+
+
+@dataclass
+class RecipeConfig:
+    """The deployed descriptor ("test recipe"): stored in the checkpoint, read by nightloc-export,
+    used for validation and for learning the whitening."""
+
+    #: longest image side at scale 1 (the paper: 1024)
+    max_side: int = 1024
+    #: scales of the multi-scale descriptor, relative to ``max_side``, combined by a power mean
     scales: list[float] = field(default_factory=lambda: [1.0, 0.7071, 0.5])
+    #: validate every epoch at this longest side instead of ``max_side`` (None: ``max_side``);
+    #: the scales and whitening stay those of the deployed recipe. Lower it when validation
+    #: at the deployed size costs too much on a CPU.
+    val_max_side: int | None = None
 
 
 @dataclass
@@ -74,6 +95,10 @@ class TupleConfig:
 
     n_pos: int = 8
     n_neg: int = 8
+    #: positives from every condition that has them, the same number per condition (the
+    #: paper's P_q^j); False: query anchors get reference positives only, references
+    #: reference positives only (the recipe before issue 10)
+    mixed_positives: bool = True
     #: relaxed-inlier ratio |P_i & P_j| / |P_i| above which two reference images are positives
     pos_covis: float = 0.6
     #: pose positives: rotation below this (degrees) ...
@@ -84,9 +109,10 @@ class TupleConfig:
     n_ref_per_epoch: int = 2000
     #: query-condition anchors per epoch, sampled equally per condition (capped)
     n_query_per_epoch: int = 2000
-    #: images embedded each epoch to mine hard negatives from
-    neg_pool_size: int = 4000
-    #: negatives are at least this far from the anchor (metres) and share no 3D point
+    #: images embedded each epoch to mine hard negatives from (cirtorch: 20,000; capped by the data)
+    neg_pool_size: int = 20000
+    #: negatives are at least this far from the anchor (metres) and share no 3D point with
+    #: the anchor or any of its positives (no visual overlap)
     neg_min_m: float = 25.0
     #: at most one negative per place: negatives closer than this to each other are one place
     neg_place_m: float = 25.0
@@ -117,19 +143,51 @@ class OptimConfig:
     threads: int = 2
     #: images per forward pass when embedding the negative pool / validation set
     eval_batch: int = 32
+    #: the GeM p has its own parameter group: lr x this, no weight decay (cirtorch: 10)
+    gem_lr_mult: float = 10.0
+    #: BatchNorm running statistics stay frozen; True: the affine weight and bias of the
+    #: BatchNorms in the condition-specific copies train (the shared ones stay fixed)
+    train_bn_affine: bool = True
+    #: the final model: "best" = the epoch with the highest validation R@1 (the last one
+    #: without validation), "last" = the last epoch
+    keep: str = "best"
+    #: stop after this many epochs without a better validation R@1 (0: run every epoch)
+    patience: int = 0
 
 
 @dataclass
 class WhiteningConfig:
-    """Learned discriminative whitening, fitted after training on positive pairs."""
+    """Learned discriminative whitening (Radenovic et al.), fitted on positive pairs."""
 
     enable: bool = True
     #: output dimension (None: keep all)
     dim: int | None = None
-    #: covariance shrinkage towards its mean eigenvalue, 0..1
-    shrinkage: float = 0.1
-    #: positive pairs used to fit it (at most)
+    #: covariance shrinkage towards its mean eigenvalue: 0..1 (0: the exact Lw of Radenovic
+    #: et al. / cirtorch whitenlearn) or "auto" (Ledoit-Wolf: ~0 with many more pairs than
+    #: dimensions, more with few pairs; see the README for the measurement behind the default)
+    shrinkage: float | str = "auto"
+    #: positive pairs used to fit it (at most), drawn equally per condition pair
     n_pairs: int = 5000
+    #: fraction of the training places held out of the tuples to give the whitening pairs,
+    #: used only when the held-out part has at least ``holdout_min_pairs`` anchors with a
+    #: positive (otherwise the pairs come from the training images)
+    holdout: float = 0.1
+    holdout_min_pairs: int = 2000
+
+
+@dataclass
+class AugmentConfig:
+    """Synthetic night: day training images darkened, noised, blurred, tinted and lit by lamps
+    join the night bin (``train/augment.py``)."""
+
+    #: "auto": on when the night bin has fewer than ``auto_below`` training images; "on"; "off"
+    synthetic_night: str = "auto"
+    auto_below: int = 1000
+    #: fraction of the day training images that get a synthetic night twin
+    fraction: float = 1.0
+    #: the bin the twins join ("": the bin named night, else the bin holding a condition
+    #: named night, else the one bin whose name contains "night")
+    night_bin: str = ""
 
 
 @dataclass
@@ -145,9 +203,11 @@ class OutputConfig:
 class TrainConfig:
     data: DataConfig = field(default_factory=DataConfig)
     model: ModelConfig = field(default_factory=ModelConfig)
+    test: RecipeConfig = field(default_factory=RecipeConfig)
     tuples: TupleConfig = field(default_factory=TupleConfig)
     optim: OptimConfig = field(default_factory=OptimConfig)
     whitening: WhiteningConfig = field(default_factory=WhiteningConfig)
+    augment: AugmentConfig = field(default_factory=AugmentConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     # -- (de)serialisation -----------------------------------------------------------------
@@ -178,9 +238,14 @@ class TrainConfig:
             (self.data.val_split in ("tail", "random"), "data.val_split must be 'tail' or 'random'"),
             (0 <= self.model.n_specific <= 4, "model.n_specific must be 0..4"),
             (self.model.max_side >= 16, "model.max_side must be >= 16"),
+            (self.test.max_side >= 16, "test.max_side must be >= 16"),
             (
-                len(self.model.scales) > 0 and all(s > 0 for s in self.model.scales),
-                "model.scales must be positive numbers",
+                len(self.test.scales) > 0 and all(s > 0 for s in self.test.scales),
+                "test.scales must be positive numbers",
+            ),
+            (
+                self.test.val_max_side is None or self.test.val_max_side >= 16,
+                "test.val_max_side must be >= 16",
             ),
             (self.tuples.n_pos >= 1 and self.tuples.n_neg >= 1, "tuples.n_pos/n_neg must be >= 1"),
             (0.0 < self.tuples.pos_covis <= 1.0, "tuples.pos_covis must be in (0, 1]"),
@@ -189,13 +254,40 @@ class TrainConfig:
             (self.optim.batch_tuples >= 1, "optim.batch_tuples must be >= 1"),
             (self.optim.margin > 0, "optim.margin must be > 0"),
             (self.optim.threads >= 1, "optim.threads must be >= 1"),
+            (self.optim.gem_lr_mult > 0, "optim.gem_lr_mult must be > 0"),
+            (self.optim.keep in ("best", "last"), "optim.keep must be 'best' or 'last'"),
+            (self.optim.patience >= 0, "optim.patience must be >= 0"),
             (self.whitening.dim is None or self.whitening.dim >= 1, "whitening.dim must be >= 1"),
-            (0.0 <= self.whitening.shrinkage <= 1.0, "whitening.shrinkage must be in [0, 1]"),
+            (0.0 <= self.whitening.holdout < 1.0, "whitening.holdout must be in [0, 1)"),
+            (
+                self.augment.synthetic_night in ("auto", "on", "off"),
+                "augment.synthetic_night must be 'auto', 'on' or 'off'",
+            ),
+            (0.0 < self.augment.fraction <= 1.0, "augment.fraction must be in (0, 1]"),
+            (
+                self.whitening.shrinkage == "auto"
+                or (not isinstance(self.whitening.shrinkage, str) and 0.0 <= self.whitening.shrinkage <= 1.0),
+                "whitening.shrinkage must be in [0, 1] or 'auto'",
+            ),
             (bool(self.output.name), "output.name must not be empty"),
         ]
         for ok, msg in checks:
             if not ok:
                 raise FormatError(source, msg)
+        m = self.model
+        if m.arch == "resnet50" and m.pretrained is True and not m.weights:
+            raise FormatError(
+                source,
+                "model.arch = 'resnet50' has no offline ImageNet weights: set [model] weights = \"PATH\" "
+                "(a torchvision resnet50 state_dict) or pretrained = false to train from random init",
+            )
+
+    @property
+    def backbone_weights(self) -> bool | str:
+        """What ``build_model(pretrained=...)`` gets: a weights path, True (offline ImageNet) or False."""
+        if self.model.weights:
+            return self.model.weights
+        return self.model.pretrained
 
     @classmethod
     def from_toml(cls, path: str | os.PathLike) -> TrainConfig:
@@ -246,6 +338,7 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "bool": (bool,),
     "list[float]": (list,),
     "bool | str": (bool, str),
+    "float | str": (int, float, str),
     "int | None": (int, type(None)),
 }
 
@@ -267,7 +360,7 @@ def _section(cls: type, values: Any, where: str, source: object) -> Any:
             v = [float(x) for x in v] if not bad else v
         if bad:
             raise FormatError(source, f"{where} {k} = {v!r}: expected {tname}")
-        if tname == "float":
+        if tname in ("float", "float | str") and not isinstance(v, str):
             v = float(v)
         out[k] = v
     return cls(**out)

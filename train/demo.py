@@ -26,6 +26,9 @@ val_fraction = 0.0  # the held-out test split (robotcar_v2_test.txt) is what the
 arch = "efficientnet_lite0"
 n_specific = {n_specific}
 max_side = {max_side}
+
+[test]  # the synthetic world is rendered at {max_side} px: deploy at that size
+max_side = {max_side}
 scales = [1.0, 0.7071]
 
 [tuples]

@@ -12,7 +12,7 @@ from __future__ import annotations
 import contextlib
 import sys
 from collections import OrderedDict, defaultdict
-from collections.abc import Iterator, Sequence
+from collections.abc import Callable, Iterator, Sequence
 from dataclasses import dataclass, field
 
 import click
@@ -133,13 +133,15 @@ def extract_descriptors(
     batch_size: int = 32,
     bin_name: str | None = None,
     loader: ImageLoader | None = None,
+    bin_of: Callable[[ImageRecord], int] | None = None,
     strict: bool = False,
     show_progress: bool = True,
     label: str = "descriptors",
 ) -> Extracted:
     """Multi-scale descriptors of ``records`` in eval mode without gradients.
 
-    Each record runs through the branch of its condition's bin (or ``bin_name`` for all);
+    Each record runs through the branch of its condition's bin (or ``bin_name`` for all, or
+    the bin position ``bin_of(record)`` gives);
     the per-scale GeM + L2 descriptors are combined by a power mean with the model's GeM
     p. Unreadable images are reported on stderr and skipped (``strict``: raised).
     """
@@ -167,7 +169,10 @@ def extract_descriptors(
                         click.echo(f"Warning: skipped {e}", err=True)
                 ok = [i for i in chunk if i in imgs]
                 if ok:
-                    bidx = [bins.index_of(bin_name or records[i].condition) for i in ok]
+                    if bin_of is not None:
+                        bidx = [bin_of(records[i]) for i in ok]
+                    else:
+                        bidx = [bins.index_of(bin_name or records[i].condition) for i in ok]
                     per_scale = [
                         forward_images(model, [imgs[i][s] for i in ok], bidx, device).float().cpu().numpy()
                         for s in range(len(sides))

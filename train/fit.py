@@ -1,14 +1,24 @@
 """``nightloc-train fit``: siamese contrastive training of a condition-expert network.
 
 One epoch (cirtorch / the paper): resample ``n_ref_per_epoch`` reference anchors and query
-anchors equally per condition, each with up to ``n_pos`` positives; embed the anchors and a
-fresh negative pool in eval mode and mine ``n_neg`` hard negatives per anchor (one per
-place); then train on the tuples with the contrastive loss, Adam and frozen BatchNorm, one
-optimiser step per ``batch_tuples`` tuples; decay the learning rate exponentially.
-Every epoch writes ``last.pt`` (a checkpoint) and ``train_state.pt`` (model, optimiser and
-scheduler state, for ``--resume``); randomness is drawn from ``(seed, epoch)``, so a resumed
-run continues exactly as an uninterrupted one. After the last epoch learned whitening is
-fitted on multi-scale descriptors of positive pairs and stored in the final checkpoint.
+anchors equally per condition, each with up to ``n_pos`` positives drawn equally from every
+condition that has them; embed the anchors and a fresh negative pool in eval mode and mine
+``n_neg`` hard negatives per anchor (one per place, no visual overlap); then train on the
+tuples in a shuffled order with the contrastive loss, Adam (GeM p in its own group: 10x lr,
+no weight decay) and frozen BatchNorm statistics, one optimiser step per ``batch_tuples``
+tuples; decay the learning rate exponentially.
+
+Validation measures the descriptor that is deployed: the ``[test]`` recipe (multi-scale,
+``test.val_max_side`` or ``test.max_side``) with whitening learned on training pairs by the
+same code as the final whitening. ``optim.keep = "best"`` keeps the epoch with the best
+validation R@1 (epoch 0, the untrained network, included), ``optim.patience`` stops early.
+
+Every epoch writes ``last.pt`` (a checkpoint), ``best.pt`` when validation improved, and
+``train_state.pt`` (model, optimiser and scheduler state, for ``--resume``); randomness is
+drawn from ``(seed, epoch)``, so a resumed run continues exactly as an uninterrupted one.
+After the last epoch learned whitening is fitted on multi-scale descriptors of positive
+pairs (balanced across conditions, from held-out places where the data allows) at the test
+recipe and stored in the final checkpoint, with the test recipe as its descriptor config.
 """
 
 from __future__ import annotations
@@ -17,6 +27,7 @@ import io
 import json
 import math
 import time
+from collections import Counter
 from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
@@ -31,16 +42,18 @@ from nightloc.runtime.errors import FormatError, ImageError, NightlocError, Unkn
 from nightloc.runtime.io_utils import atomic_open, write_json_atomic
 from nightloc.runtime.records import Dataset, ImageRecord
 
-from .checkpoint import save_checkpoint
+from .augment import SYNTHETIC_NIGHT, AugmentingLoader, find_night_bin, night_twins
+from .checkpoint import load_checkpoint, save_checkpoint
 from .config import TrainConfig, load_config
 from .extract import ImageLoader, extract_descriptors, forward_images, progress
 from .loss import contrastive_loss, pair_distances
 from .model import ConditionExpertNet, build_model, freeze_batchnorm
 from .tuples import TrainTuple, TupleMiner, recall_at_k, retrieval_ground_truth, split_dataset
-from .whitening import learn_whitening
+from .whitening import apply_whitening, learn_whitening
 
 STATE_NAME = "train_state.pt"
 LAST_NAME = "last.pt"
+BEST_NAME = "best.pt"
 LOG_NAME = "train_log.json"
 STATE_FORMAT = "nightloc-train-state"
 #: config keys that may change between a run and its --resume
@@ -51,6 +64,7 @@ RESUMABLE = {
     "optim.eval_batch",
     "data.path",
     "data.cache_mib",
+    "optim.patience",
 }
 
 
@@ -76,6 +90,14 @@ def resolve_bins(spec: str, conditions: Sequence[str]) -> BinTable:
         bins = BinTable.single("all", conds)
     elif spec == "conditions":
         bins = BinTable.from_mapping({c: [c] for c in conds})
+    elif spec == "day-night":
+        night = [c for c in conds if "night" in c.lower()]
+        day = [c for c in conds if c not in night]
+        if not night or not day:
+            raise NightlocError(
+                f"bins = 'day-night' needs conditions named *night* and others; the data has {conds}"
+            )
+        bins = BinTable.from_mapping({"day": day, "night": night})
     else:
         bins = BinTable.from_toml(spec)
     unknown = [c for c in conds if c not in bins.conditions and c not in bins.names]
@@ -104,10 +126,12 @@ def _torch_save_atomic(obj: Any, path: Path) -> None:
 
 
 def _checkpoint_config(cfg: TrainConfig) -> dict[str, Any]:
+    """The checkpoint's descriptor recipe is the deployed one (``[test]``), not the training size."""
     return {
-        "max_side": cfg.model.max_side,
-        "scales": list(cfg.model.scales),
-        "pretrained": cfg.model.pretrained,
+        "max_side": cfg.test.max_side,
+        "scales": list(cfg.test.scales),
+        "train_max_side": cfg.model.max_side,
+        "pretrained": cfg.backbone_weights,
         "train": cfg.to_dict(),
     }
 
@@ -155,20 +179,83 @@ class Trainer:
             dataset, cfg.data.val_fraction, cfg.data.val_split, cfg.optim.seed, gap_m=cfg.tuples.neg_min_m
         )
         self.bins = resolve_bins(cfg.model.bins, [r.condition for r in dataset.all_records()])
-        self.miner = TupleMiner(
-            self.split.train_db, self.split.train_queries, cfg.tuples, dataset.place_tolerance
-        )
-        self.loader = ImageLoader(cfg.data.cache_mib)
+        train_db, train_q = self.split.train_db, self.split.train_queries
+        train_db, train_q, self.white_miner = self._whitening_holdout(train_db, train_q)
+        twins = self._night_twins([*train_db, *train_q])
+        self.miner = TupleMiner(train_db, [*train_q, *twins], cfg.tuples, dataset.place_tolerance)
+        self.loader = AugmentingLoader(ImageLoader(cfg.data.cache_mib), cfg.optim.seed)
         torch.manual_seed(cfg.optim.seed)
-        self.model = build_model(cfg.model.arch, cfg.model.n_specific, self.bins, cfg.model.pretrained)
-        freeze_batchnorm(self.model)
+        self.model = build_model(cfg.model.arch, cfg.model.n_specific, self.bins, cfg.backbone_weights)
+        freeze_batchnorm(self.model, train_specific_affine=cfg.optim.train_bn_affine)
         self.model.to(self.device)
-        params = [p for p in self.model.parameters() if p.requires_grad]
-        self.opt = torch.optim.Adam(params, lr=cfg.optim.lr, weight_decay=cfg.optim.weight_decay)
+        gem = [self.model.gem.p]
+        rest = [p for p in self.model.parameters() if p.requires_grad and p is not self.model.gem.p]
+        self.opt = torch.optim.Adam(
+            [
+                {"params": rest, "lr": cfg.optim.lr, "weight_decay": cfg.optim.weight_decay},
+                {"params": gem, "lr": cfg.optim.lr * cfg.optim.gem_lr_mult, "weight_decay": 0.0},
+            ]
+        )
         self.sched = torch.optim.lr_scheduler.ExponentialLR(self.opt, gamma=math.exp(-cfg.optim.lr_decay))
         self.epoch = 0
         self.history: list[dict[str, Any]] = []
         self._val = self._validation_set()
+
+    # -- data --------------------------------------------------------------------------------------
+    def bin_of(self, record: ImageRecord) -> int:
+        """Branch of a training record (synthetic night twins go to the night bin)."""
+        if record.condition == SYNTHETIC_NIGHT:
+            return self.bins.index_of(self.night_bin or "")
+        return self.bins.index_of(record.condition)
+
+    def _whitening_holdout(
+        self, db: list[ImageRecord], queries: list[ImageRecord]
+    ) -> tuple[list[ImageRecord], list[ImageRecord], TupleMiner | None]:
+        """Hold ``whitening.holdout`` of the places out of the tuples for the whitening pairs,
+        when that part has at least ``whitening.holdout_min_pairs`` anchors with a positive."""
+        wc, cfg = self.cfg.whitening, self.cfg
+        if not wc.enable or wc.holdout <= 0:
+            return db, queries, None
+        part = Dataset("train", self.dataset.root, db, queries, self.dataset.place_tolerance)
+        try:
+            s = split_dataset(part, wc.holdout, cfg.data.val_split, cfg.optim.seed + 1, cfg.tuples.neg_min_m)
+            miner = TupleMiner(s.val_db, s.val_queries, cfg.tuples, self.dataset.place_tolerance)
+        except NightlocError:
+            miner = None
+        n = len(miner.positives) if miner is not None else 0
+        if n < wc.holdout_min_pairs:
+            self.log(
+                f"whitening pairs from the training images: a {wc.holdout:.0%} hold-out would give "
+                f"{n} anchors (< holdout_min_pairs {wc.holdout_min_pairs})"
+            )
+            return db, queries, None
+        self.log(f"whitening pairs from {n} anchors of held-out places ({wc.holdout:.0%}), not trained on")
+        return s.train_db, s.train_queries, miner
+
+    def _night_twins(self, records: list[ImageRecord]) -> list[ImageRecord]:
+        """Synthetic night twins of the day training images, when ``[augment]`` asks for them."""
+        ac = self.cfg.augment
+        self.night_bin = find_night_bin(self.bins, ac.night_bin)
+        if ac.synthetic_night == "off":
+            return []
+        if self.night_bin is None:
+            if ac.synthetic_night == "on":
+                raise NightlocError(
+                    f"augment.synthetic_night = 'on' but no bin is a night bin; {self.bins.describe()} "
+                    "(set augment.night_bin)"
+                )
+            return []
+        n_night = sum(self.bins.bin_of(r.condition) == self.night_bin for r in records)
+        if ac.synthetic_night == "auto" and n_night >= ac.auto_below:
+            self.log(f"synthetic night off: bin {self.night_bin!r} has {n_night} training images")
+            return []
+        rng = np.random.default_rng([self.cfg.optim.seed, 31337])
+        twins = night_twins(records, self.bins, self.night_bin, ac.fraction, rng)
+        self.log(
+            f"synthetic night: {len(twins)} day images get a night twin in bin {self.night_bin!r} "
+            f"(it has {n_night} real training images)"
+        )
+        return twins
 
     # -- validation -------------------------------------------------------------------------
     def _validation_set(self) -> tuple[list[ImageRecord], list[ImageRecord], list[np.ndarray]] | None:
@@ -188,13 +275,17 @@ class Trainer:
         return [s.val_queries[i] for i in pick], s.val_db, [gt[i] for i in pick]
 
     def validate(self) -> dict[str, float] | None:
-        """Recall@1/5 of the validation queries against the validation database (scale 1)."""
+        """Recall@1/5 of the validation queries against the validation database with the deployed
+        descriptor: the test recipe's scales at ``val_max_side`` (or ``max_side``), whitened by
+        a whitening learned now on the training pairs (``raw R@k``: before whitening)."""
         if self._val is None:
             return None
         queries, db, gt = self._val
+        tc = self.cfg.test
+        side = tc.val_max_side or tc.max_side
         kw = dict(
-            max_side=self.cfg.model.max_side,
-            scales=[1.0],
+            max_side=side,
+            scales=tc.scales,
             device=self.device,
             batch_size=self.cfg.optim.eval_batch,
             loader=self.loader,
@@ -204,9 +295,23 @@ class Trainer:
         d = extract_descriptors(self.model, db, label="validation database", **kw)
         if not len(q.index) or not len(d.index):
             return None
-        sims = q.descriptors @ d.descriptors.T
-        ranks = d.index[np.argsort(-sims, axis=1, kind="stable")[:, :5]]
-        return recall_at_k(ranks, [gt[i] for i in q.index], (1, 5))
+        white = self.fit_whitening(side, quiet=True)
+        out: dict[str, float] = {}
+        for tag, w in (("raw ", None), ("", white)):
+            if tag == "" and w is None:
+                continue
+            qd = apply_whitening(q.descriptors, w) if w is not None else q.descriptors
+            dd = apply_whitening(d.descriptors, w) if w is not None else d.descriptors
+            ranks = d.index[np.argsort(-(qd @ dd.T), axis=1, kind="stable")[:, :5]]
+            r = recall_at_k(ranks, [gt[i] for i in q.index], (1, 5))
+            out.update({f"{tag}{k}": v for k, v in r.items() if k != "n"})
+            out["n"] = r["n"]
+        if white is None:
+            out = {k.removeprefix("raw "): v for k, v in out.items()}
+        return out
+
+    def best_epoch(self) -> tuple[int, dict[str, float]] | None:
+        return best_epoch(self.history)
 
     # -- one epoch ----------------------------------------------------------------------------
     def mine(self, rng: np.random.Generator) -> list[TrainTuple]:
@@ -226,6 +331,7 @@ class Trainer:
             loader=self.loader,
             show_progress=self.show,
             label="mining negatives",
+            bin_of=self.bin_of,
         )
         row = {need[k]: j for j, k in enumerate(ex.index)}
         ok = [k for k, a in enumerate(anchors) if a in row]
@@ -257,7 +363,7 @@ class Trainer:
                     click.echo(f"Warning: tuple skipped: {e}", err=True)
                     bar.update(1)
                     continue
-                bidx = [self.bins.index_of(r.condition) for r in recs]
+                bidx = [self.bin_of(r) for r in recs]
                 loss, dp, dn = tuple_loss(
                     self.model, images, bidx, len(t.positives), cfg.optim.margin, self.device
                 )
@@ -284,10 +390,13 @@ class Trainer:
         }
 
     # -- state ------------------------------------------------------------------------------------
-    def save(self) -> None:
+    def save(self, best: bool = False) -> None:
+        """``last.pt``, ``best.pt`` when ``best``, and the resumable ``train_state.pt``."""
         cfg = self.cfg
-        ck_cfg = _checkpoint_config(cfg)
+        ck_cfg = {**_checkpoint_config(cfg), "epoch": self.epoch}
         save_checkpoint(self.out_dir / LAST_NAME, self.model, ck_cfg, None)
+        if best:
+            save_checkpoint(self.out_dir / BEST_NAME, self.model, ck_cfg, None)
         if cfg.output.keep_every_epoch:
             save_checkpoint(self.out_dir / f"epoch_{self.epoch:03d}.pt", self.model, ck_cfg, None)
         state = {
@@ -328,21 +437,24 @@ class Trainer:
         self.history = json.loads(st["history"])
 
     # -- whitening ------------------------------------------------------------------------------
-    def fit_whitening(self) -> dict | None:
-        wc = self.cfg.whitening
+    def fit_whitening(self, max_side: int | None = None, quiet: bool = False) -> dict | None:
+        """Learned whitening on descriptors of the test recipe (at ``max_side`` when given) of
+        positive pairs balanced across conditions (synthetic night twins left out)."""
+        wc, tc = self.cfg.whitening, self.cfg.test
         if not wc.enable:
             return None
         rng = np.random.default_rng([self.cfg.optim.seed, 104729])
-        pairs = self.miner.pairs(rng, wc.n_pairs)
+        miner = self.white_miner or self.miner
+        pairs = miner.pairs(rng, wc.n_pairs, exclude_conditions=[SYNTHETIC_NIGHT])
         images = sorted({i for p in pairs for i in p})
         ex = extract_descriptors(
             self.model,
-            [self.miner.records[i] for i in images],
-            self.cfg.model.max_side,
-            self.cfg.model.scales,
+            [miner.records[i] for i in images],
+            max_side or tc.max_side,
+            tc.scales,
             device=self.device,
             batch_size=self.cfg.optim.eval_batch,
-            loader=ImageLoader(self.cfg.data.cache_mib),
+            loader=self.loader,
             show_progress=self.show,
             label="whitening",
         )
@@ -354,11 +466,25 @@ class Trainer:
         q = np.array([row[a] for a, _ in pairs])
         p = np.array([row[b] for _, b in pairs])
         white = learn_whitening(ex.descriptors, q, p, wc.dim, wc.shrinkage)
-        self.log(
-            f"whitening: {len(pairs)} positive pairs, "
-            f"{ex.descriptors.shape[1]} -> {white['proj'].shape[0]} dims"
-        )
+        if not quiet:
+            kinds = Counter(
+                "-".join(sorted((miner.records[a].condition, miner.records[b].condition))) for a, b in pairs
+            )
+            top = ", ".join(f"{k} {v}" for k, v in kinds.most_common(6))
+            self.log(
+                f"whitening: {len(pairs)} positive pairs ({top}), "
+                f"{ex.descriptors.shape[1]} -> {white['proj'].shape[0]} dims, "
+                f"shrinkage {white['shrinkage']:.3f}" + (" (Ledoit-Wolf)" if wc.shrinkage == "auto" else "")
+            )
         return white
+
+
+def best_epoch(history: Sequence[dict[str, Any]]) -> tuple[int, dict[str, float]] | None:
+    """``(epoch, validation)`` of the best validation (R@1, then R@5; the earlier on ties), or None."""
+    scored = [(h["epoch"], h["val"]) for h in history if h.get("val")]
+    if not scored:
+        return None
+    return max(scored, key=lambda ev: (ev[1]["R@1"], ev[1]["R@5"], -ev[0]))
 
 
 def _fmt(rec: dict[str, Any]) -> str:
@@ -370,6 +496,8 @@ def _fmt(rec: dict[str, Any]) -> str:
     if rec.get("val"):
         v = rec["val"]
         parts.append(f"val R@1 {v['R@1']:.3f} R@5 {v['R@5']:.3f} ({int(v['n'])} queries)")
+        if "raw R@1" in v:
+            parts.append(f"unwhitened R@1 {v['raw R@1']:.3f}")
     if "seconds" in rec:
         parts.append(f"{rec['seconds']:.0f}s")
     return "  ".join(parts)
@@ -411,23 +539,36 @@ def fit(
     if not tr.history:
         rec: dict[str, Any] = {"epoch": 0, "val": tr.validate()}
         tr.history.append(rec)
+        tr.save(best=rec["val"] is not None)
         log(_fmt(rec))
     while tr.epoch < config.optim.epochs:
+        best = tr.best_epoch()
+        if config.optim.patience and best is not None and tr.epoch - best[0] >= config.optim.patience:
+            log(f"early stop: no better validation R@1 for {config.optim.patience} epochs")
+            break
         t0 = time.time()
         rng = seed_all(config.optim.seed, tr.epoch)
+        tr.loader.epoch = tr.epoch
         lr = tr.opt.param_groups[0]["lr"]
         tuples = tr.mine(rng)
         stats = tr.train_epoch(tuples)
         tr.epoch += 1
         rec = {"epoch": tr.epoch, **stats, "lr": lr, "val": tr.validate(), "seconds": time.time() - t0}
         tr.history.append(rec)
-        tr.save()
+        tr.save(best=tr.best_epoch() is not None and tr.best_epoch()[0] == tr.epoch)
         log(_fmt(rec))
+    best = tr.best_epoch()
+    if config.optim.keep == "best" and best is not None and best[0] != tr.epoch:
+        model, _, _ = load_checkpoint(out_dir / BEST_NAME)
+        tr.model.load_state_dict(model.state_dict())
+        log(f"keeping epoch {best[0]} (best validation R@1 {best[1]['R@1']:.3f}; last epoch {tr.epoch})")
     white = tr.fit_whitening()
     final = out_dir / config.output.name
-    save_checkpoint(final, tr.model, _checkpoint_config(config), white)
+    ck = _checkpoint_config(config)
+    ck["epoch"] = best[0] if config.optim.keep == "best" and best is not None else tr.epoch
+    save_checkpoint(final, tr.model, ck, white)
     write_json_atomic(out_dir / LOG_NAME, {"config": config.to_dict(), "history": tr.history})
-    log(f"wrote {final} ({tr.epoch} epochs)")
+    log(f"wrote {final} (epoch {ck['epoch']} of {tr.epoch})")
     return final
 
 

@@ -112,16 +112,22 @@ class ConditionExpertNet(nn.Module):
         return self
 
 
-def freeze_batchnorm(model: nn.Module) -> nn.Module:
+def freeze_batchnorm(model: nn.Module, train_specific_affine: bool = False) -> nn.Module:
     """Put every BatchNorm in eval mode (running statistics fixed) and stop its parameters' gradients.
 
+    ``train_specific_affine``: the affine weight and bias of the BatchNorms inside the
+    condition-specific copies (``model.specific``) keep their gradients, so each bin can
+    re-scale its own features while the statistics stay those of the pretrained network.
     On a :class:`ConditionExpertNet` it stays frozen across later ``model.train()`` calls.
     """
+    specific: set[int] = set()
+    if train_specific_affine and isinstance(model, ConditionExpertNet):
+        specific = {id(m) for m in model.specific.modules()}
     for m in model.modules():
         if isinstance(m, nn.modules.batchnorm._BatchNorm):
             m.eval()
             for p in m.parameters():
-                p.requires_grad_(False)
+                p.requires_grad_(id(m) in specific)
     if isinstance(model, ConditionExpertNet):
         model.bn_frozen = True
     return model

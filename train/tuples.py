@@ -5,18 +5,23 @@ Two kinds of ground truth, chosen from what the records carry:
 * **pose** (RobotCar Seasons layout, a folder with poses): reference images (the
   database) get *relaxed-inlier* positives, other reference images that see more than
   ``pos_covis`` of the anchor's 3D points (``|P_i & P_j| / |P_i|``; pose positives when no
-  point sets are known); query-condition images with a pose get *pose positives*,
-  reference images within ``pos_max_deg`` and ``pos_max_m``. Negatives share no 3D point
-  and are more than ``neg_min_m`` away.
-* **place** (Nordland / SPED style, ``ImageRecord.place`` and no poses): positives are
-  images of the same place (within ``place_tolerance``) in other conditions, negatives
-  are more than ``neg_min_places`` places away.
+  point sets are known); images with a pose get *pose positives*, images within
+  ``pos_max_deg`` and ``pos_max_m``. With ``mixed_positives`` (the paper's P_q^j, Fig. 4)
+  every anchor takes positives from every condition that has them: a night anchor has
+  night, dusk or overcast-reference positives, a reference anchor night ones. Negatives are
+  more than ``neg_min_m`` away and share no 3D point with the anchor or any of its
+  positives (no visual overlap).
+* **place** (Nordland / SPED / Gardens Point style, ``ImageRecord.place`` and no poses):
+  positives are images of the same place (within ``place_tolerance``) in every condition
+  (other conditions only without ``mixed_positives``), negatives are more than
+  ``neg_min_places`` places away.
 
-Each epoch resamples ``n_ref_per_epoch`` reference anchors and ``n_query_per_epoch``
-query anchors (equally per condition), then mines hard negatives for every anchor from a
-freshly sampled pool embedded with the current network: the pool images closest to the
-anchor that are valid negatives, at most one per place (negatives closer than
-``neg_place_m`` / ``neg_min_places`` to a chosen one are skipped).
+Positives are sampled the same number per condition. Each epoch resamples
+``n_ref_per_epoch`` reference anchors and ``n_query_per_epoch`` query anchors (equally per
+condition) in a shuffled order, then mines hard negatives for every anchor from a freshly
+sampled pool embedded with the current network: the pool images closest to the anchor
+that are valid negatives, at most one per place (negatives closer than ``neg_place_m`` /
+``neg_min_places`` to a chosen one are skipped).
 """
 
 from __future__ import annotations
@@ -77,11 +82,16 @@ class TupleMiner:
             self.places = np.array([np.nan if r.place is None else r.place for r in self.records], float)
             self.has_loc = np.isfinite(self.places)
         self.conditions = np.array([r.condition for r in self.records])
+        #: record -> its positives, all conditions together (sorted)
         self.positives: dict[int, np.ndarray] = {}
+        #: record -> {condition: its positives in that condition}
+        self.positive_groups: dict[int, dict[str, np.ndarray]] = {}
         for i in range(n):
             pos = self._find_positives(i)
             if len(pos):
                 self.positives[i] = pos
+                conds = self.conditions[pos]
+                self.positive_groups[i] = {str(c): pos[conds == c] for c in np.unique(conds)}
         if not self.positives:
             raise NightlocError(
                 "no training anchor has a positive: the data needs poses, NVM point sets or places "
@@ -90,28 +100,47 @@ class TupleMiner:
 
     # -- ground truth ------------------------------------------------------------------------
     def _build_point_index(self) -> None:
+        """Point sets as arrays of compact point ids, and the inverse (point -> records) as CSR."""
+        ids = [np.fromiter(r.points, np.int64, len(r.points)) if r.points else None for r in self.records]
+        have = [p for p in ids if p is not None]
+        if not have:
+            self.point_sets = [None] * len(self.records)
+            self._pt_ptr = np.zeros(1, np.int64)
+            self._pt_rec = np.zeros(0, np.int64)
+            return
+        uniq, inv = np.unique(np.concatenate(have), return_inverse=True)
         self.point_sets: list[np.ndarray | None] = []
-        inv: dict[int, list[int]] = defaultdict(list)
-        for i, r in enumerate(self.records):
-            if r.points is None or not r.points:
+        recs, k = [], 0
+        for i, p in enumerate(ids):
+            if p is None:
                 self.point_sets.append(None)
                 continue
-            pts = np.fromiter(r.points, dtype=np.int64, count=len(r.points))
-            self.point_sets.append(pts)
-            for p in pts:
-                inv[int(p)].append(i)
-        self.point_index = {p: np.asarray(v, dtype=np.int64) for p, v in inv.items()}
+            self.point_sets.append(inv[k : k + len(p)])
+            recs.append(np.full(len(p), i, np.int64))
+            k += len(p)
+        order = np.argsort(inv, kind="stable")
+        self._pt_rec = np.concatenate(recs)[order]
+        self._pt_ptr = np.concatenate([[0], np.cumsum(np.bincount(inv, minlength=len(uniq)))])
 
     def shared_points(self, i: int) -> np.ndarray:
         """Number of 3D points each record shares with record ``i`` (N,)."""
-        out = np.zeros(len(self.records), dtype=np.int64)
         pts = self.point_sets[i] if self.mode == "pose" else None
-        if pts is None:
-            return out
-        seen = [self.point_index[int(p)] for p in pts if int(p) in self.point_index]
-        if seen:
-            out += np.bincount(np.concatenate(seen), minlength=len(self.records))
-        return out
+        return self._count_shared(pts)
+
+    def _count_shared(self, pts: np.ndarray | None) -> np.ndarray:
+        """For each record, how many of the (compact, distinct) points ``pts`` it sees."""
+        if pts is None or not len(pts):
+            return np.zeros(len(self.records), dtype=np.int64)
+        starts, ends = self._pt_ptr[pts], self._pt_ptr[pts + 1]
+        lens = ends - starts
+        offs = np.repeat(starts - np.cumsum(lens) + lens, lens) + np.arange(int(lens.sum()))
+        return np.bincount(self._pt_rec[offs], minlength=len(self.records))
+
+    def overlap(self, i: int) -> np.ndarray:
+        """Mask (N,): records sharing a 3D point with record ``i`` or with any of its positives."""
+        sets = [self.point_sets[j] for j in [i, *self.positives.get(i, [])]]
+        sets = [p for p in sets if p is not None]
+        return self._count_shared(np.unique(np.concatenate(sets)) if sets else None) > 0
 
     def pose_close(self, i: int, idx: np.ndarray, max_m: float, max_deg: float) -> np.ndarray:
         """Mask over ``idx``: within ``max_m`` metres and ``max_deg`` degrees of record ``i``."""
@@ -125,19 +154,31 @@ class TupleMiner:
         if not self.has_loc[i] and (self.mode == "place" or self.point_sets[i] is None):
             return np.zeros(0, dtype=np.int64)
         if self.mode == "place":
-            cand = np.flatnonzero(self.has_loc & (self.conditions != self.records[i].condition))
-            ok = np.abs(self.places[cand] - self.places[i]) <= self.tolerance
-            return cand[ok]
+            cand = np.flatnonzero(self.has_loc)
+            cand = cand[cand != i]
+            if not cfg.mixed_positives:
+                cand = cand[self.conditions[cand] != self.records[i].condition]
+            return cand[np.abs(self.places[cand] - self.places[i]) <= self.tolerance]
         refs = np.arange(self.n_ref)
         refs = refs[refs != i]
         if i < self.n_ref and self.point_sets[i] is not None:
             ratio = self.shared_points(i)[refs] / len(self.point_sets[i])
-            return refs[ratio > cfg.pos_covis]
-        refs = refs[self.has_loc[refs]]
-        return refs[self.pose_close(i, refs, cfg.pos_max_m, cfg.pos_max_deg)]
+            pos = refs[ratio > cfg.pos_covis]
+        else:
+            located = refs[self.has_loc[refs]]
+            pos = (
+                located[self.pose_close(i, located, cfg.pos_max_m, cfg.pos_max_deg)]
+                if self.has_loc[i]
+                else refs[:0]
+            )
+        if cfg.mixed_positives and self.has_loc[i]:
+            others = np.arange(self.n_ref, len(self.records))
+            others = others[(others != i) & self.has_loc[others]]
+            pos = np.concatenate([pos, others[self.pose_close(i, others, cfg.pos_max_m, cfg.pos_max_deg)]])
+        return np.sort(pos)
 
     def far_mask(self, i: int, idx: np.ndarray) -> np.ndarray:
-        """Mask over ``idx``: valid negatives of record ``i`` (no overlap with it)."""
+        """Mask over ``idx``: valid negatives of record ``i`` (no overlap with it or its positives)."""
         idx = np.asarray(idx, dtype=np.int64)
         if self.mode == "place":
             return self.has_loc[idx] & (np.abs(self.places[idx] - self.places[i]) > self.cfg.neg_min_places)
@@ -146,8 +187,7 @@ class TupleMiner:
             ok &= np.linalg.norm(self.centers[idx] - self.centers[i], axis=1) > self.cfg.neg_min_m
         elif self.point_sets[i] is None:
             return np.zeros(len(idx), dtype=bool)
-        if self.point_sets[i] is not None:
-            ok &= self.shared_points(i)[idx] == 0
+        ok &= ~self.overlap(i)[idx]
         return ok
 
     def _same_place(self, j: int, chosen: list[int]) -> bool:
@@ -173,7 +213,7 @@ class TupleMiner:
         return {c: np.asarray(v, dtype=np.int64) for c, v in sorted(by.items())}
 
     def sample_anchors(self, rng: np.random.Generator) -> list[int]:
-        """This epoch's anchors: reference images, then queries equally per condition."""
+        """This epoch's anchors, shuffled: reference images and queries equally per condition."""
         refs = self.reference_anchors
         n_ref = min(self.cfg.n_ref_per_epoch, len(refs))
         out = list(rng.choice(refs, n_ref, replace=False)) if n_ref else []
@@ -182,12 +222,11 @@ class TupleMiner:
             per = max(1, self.cfg.n_query_per_epoch // len(by_cond))
             for _, idx in by_cond.items():
                 out.extend(rng.choice(idx, min(per, len(idx)), replace=False))
-        return [int(i) for i in out]
+        return [int(out[k]) for k in rng.permutation(len(out))]
 
     def sample_positives(self, anchor: int, rng: np.random.Generator) -> list[int]:
-        pos = self.positives[anchor]
-        k = min(self.cfg.n_pos, len(pos))
-        return [int(j) for j in rng.choice(pos, k, replace=False)]
+        """Up to ``n_pos`` positives, the same number from each condition that has them."""
+        return _round_robin(self.positive_groups[anchor], self.cfg.n_pos, rng)
 
     def sample_pool(self, rng: np.random.Generator) -> np.ndarray:
         """Candidate negatives to embed this epoch (images with a known location)."""
@@ -258,11 +297,44 @@ class TupleMiner:
                 out.append(TrainTuple(int(a), [int(p) for p in positives[k]], neg))
         return out
 
-    def pairs(self, rng: np.random.Generator, n: int) -> list[tuple[int, int]]:
-        """Up to ``n`` random (anchor, positive) pairs, e.g. for learning whitening."""
-        anchors = np.array(sorted(self.positives), dtype=np.int64)
-        pick = rng.choice(anchors, min(n, len(anchors)), replace=False)
-        return [(int(a), int(rng.choice(self.positives[int(a)]))) for a in pick]
+    def pairs(
+        self, rng: np.random.Generator, n: int, exclude_conditions: Sequence[str] = ()
+    ) -> list[tuple[int, int]]:
+        """Up to ``n`` distinct (anchor, positive) pairs for learning whitening, balanced across
+        conditions: the same number of pairs per anchor condition, taken one per anchor in
+        turn (an anchor gives a second pair only once every anchor of its condition gave one),
+        each positive from the anchor's positive conditions in turn. A pair is never drawn in
+        both directions. Records of ``exclude_conditions`` take no part."""
+        skip = set(exclude_conditions)
+        cand: dict[str, list[list[int]]] = defaultdict(list)  # condition -> per anchor, positives in order
+        for a in sorted(self.positives):
+            if self.records[a].condition in skip:
+                continue
+            groups = {c: g for c, g in self.positive_groups[a].items() if c not in skip}
+            if groups:
+                cand[self.records[a].condition].append([a, *_round_robin(groups, 10**9, rng)])
+        if not cand:
+            return []
+        conds = sorted(cand)
+        quota = _equal_shares([sum(len(x) - 1 for x in cand[c]) for c in conds], n)
+        seen: set[tuple[int, int]] = set()
+        out: list[tuple[int, int]] = []
+        for c, k in zip(conds, quota, strict=True):
+            queues = [cand[c][j] for j in rng.permutation(len(cand[c]))]
+            taken = 0
+            while taken < k and any(len(q) > 1 for q in queues):
+                for q in queues:
+                    if taken == k:
+                        break
+                    while len(q) > 1:
+                        b = q.pop(1)
+                        key = (min(q[0], b), max(q[0], b))
+                        if key not in seen:
+                            seen.add(key)
+                            out.append((q[0], b))
+                            taken += 1
+                            break
+        return out
 
     def summary(self) -> str:
         nq = sum(len(v) for v in self.query_anchors.values())
@@ -270,6 +342,36 @@ class TupleMiner:
             f"{len(self.records)} images ({self.mode} ground truth): {len(self.reference_anchors)} reference "
             f"and {nq} query anchors with positives in {len(self.query_anchors)} query condition(s)"
         )
+
+
+def _equal_shares(sizes: Sequence[int], n: int) -> list[int]:
+    """Split ``n`` as equally as possible over groups of these sizes (a group gives at most its size)."""
+    quota = [0] * len(sizes)
+    left = n
+    open_ = [k for k, sz in enumerate(sizes) if sz > 0]
+    while left > 0 and open_:
+        share = max(1, left // len(open_))
+        for k in list(open_):
+            take = min(share, sizes[k] - quota[k], left)
+            quota[k] += take
+            left -= take
+            if quota[k] == sizes[k]:
+                open_.remove(k)
+            if left == 0:
+                break
+    return quota
+
+
+def _round_robin(groups: dict[str, np.ndarray], k: int, rng: np.random.Generator) -> list[int]:
+    """``k`` items drawn without replacement, taking one from each group in turn (random order)."""
+    pools = [list(rng.permutation(groups[c])) for c in sorted(groups)]
+    pools = [pools[j] for j in rng.permutation(len(pools))]
+    out: list[int] = []
+    while len(out) < k and any(pools):
+        for pool in pools:
+            if pool and len(out) < k:
+                out.append(int(pool.pop()))
+    return out
 
 
 def _mode(records: Sequence[ImageRecord]) -> str:

@@ -6,7 +6,9 @@ intra-class (matching) variation; a PCA rotation of the whitened data then order
 dimensions by inter-class variance, so keeping the first ``d`` rows is a discriminative
 reduction. ``S_w`` is shrunk towards its mean eigenvalue and its eigenvalues are floored,
 so too few pairs (a near-singular ``S_w``, e.g. fewer pairs than dimensions) still give a
-finite, usable projection.
+finite projection. ``shrinkage=0`` is the exact Lw (cirtorch ``whitenlearn``); ``"auto"``
+takes the Ledoit-Wolf intensity estimated from the pair differences: close to 0 with many
+more pairs than dimensions (the exact method), large when the pairs are few.
 
 The result is the checkpoint/export dict ``{"mean": (D,), "proj": (d, D)}`` (float32);
 apply it with ``y = l2n(proj @ (x - mean))``.
@@ -24,14 +26,15 @@ def learn_whitening(
     qidx: np.ndarray,
     pidx: np.ndarray,
     dim: int | None = None,
-    shrinkage: float = 0.1,
+    shrinkage: float | str = 0.0,
     eig_floor: float = 1e-6,
 ) -> dict[str, np.ndarray]:
     """Fit whitening on descriptors ``X`` (N, D) and positive pairs ``(X[qidx[k]], X[pidx[k]])``.
 
     ``dim`` keeps the first ``dim`` output dimensions (None: all ``D``), ``shrinkage`` in
-    [0, 1] blends ``S_w`` with ``mean_eig * I``; eigenvalues below ``eig_floor * max_eig``
-    are raised to it.
+    [0, 1] (or ``"auto"``: :func:`ledoit_wolf_shrinkage`) blends ``S_w`` with ``mean_eig * I``;
+    eigenvalues below ``eig_floor * max_eig`` are raised to it. The intensity used is
+    returned as ``"shrinkage"`` (a float) beside ``mean`` and ``proj``.
     """
     X = np.asarray(X, dtype=np.float64)
     qidx = np.asarray(qidx, dtype=np.int64)
@@ -42,8 +45,8 @@ def learn_whitening(
         raise ValueError("whitening needs at least one positive pair (qidx and pidx of equal length)")
     if not np.all(np.isfinite(X)):
         raise ValueError("descriptors contain NaN or inf")
-    if not 0.0 <= shrinkage <= 1.0:
-        raise ValueError(f"shrinkage must be in [0, 1], got {shrinkage}")
+    if shrinkage != "auto" and not (isinstance(shrinkage, (int, float)) and 0.0 <= shrinkage <= 1.0):
+        raise ValueError(f"shrinkage must be in [0, 1] or 'auto', got {shrinkage!r}")
     n, D = X.shape
     d = D if dim is None else int(dim)
     if not 1 <= d <= D:
@@ -52,14 +55,38 @@ def learn_whitening(
     m = X[qidx].mean(axis=0)
     df = X[qidx] - X[pidx]
     Sw = df.T @ df / len(df)
-    P = _inv_sqrt(_shrink(Sw, shrinkage), eig_floor)  # (D, D), P Sw P^T ~ I
+    alpha = ledoit_wolf_shrinkage(df) if shrinkage == "auto" else float(shrinkage)
+    P = _inv_sqrt(_shrink(Sw, alpha), eig_floor)  # (D, D), P Sw P^T ~ I
 
     Xw = (X - m) @ P.T
     Sb = Xw.T @ Xw / n
     evals, evecs = np.linalg.eigh((Sb + Sb.T) / 2)
     order = np.argsort(evals)[::-1]
     P = evecs[:, order].T @ P
-    return {"mean": m.astype(np.float32), "proj": np.ascontiguousarray(P[:d]).astype(np.float32)}
+    return {
+        "mean": m.astype(np.float32),
+        "proj": np.ascontiguousarray(P[:d]).astype(np.float32),
+        "shrinkage": alpha,
+    }
+
+
+def ledoit_wolf_shrinkage(X: np.ndarray) -> float:
+    """Ledoit-Wolf (2004) intensity for shrinking ``S = X^T X / n`` towards ``mean_eig * I``.
+
+    ``X`` (n, D) holds the samples (here positive-pair differences, not centred, as in
+    ``S_w``). With ``||.||`` the Frobenius norm divided by D: ``delta = ||S - mu I||^2``,
+    ``beta = sum_k ||x_k x_k^T - S||^2 / n^2`` (capped at delta); the intensity is ``beta / delta``.
+    """
+    X = np.asarray(X, dtype=np.float64)
+    n, D = X.shape
+    S = X.T @ X / n
+    mu = np.trace(S) / D
+    fro2 = float((S * S).sum())
+    delta = (fro2 - D * mu * mu) / D
+    if delta <= 0:
+        return 1.0
+    beta = (float((np.einsum("ij,ij->i", X, X) ** 2).sum()) - n * fro2) / (n * n * D)
+    return float(min(max(beta, 0.0), delta) / delta)
 
 
 def apply_whitening(x: np.ndarray, whitening: dict[str, np.ndarray]) -> np.ndarray:

@@ -13,7 +13,8 @@ Layout under the root (``../shared/specs/datasets.md``)::
 * database = the ``overcast-reference`` images of ``all.nvm``: pose from the NVM camera,
   ``points`` = ids of the 3D points the image sees (co-visibility);
 * queries = every image under ``images/<query condition>/<camera>/``; pose from
-  ``robotcar_v2_train.txt`` when listed there, otherwise ``None``. With
+  ``robotcar_v2_train.txt`` when listed there (rear camera), the left and right images of
+  the same timestamp posed through the rig (:func:`rig_poses`), otherwise ``None``. With
   ``test_poses=True`` the poses of test queries are read from ``robotcar_v2_test_gt.txt``
   when that file exists (only the synthetic world writes it; the real benchmark hides them).
 
@@ -328,7 +329,7 @@ def load_robotcar(
         if c not in CAMERAS:
             raise ValueError(f"unknown camera {c!r}; expected some of {', '.join(CAMERAS)}")
     miss = _Missing(missing)
-    read_calibration(root)  # validates the calibration files that exist
+    calibration = read_calibration(root)  # validates the calibration files that exist
     tree = scan_images(root, CAMERAS)
     ts_cond = timestamp_conditions(tree)
 
@@ -373,6 +374,11 @@ def load_robotcar(
     if test_poses and gt_path.is_file():
         poses.update(read_pose_list(gt_path).poses)
     miss.finish()
+    rig = {cam: E for cam, (_, E) in calibration.items() if E is not None}
+    derived = rig_poses(poses, rig, set(tree))
+    if derived:
+        log.info("%s: %d left/right query poses derived from rear poses and extrinsics", root, len(derived))
+    poses.update(derived)
 
     queries = [
         ImageRecord(name, path, name.split("/")[0], name.split("/")[1], poses.get(name))
@@ -381,6 +387,29 @@ def load_robotcar(
     ]
     database.sort(key=lambda r: r.name)
     return Dataset("robotcar-seasons", root, database, queries)
+
+
+def rig_poses(poses: dict[str, Pose], extrinsics: dict[str, np.ndarray], names: set[str]) -> dict[str, Pose]:
+    """Poses of the other cameras of every posed rear image, through the camera rig.
+
+    ``extrinsics[cam]`` is camera-to-car ``[R c; 0 1]``, so the car is
+    ``T_wc(rear) @ inv(E_rear)`` and another camera ``car @ E_cam`` (camera-to-world).
+    Only names in ``names`` (images that exist) without a pose of their own are returned.
+    """
+    if "rear" not in extrinsics:
+        return {}
+    rear_to_car_inv = np.linalg.inv(extrinsics["rear"])
+    out: dict[str, Pose] = {}
+    for name, pose in poses.items():
+        cond, cam, file = name.split("/")
+        if cam != "rear":
+            continue
+        car = pose.cam_to_world() @ rear_to_car_inv
+        for other, E in extrinsics.items():
+            target = f"{cond}/{other}/{file}"
+            if other != "rear" and target in names and target not in poses:
+                out[target] = Pose.from_cam_to_world(car @ E)
+    return out
 
 
 def split_names(root: str | os.PathLike) -> dict[str, set[str]]:

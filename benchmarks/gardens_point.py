@@ -1,0 +1,475 @@
+"""Gardens Point day/night: do trained condition experts beat the off-the-shelf network at night?
+
+Data: ``../shared/data/gardens-point-100-199`` as shipped (``day_left/``, ``day_right/``,
+``night_right/``, same file name = same place; bins night = night_right, day = day_left +
+day_right). Train on places 100..169 (the last 20 % of them, 156..169, are the validation
+places for early stopping), report places 170..199, which no part of training sees:
+night_right queries against a day_right database (light change) and against day_left
+(light and viewpoint change), Recall@1/5 within +-2 frames.
+
+Models, each through the exported ONNX graphs (fp32; int8 at the deployed size): the
+off-the-shelf ImageNet EfficientNet-Lite0 (GeM p=3, unwhitened, and with whitening learned on
+the training places), and models trained with ``nightloc-train``'s recipe at N_S = 0, 1, 2 for
+each seed; ablations of N_S=1 without synthetic night and with frozen BatchNorm affine. Every
+model is described at each ``--test-sides`` (multi-scale 1, 1/sqrt2, 1/2 of it), its whitening
+learned at that side on the training places' positive pairs by the trainer's own procedure
+(``Trainer.fit_whitening``: balanced pairs, the configured shrinkage). A transfer test on SPED's
+day<->night pairs (no SPED image is trained on) closes the table.
+
+    .venv/bin/python benchmarks/gardens_point.py -o runs/gardens_point     # hours on 2 CPU cores
+
+Finished parts are kept in ``<out>`` and skipped when the command is run again; ``<out>/results.json``
+holds every number, the markdown tables are printed at the end (``--report`` prints them only).
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import limit_cores_from_argv  # noqa: E402
+
+limit_cores_from_argv()
+
+import json  # noqa: E402
+import os  # noqa: E402
+import re  # noqa: E402
+import time  # noqa: E402
+from typing import Any  # noqa: E402
+
+import click  # noqa: E402
+
+try:  # noqa: E402
+    import tomllib
+except ModuleNotFoundError:  # Python 3.10
+    import tomli as tomllib
+import numpy as np  # noqa: E402
+
+from benchmarks.common import DATA, machine_info  # noqa: E402
+from nightloc.runtime.images import read_image  # noqa: E402
+from nightloc.runtime.io_utils import write_json_atomic  # noqa: E402
+from nightloc.runtime.manifest import load_manifest  # noqa: E402
+from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input  # noqa: E402
+from nightloc.runtime.readers import open_dataset  # noqa: E402
+from nightloc.runtime.readers.placeset import read_sped_night_pairs  # noqa: E402
+from nightloc.runtime.records import Dataset, ImageRecord  # noqa: E402
+from nightloc.runtime.session import BranchSessions  # noqa: E402
+
+GP = DATA / "gardens-point-100-199"
+SPED = DATA / "sped-thumbs"
+TRAIN_PLACES = (0, 70)  # file names Image100..Image169
+TEST_PLACES = (70, 100)  # Image170..Image199
+TOLERANCE = 2
+SCALES = [1.0, 0.7071, 0.5]
+TASKS = {"night->day_right": ("night_right", "day_right"), "night->day_left": ("night_right", "day_left")}
+BIN_OF = {"day_left": "day", "day_right": "day", "night_right": "night"}
+
+
+# ----------------------------------------------------------------------------- configuration
+def train_config(args: dict[str, Any], ns: int, seed: int, out: Path, **override: Any):
+    from nightloc.train.config import TrainConfig
+
+    d = {
+        "data": {"val_fraction": 0.2, "val_split": "tail"},
+        "model": {
+            "arch": "efficientnet_lite0",
+            "n_specific": ns,
+            "bins": "day-night",
+            "max_side": args["train_side"],
+        },
+        "test": {"max_side": args["deploy_side"], "scales": SCALES, "val_max_side": args["val_side"]},
+        "tuples": {
+            "n_pos": args["n_pos"],
+            "n_neg": args["n_neg"],
+            "n_ref_per_epoch": args["tuples"] // 3,
+            "n_query_per_epoch": args["tuples"] - args["tuples"] // 3,
+        },
+        "optim": {
+            "lr": args["lr"],
+            "epochs": args["epochs"],
+            "patience": args["patience"],
+            "batch_tuples": 5,
+            "seed": seed,
+            "device": args["device"],
+            "threads": args["threads"],
+        },
+        "output": {"dir": str(out)},
+    }
+    cfg = TrainConfig.from_dict(d)
+    return cfg.override({**args.get("set", {}), **override})
+
+
+VARIANTS: dict[str, dict[str, Any]] = {
+    "N_S=0": {"ns": 0},
+    "N_S=1": {"ns": 1},
+    "N_S=2": {"ns": 2},
+    "N_S=1 (no synthetic night)": {"ns": 1, "augment.synthetic_night": "off"},
+    "N_S=1 (BN affine frozen)": {"ns": 1, "optim.train_bn_affine": False},
+}
+
+
+# ----------------------------------------------------------------------------- describing
+def describe(
+    model_dir: Path, records: list[ImageRecord], side: int, precision: str = "fp32", threads: int = 2
+) -> np.ndarray:
+    """Unwhitened multi-scale descriptors through the exported graphs (the runtime's recipe:
+    one run per side of scale_sides, power mean of ``pooled`` with the GeM p, L2)."""
+    m = load_manifest(model_dir)
+    sess = BranchSessions(model_dir, m, precision, threads=threads)
+    sides = scale_sides(side, m.scales)
+    out = []
+    for r in records:
+        img = read_image(r.path)
+        b = BIN_OF.get(r.condition, "day")
+        pooled = [sess.run(b, to_input(resize_max_side(img, s)), ["pooled"])[0][0] for s in sides]
+        out.append(power_mean(pooled, float(m.gem_p)) if len(pooled) > 1 else l2n(pooled[0]))
+    sess.close()
+    return np.asarray(out, dtype=np.float32)
+
+
+def recalls(q: np.ndarray, d: np.ndarray, qp: np.ndarray, dp: np.ndarray, tol: int) -> dict[str, float]:
+    top = np.argsort(-(q @ d.T), axis=1, kind="stable")[:, :5]
+    ok = np.abs(dp[top] - qp[:, None]) <= tol
+    return {"R@1": float(ok[:, 0].mean()), "R@5": float(ok.any(1).mean())}
+
+
+class Protocol:
+    """The fixed data of the benchmark: training pairs for whitening, test sets, SPED pairs."""
+
+    def __init__(self, args: dict[str, Any]) -> None:
+        from nightloc.train.augment import SYNTHETIC_NIGHT
+        from nightloc.train.tuples import TupleMiner, split_dataset
+
+        self.args = args
+        self.train = open_dataset(GP, places=TRAIN_PLACES, place_tolerance=TOLERANCE)
+        test = open_dataset(GP, places=TEST_PLACES, place_tolerance=TOLERANCE)
+        self.test = {c: [r for r in test.all_records() if r.condition == c] for c in BIN_OF}
+        cfg = train_config(args, 0, 0, Path("unused"))
+        split = split_dataset(self.train, cfg.data.val_fraction, cfg.data.val_split, 0, cfg.tuples.neg_min_m)
+        miner = TupleMiner(split.train_db, split.train_queries, cfg.tuples, TOLERANCE)
+        self.shrinkage = cfg.whitening.shrinkage
+        self.pair_records = miner.records
+        self.pairs_by_seed: dict[int, list[tuple[int, int]]] = {}
+        self._miner, self._n_pairs, self._skip = miner, cfg.whitening.n_pairs, [SYNTHETIC_NIGHT]
+        self.sped = self._sped()
+
+    def pairs(self, seed: int) -> list[tuple[int, int]]:
+        """The positive pairs the trainer learns its whitening on for this seed."""
+        if seed not in self.pairs_by_seed:
+            rng = np.random.default_rng([seed, 104729])
+            self.pairs_by_seed[seed] = self._miner.pairs(rng, self._n_pairs, exclude_conditions=self._skip)
+        return self.pairs_by_seed[seed]
+
+    def _sped(self) -> dict[str, Any] | None:
+        """SPED day<->night pairs with the condition of each side (query or ref) from the visual labels."""
+        if not SPED.is_dir():
+            return None
+        ds: Dataset = open_dataset(SPED)
+        labels = read_sped_night_pairs(SPED)
+        night_q = {i for i, c in labels.items() if c.startswith("query_night")}
+        night_r = {i for i, c in labels.items() if c.endswith("ref_night")}
+        dn = {i for i, c in labels.items() if c in ("query_night_ref_day", "query_day_ref_night")}
+
+        def cond(r: ImageRecord, nights: set[int]) -> ImageRecord:
+            return ImageRecord(
+                r.name, r.path, "night_right" if r.place in nights else "day_right", "", None, r.place
+            )
+
+        return {
+            "db": [cond(r, night_r) for r in ds.database],
+            "queries": [cond(r, night_q) for r in ds.queries if r.place in dn],
+        }
+
+
+# ----------------------------------------------------------------------------- evaluating
+def evaluate(proto: Protocol, model_dir: Path, seed: int, int8: bool, sides: list[int]) -> dict[str, Any]:
+    """R@1/5 of every task at every test side, unwhitened ("raw") and whitened ("white"): at
+    the deployed side of a trained model its own exported whitening.npz (the deployed
+    descriptor), elsewhere (and for the off-the-shelf network) whitening learned at that side
+    on the training pairs with the configured shrinkage; shrinkage 0 and 0.1 at the deployed
+    side; int8 graphs (with the fp32 whitening) at the deployed side; the SPED transfer."""
+    from nightloc.train.whitening import apply_whitening, learn_whitening
+
+    args = proto.args
+    pairs = proto.pairs(seed)
+    imgs = sorted({i for p in pairs for i in p})
+    pos = {i: k for k, i in enumerate(imgs)}
+    qi = np.array([pos[a] for a, _ in pairs])
+    pi = np.array([pos[b] for _, b in pairs])
+    manifest = load_manifest(model_dir)
+    own = None
+    if manifest.whitening:
+        with np.load(model_dir / manifest.whitening["file"]) as z:
+            own = {"mean": z["mean"], "proj": z["proj"]}
+    places = {c: np.array([r.place for r in recs]) for c, recs in proto.test.items()}
+    res: dict[str, Any] = {"sides": {}}
+    for side in sides:
+        deployed = side == args["deploy_side"]
+        th = args["threads"]
+        T = describe(model_dir, [proto.pair_records[i] for i in imgs], side, "fp32", th)
+        shrinks = [proto.shrinkage, *([0.0, 0.1] if deployed else [])]
+        whites = {f"white shrinkage {s}": learn_whitening(T, qi, pi, None, s) for s in shrinks[1:]}
+        refit = learn_whitening(T, qi, pi, None, shrinks[0])
+        whites["white"] = own if deployed and own is not None else refit
+        if deployed and own is not None:
+            whites["white refit"] = refit
+        for prec in ["fp32", "int8"] if int8 and deployed else ["fp32"]:
+            t0 = time.time()
+            desc = {c: describe(model_dir, recs, side, prec, th) for c, recs in proto.test.items()}
+            row: dict[str, Any] = {"shrinkage": float(refit["shrinkage"])}
+            for task, (qc, dc) in TASKS.items():
+                row[f"{task}/raw"] = recalls(desc[qc], desc[dc], places[qc], places[dc], TOLERANCE)
+                for tag, w in whites.items():
+                    q, d = apply_whitening(desc[qc], w), apply_whitening(desc[dc], w)
+                    row[f"{task}/{tag}"] = recalls(q, d, places[qc], places[dc], TOLERANCE)
+            if proto.sped is not None and deployed:
+                sq = describe(model_dir, proto.sped["queries"], args["sped_side"], prec, th)
+                sd = describe(model_dir, proto.sped["db"], args["sped_side"], prec, th)
+                qp = np.array([r.place for r in proto.sped["queries"]])
+                dp = np.array([r.place for r in proto.sped["db"]])
+                row["sped day<->night/raw"] = recalls(sq, sd, qp, dp, 0)
+            row["seconds"] = time.time() - t0
+            res["sides"][f"{side}/{prec}"] = row
+            click.echo(f"  {model_dir.parent.name} {side} px {prec}: {_brief(row)}", err=True)
+    return res
+
+
+def _brief(row: dict[str, Any]) -> str:
+    keys = [k for k in row if k.endswith("/white") or k.endswith("/raw")]
+    return ", ".join(f"{k} {100 * row[k]['R@1']:.0f}" for k in keys)
+
+
+# ----------------------------------------------------------------------------- models
+def offtheshelf(out: Path, deploy_side: int) -> Path:
+    from nightloc.runtime.conditions import BinTable
+    from nightloc.train.checkpoint import save_checkpoint
+    from nightloc.train.model import build_model
+
+    bins = BinTable.from_mapping({"day": ["day_left", "day_right"], "night": ["night_right"]})
+    model = build_model("efficientnet_lite0", 0, bins, True).eval()
+    out.mkdir(parents=True, exist_ok=True)
+    return save_checkpoint(out / "model.pt", model, {"max_side": deploy_side, "scales": SCALES})
+
+
+def calibration_dir(proto: Protocol, out: Path) -> Path:
+    """Links to training images of all three conditions in turn, for int8 calibration (the
+    first 16 are used: 6 day_left, 5 day_right, 5 night_right)."""
+    d = out / "calibration"
+    if not d.is_dir():
+        d.mkdir(parents=True)
+        per = {c: [r for r in proto.train.all_records() if r.condition == c][::7] for c in BIN_OF}
+        for k in range(max(len(v) for v in per.values())):
+            for j, (c, recs) in enumerate(per.items()):
+                if k < len(recs):
+                    os.symlink(recs[k].path, d / f"{3 * k + j:03d}_{c}_{recs[k].path.name}")
+    return d
+
+
+def export(ckpt: Path, out: Path, int8: bool, calib: Path) -> Path:
+    from nightloc.export.onnx_export import export_model
+
+    if not (out / "manifest.json").is_file():
+        export_model(
+            ckpt, out, int8=int8, calibration=calib if int8 else None, overwrite=True, max_calibration=16
+        )
+    return out
+
+
+def run_model(proto: Protocol, name: str, work: Path, seed: int, int8: bool, train: dict | None) -> dict:
+    """Train (unless off-the-shelf), export and evaluate one model; cached in ``work/eval.json``.
+    Ablations (names with a bracket) are evaluated at the deployed size in fp32 only."""
+    from nightloc.train.checkpoint import read_checkpoint
+    from nightloc.train.fit import fit
+
+    cache = work / "eval.json"
+    if cache.is_file():
+        return json.loads(cache.read_text())
+    t0 = time.time()
+    info: dict[str, Any] = {"name": name, "seed": seed}
+    if train is None:
+        ckpt = offtheshelf(work, proto.args["deploy_side"])
+    else:
+        ns = train.pop("ns")
+        cfg = train_config(proto.args, ns, seed, work / "train", **train)
+        ckpt = fit(cfg, dataset=proto.train, overwrite=True, show_progress=False)
+        log = json.loads((ckpt.parent / "train_log.json").read_text())
+        info["history"] = log["history"]
+        info["kept_epoch"] = read_checkpoint(ckpt)["config"]["epoch"]
+        info["config"] = cfg.to_dict()
+    info["train_seconds"] = time.time() - t0
+    full = "(" not in name
+    int8 = int8 and full
+    model_dir = export(ckpt, work / "onnx", int8, calibration_dir(proto, proto.args["out"]))
+    sides = proto.args["test_sides"] if full else [proto.args["deploy_side"]]
+    info.update(evaluate(proto, model_dir, seed, int8, sides))
+    info["int8_cosine"] = {b: br.int8_cosine for b, br in load_manifest(model_dir).branches.items()}
+    write_json_atomic(cache, info)
+    return info
+
+
+# ----------------------------------------------------------------------------- report
+def aggregate(runs: list[dict]) -> dict[str, dict[str, tuple[float, float]]]:
+    """{side/prec: {metric: (mean, std)}} over seeds."""
+    out: dict[str, dict[str, tuple[float, float]]] = {}
+    for key in runs[0]["sides"]:
+        rows = [r["sides"][key] for r in runs if key in r["sides"]]
+        out[key] = {}
+        for m, v in rows[0].items():
+            if isinstance(v, dict):
+                for k in ("R@1", "R@5"):
+                    xs = np.array([100 * row[m][k] for row in rows])
+                    out[key][f"{m}/{k}"] = (float(xs.mean()), float(xs.std(ddof=1)) if len(xs) > 1 else 0.0)
+    return out
+
+
+def _cell(agg: dict, key: str, metric: str) -> str:
+    if key not in agg or metric not in agg[key]:
+        return "-"
+    m, s = agg[key][metric]
+    return f"{m:.1f} ± {s:.1f}" if s else f"{m:.1f}"
+
+
+def markdown(results: dict) -> str:
+    args = results["args"]
+    dep = f"{args['deploy_side']}/fp32"
+    lines = [
+        f"Deployed size {args['deploy_side']} px, scales 1, 0.7071, 0.5; R@1 / R@5 in % (mean ± std "
+        f"over seeds {', '.join(map(str, args['seeds']))}), places 170..199, +-{TOLERANCE} frames; "
+        "whitened = learned on the training places' pairs.",
+        "",
+        "| model | whitening | night->day_left R@1 | R@5 | night->day_right R@1 | R@5 "
+        "| int8 night->day_left R@1 | SPED day<->night R@1 |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for name, agg in results["aggregate"].items():
+        for tag in ("raw", "white"):
+            if name != "off-the-shelf" and tag == "raw":
+                continue
+            cells = [
+                _cell(agg, dep, f"night->day_left/{tag}/R@1"),
+                _cell(agg, dep, f"night->day_left/{tag}/R@5"),
+                _cell(agg, dep, f"night->day_right/{tag}/R@1"),
+                _cell(agg, dep, f"night->day_right/{tag}/R@5"),
+                _cell(agg, f"{args['deploy_side']}/int8", f"night->day_left/{tag}/R@1"),
+                _cell(agg, dep, "sped day<->night/raw/R@1")
+                if tag == "raw" or name != "off-the-shelf"
+                else "",
+            ]
+            lines.append(f"| {name} | {'yes' if tag == 'white' else 'no'} | " + " | ".join(cells) + " |")
+    lines += [
+        "",
+        "Test size (multi-scale, whitened; off-the-shelf unwhitened in brackets), night->day_left R@1:",
+        "",
+    ]
+    sides = args["test_sides"]
+    lines += ["| model | " + " | ".join(f"{s} px" for s in sides) + " |", "|---|" + "---|" * len(sides)]
+    for name, agg in results["aggregate"].items():
+        cells = []
+        for s in sides:
+            c = _cell(agg, f"{s}/fp32", "night->day_left/white/R@1")
+            if name == "off-the-shelf":
+                c += f" ({_cell(agg, f'{s}/fp32', 'night->day_left/raw/R@1')})"
+            cells.append(c)
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines += ["", f"Whitening shrinkage at {args['deploy_side']} px, night->day_left R@1:", ""]
+    lines += ["| model | auto (Ledoit-Wolf) | 0 (exact Lw) | 0.1 | none |", "|---|---|---|---|---|"]
+    for name, agg in results["aggregate"].items():
+        cells = [
+            _cell(agg, dep, "night->day_left/white/R@1"),
+            _cell(agg, dep, "night->day_left/white shrinkage 0.0/R@1"),
+            _cell(agg, dep, "night->day_left/white shrinkage 0.1/R@1"),
+            _cell(agg, dep, "night->day_left/raw/R@1"),
+        ]
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    lines.append("")
+    lines.append(
+        f"Total {results['seconds'] / 3600:.1f} h on {results['machine'].get('cpu', 'this machine')}."
+    )
+    return "\n".join(lines)
+
+
+def _setting(text: str) -> tuple[str, Any]:
+    """``section.key=value`` with the value read as TOML (numbers, booleans, quoted strings)."""
+    key, sep, value = text.partition("=")
+    if not sep:
+        raise click.BadParameter(f"{text!r}: expected section.key=value")
+    try:
+        return key.strip(), tomllib.loads(f"v = {value.strip()}")["v"]
+    except tomllib.TOMLDecodeError:
+        return key.strip(), value.strip()
+
+
+@click.command()
+@click.option(
+    "-o", "--out", default="runs/gardens_point", show_default=True, type=click.Path(file_okay=False)
+)
+@click.option("--seeds", default="0,1,2", show_default=True)
+@click.option("--variants", "variant_names", default=",".join(VARIANTS), show_default=True)
+@click.option("--epochs", default=10, show_default=True)
+@click.option("--patience", default=3, show_default=True, help="early stop on the validation places")
+@click.option("--lr", default=1e-5, show_default=True)
+@click.option("--tuples", default=120, show_default=True, help="anchors per epoch (1/3 day_left references)")
+@click.option("--n-pos", "n_pos", default=4, show_default=True)
+@click.option("--n-neg", "n_neg", default=4, show_default=True)
+@click.option("--train-side", "train_side", default=256, show_default=True)
+@click.option(
+    "--val-side", "val_side", default=362, show_default=True, help="validation side (early stopping)"
+)
+@click.option("--deploy-side", "deploy_side", default=1024, show_default=True)
+@click.option("--test-sides", "test_sides", default="362,512,724,1024", show_default=True)
+@click.option("--sped-side", "sped_side", default=224, show_default=True)
+@click.option("--int8/--no-int8", default=True, show_default=True)
+@click.option("--device", default="cpu", show_default=True)
+@click.option("--threads", default=2, show_default=True)
+@click.option("--cores", default=2, show_default=True, help="CPUs to pin to (read before imports)")
+@click.option(
+    "--set",
+    "settings",
+    multiple=True,
+    help="a training config value for every trained model, e.g. --set optim.margin=1.0 (repeatable)",
+)
+@click.option("--report", is_flag=True, help="print the tables of an earlier run in --out")
+def main(**args: Any) -> None:
+    """Off-the-shelf vs trained condition experts on Gardens Point night -> day (places 170..199)."""
+    out = Path(args["out"])
+    if args["report"]:
+        click.echo(markdown(json.loads((out / "results.json").read_text())))
+        return
+    t_start = time.time()
+    args["seeds"] = [int(s) for s in str(args["seeds"]).split(",")]
+    args["test_sides"] = [int(s) for s in str(args["test_sides"]).split(",")]
+    if args["deploy_side"] not in args["test_sides"]:
+        args["test_sides"].append(args["deploy_side"])
+    names = [v.strip() for v in args["variant_names"].split(",") if v.strip()]
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown:
+        raise click.BadParameter(f"unknown variant(s) {unknown}; known: {list(VARIANTS)}")
+    args["set"] = dict(_setting(s) for s in args.pop("settings"))
+    args["out"] = out
+    proto = Protocol(args)
+    runs: dict[str, list[dict]] = {
+        "off-the-shelf": [run_model(proto, "off-the-shelf", out / "offtheshelf", 0, args["int8"], None)]
+    }
+    for name in names:
+        for seed in args["seeds"]:
+            work = out / re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_") / f"seed{seed}"
+            click.echo(f"{name}, seed {seed}", err=True)
+            runs.setdefault(name, []).append(
+                run_model(proto, name, work, seed, args["int8"], dict(VARIANTS[name]))
+            )
+    results = {
+        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in args.items()},
+        "machine": machine_info(),
+        "runs": runs,
+        "aggregate": {n: aggregate(r) for n, r in runs.items()},
+        "seconds": time.time() - t_start,
+    }
+    write_json_atomic(out / "results.json", results)
+    click.echo(markdown(results))
+
+
+if __name__ == "__main__":
+    main()
