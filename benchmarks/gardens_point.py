@@ -242,6 +242,35 @@ def _brief(row: dict[str, Any]) -> str:
     return ", ".join(f"{k} {100 * row[k]['R@1']:.0f}" for k in keys)
 
 
+def robotcar_demo(model_dir: Path, side: int) -> dict[str, Any] | None:
+    """The RobotCar night demo (3 night queries, 5 day images): rank of each query's day image,
+    night queries through the night branch, day images through the day branch (whitened)."""
+    from benchmarks.models import demo
+
+    try:
+        d = demo()
+    except FileNotFoundError:
+        return None
+    m = load_manifest(model_dir)
+    own = None
+    if m.whitening:
+        with np.load(model_dir / m.whitening["file"]) as z:
+            own = {"mean": z["mean"], "proj": z["proj"]}
+    recs = [ImageRecord(p.name, p, "day_right") for p in d.db] + [
+        ImageRecord(p.name, p, "night_right") for p in d.queries
+    ]
+    X = describe(model_dir, recs, side)
+    if own is not None:
+        X = l2n((X - own["mean"]) @ own["proj"].T)
+    db, q = X[: len(d.db)], X[len(d.db) :]
+    names = [p.name for p in d.db]
+    ranks = {}
+    for k, qp in enumerate(d.queries):
+        order = [names[j] for j in np.argsort(-(q[k] @ db.T))]
+        ranks[qp.name] = order.index(d.pairs[qp.name]) + 1
+    return {"ranks": ranks, "top1": sum(r == 1 for r in ranks.values())}
+
+
 # ----------------------------------------------------------------------------- models
 def offtheshelf(out: Path, deploy_side: int) -> Path:
     from nightloc.runtime.conditions import BinTable
@@ -286,7 +315,11 @@ def run_model(proto: Protocol, name: str, work: Path, seed: int, int8: bool, tra
 
     cache = work / "eval.json"
     if cache.is_file():
-        return json.loads(cache.read_text())
+        info = json.loads(cache.read_text())
+        if "robotcar_demo" not in info:  # added after the first runs: computed from the export
+            info["robotcar_demo"] = robotcar_demo(work / "onnx", proto.args["deploy_side"])
+            write_json_atomic(cache, info)
+        return info
     t0 = time.time()
     info: dict[str, Any] = {"name": name, "seed": seed}
     if train is None:
@@ -306,6 +339,7 @@ def run_model(proto: Protocol, name: str, work: Path, seed: int, int8: bool, tra
     sides = proto.args["test_sides"] if full else [proto.args["deploy_side"]]
     info.update(evaluate(proto, model_dir, seed, int8, sides))
     info["int8_cosine"] = {b: br.int8_cosine for b, br in load_manifest(model_dir).branches.items()}
+    info["robotcar_demo"] = robotcar_demo(model_dir, proto.args["deploy_side"])
     write_json_atomic(cache, info)
     return info
 

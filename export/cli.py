@@ -6,10 +6,10 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.cli_common import friendly_errors, parse_scales
+from nightloc.runtime.cli_common import friendly_errors, scales_option
 
 
-@click.command()
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("checkpoint", type=click.Path(path_type=Path))
 @click.option(
     "-o",
@@ -35,6 +35,7 @@ from nightloc.runtime.cli_common import friendly_errors, parse_scales
 @click.option(
     "--scales",
     default=None,
+    callback=scales_option,
     help="multi-scale factors such as 1,0.7071,0.5 (default: the checkpoint's test recipe)",
 )
 @click.option("--opset", type=click.IntRange(13, 21), default=17, show_default=True, help="ONNX opset")
@@ -46,7 +47,7 @@ def main(
     int8: bool,
     calibration: Path | None,
     max_side: int | None,
-    scales: str | None,
+    scales: list[float] | None,
     opset: int,
     overwrite: bool,
 ) -> None:
@@ -55,7 +56,6 @@ def main(
 
     from .onnx_export import export_model
 
-    scale_list = parse_scales(scales) if scales is not None else None
     torch.set_num_threads(min(2, torch.get_num_threads()))
     m = export_model(
         checkpoint,
@@ -66,7 +66,7 @@ def main(
         overwrite=overwrite,
         progress=lambda msg: click.echo(msg, err=True),
         max_side=max_side,
-        scales=scale_list,
+        scales=scales,
     )
     summary = f"wrote {out_dir}: {len(m.branches)} graphs ({', '.join(m.branches)}), "
     summary += f"{m.arch} N_S={m.n_specific}, "

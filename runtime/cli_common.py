@@ -45,3 +45,8 @@ def parse_scales(text: str) -> list[float]:
     if not scales or any(s <= 0 for s in scales):
         raise click.BadParameter(f"{text!r}: scales must be positive")
     return scales
+
+
+def scales_option(ctx: click.Context, param: click.Parameter, value: str | None) -> list[float] | None:
+    """click callback: ``--scales 1,0.7071,0.5`` -> ``[1.0, 0.7071, 0.5]`` (errors name the option)."""
+    return None if value is None else parse_scales(value)

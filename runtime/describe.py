@@ -7,7 +7,8 @@ from pathlib import Path
 
 import numpy as np
 
-from .errors import FormatError, MismatchError
+from .errors import FormatError, ImageArrayError, MismatchError
+from .images import check_array
 from .manifest import Manifest, load_manifest, manifest_sha256
 from .preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
 from .session import BranchSessions
@@ -77,8 +78,11 @@ class Describer:
 
     def describe_bin(self, img: np.ndarray, bin_name: str) -> np.ndarray:
         """As :meth:`describe`, for a bin name."""
-        if img.ndim != 3 or img.shape[2] != 3 or img.dtype != np.uint8:
-            raise ValueError(f"expected an RGB uint8 (H, W, 3) image, got {img.dtype} {img.shape}")
+        check_array(img, max_pixels=None)  # shape, type, empty: ImageArrayError (a ValueError)
+        if img.ndim != 3 or img.shape[2] != 3:
+            raise ImageArrayError(
+                f"<array>: expected an RGB uint8 (H, W, 3) image, got {img.dtype} {img.shape}"
+            )
         if len(self.sides) == 1:
             x = to_input(resize_max_side(img, self.sides[0]))
             (d,) = self.sessions.run(bin_name, x, ["descriptor"])

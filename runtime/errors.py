@@ -26,5 +26,13 @@ class ImageError(NightlocError):
     """An image that cannot be read or used (unreadable, empty, truncated, too large)."""
 
 
+class ImageArrayError(ImageError, ValueError):
+    """An in-memory image array of the wrong shape, type or size (also a ValueError)."""
+
+
 class MismatchError(NightlocError):
     """Two artefacts that do not belong together (index vs model, checkpoint vs export)."""
+
+
+class OutputError(NightlocError):
+    """An output path that cannot or must not be written (an input, a folder, an existing file)."""

@@ -6,6 +6,9 @@
   optional ``[plots]`` extra);
 * Recall@1/5/10 of place-aligned sets (Nordland, SPED) from the run's ``results.jsonl``,
   a match being correct within the dataset's place tolerance.
+
+A condition none of whose queries has a result (nor a line in ``results.jsonl``) was not
+run: it is reported as "not run" and left out of day-all / night-all / all, never as 0 %.
 """
 
 from __future__ import annotations
@@ -24,12 +27,16 @@ import numpy as np
 from .cli_common import friendly_errors
 from .conditions import DAY_CONDITIONS, NIGHT_CONDITIONS
 from .errors import FormatError, NightlocError
-from .io_utils import write_json_atomic
+from .io_utils import atomic_open, write_json_atomic
+from .outputs import Input, Output, check_outputs
 from .pose import THRESHOLDS, Pose, localized, pose_errors
 from .records import Dataset, ImageRecord
 from .results import read_results
 
 RECALL_KS = (1, 5, 10)
+#: unmatched result names listed in messages and reports (then a count)
+SHOW_UNMATCHED = 5
+PLOT_FILES = ("cdf_position.png", "cdf_rotation.png")
 
 
 # -- reading -----------------------------------------------------------------------------
@@ -104,9 +111,17 @@ def _group(errs: list[tuple[float, float]], estimated: int, thresholds) -> dict[
 
 
 def evaluate_poses(
-    results: dict[str, Pose], queries: list[ImageRecord], thresholds=THRESHOLDS
+    results: dict[str, Pose],
+    queries: list[ImageRecord],
+    thresholds=THRESHOLDS,
+    attempted: Iterable[str] = (),
 ) -> dict[str, Any]:
-    """Percentages per condition / day-all / night-all / all over queries with a GT pose."""
+    """Percentages per condition / day-all / night-all / all over queries with a GT pose.
+
+    A condition was run when one of its queries has a result or is among ``attempted``
+    (the names of a run's results.jsonl, failures included); the others are listed under
+    ``not_run`` and left out of the groups (unless no condition was run at all).
+    """
     gt = [q for q in queries if q.pose is not None]
     match = NameMatcher(gt)
     est: dict[str, Pose] = {}
@@ -117,29 +132,53 @@ def evaluate_poses(
             unmatched.append(name)
         else:
             est[r.name] = pose
+    tried = {r.name for r in map(match, attempted) if r is not None} | set(est)
     per: dict[str, list[tuple[float, float]]] = {}
     n_est: dict[str, int] = {}
+    ran: set[str] = set()
     for q in gt:
         e = est.get(q.name)
         err = pose_errors(e, q.pose) if e is not None else (math.inf, math.inf)
         per.setdefault(q.condition, []).append(err)
         n_est[q.condition] = n_est.get(q.condition, 0) + (e is not None)
+        if q.name in tried:
+            ran.add(q.condition)
+    ran = ran or set(per)  # nothing matched at all: every condition failed
+    not_run = {c: len(per[c]) for c in sorted(per) if c not in ran}
+    per = {c: v for c, v in per.items() if c in ran}
     groups = {c: _group(per[c], n_est[c], thresholds) for c in sorted(per)}
     summary: dict[str, Any] = {}
     for label, conds in (("day-all", DAY_CONDITIONS), ("night-all", NIGHT_CONDITIONS)):
         errs = [e for c in conds for e in per.get(c, [])]
         if errs:
-            summary[label] = _group(errs, sum(n_est.get(c, 0) for c in conds), thresholds)
-    summary["all"] = _group([e for v in per.values() for e in v], sum(n_est.values()), thresholds)
+            summary[label] = _group(errs, sum(n_est.get(c, 0) for c in conds if c in per), thresholds)
+    summary["all"] = _group([e for v in per.values() for e in v], sum(n_est[c] for c in per), thresholds)
     return {
         "thresholds": [list(t) for t in thresholds],
         "conditions": groups,
         "summary": summary,
+        "not_run": not_run,
         "queries_with_gt": len(gt),
         "queries_without_gt": len(queries) - len(gt),
+        "gt_with_result": len(est),
         "results_not_in_gt": len(unmatched),
+        "unmatched_examples": unmatched[:SHOW_UNMATCHED],
         "errors": {c: [[float(a), float(b)] for a, b in v] for c, v in per.items()},
     }
+
+
+def match_line(pose: dict[str, Any], results: object) -> str:
+    """How many ground-truth queries have a result, and the result names not in the ground truth."""
+    line = (
+        f"{pose['gt_with_result']} of {pose['queries_with_gt']} ground-truth queries have a result "
+        f"in {results}"
+    )
+    n, shown = pose["results_not_in_gt"], pose["unmatched_examples"]
+    if n:
+        more = f" (and {n - len(shown)} more)" if n > len(shown) else ""
+        are = "result name is" if n == 1 else "result names are"
+        line += f"; {n} {are} not in the ground truth: {', '.join(shown)}{more}"
+    return line
 
 
 # -- retrieval recall --------------------------------------------------------------------
@@ -233,7 +272,8 @@ def plot_cdfs(errors: dict[str, list[list[float]]], out_dir: str | os.PathLike) 
         ax.legend(fontsize=7)
         fig.tight_layout()
         path = out_dir / f"cdf_{what}.png"
-        fig.savefig(path)
+        with atomic_open(path, "wb") as f:
+            fig.savefig(f, format="png")
         plt.close(fig)
         written.append(path)
     return written
@@ -261,14 +301,7 @@ def format_table(report: dict[str, Any]) -> str:
     lines = []
     pose = report.get("poses")
     if pose:
-        th = "  ".join(f"{f'({t[0]:g}m,{t[1]:g}deg)':>14}" for t in pose["thresholds"])
-        lines.append(f"{'condition':<18}{'n':>6}  {th}")
-        rows = list(pose["conditions"].items()) + list(pose["summary"].items())
-        for i, (c, g) in enumerate(rows):
-            if i == len(pose["conditions"]):
-                lines.append("-" * len(lines[0]))
-            pct = "  ".join(f"{p:>14.1f}" for p in g["localized_pct"])
-            lines.append(f"{c:<18}{g['n']:>6}  {pct}")
+        lines += _pose_table(pose)
     rec = report.get("recall")
     if rec:
         ks = list(rec["all"])
@@ -278,6 +311,45 @@ def format_table(report: dict[str, Any]) -> str:
         for c, v in [*rec["conditions"].items(), ("all", rec["all"])]:
             lines.append(f"{c:<18}{'':>6}  " + "  ".join(f"{v[k]:>8.1f}" for k in ks))
     return "\n".join(lines)
+
+
+def _pose_table(pose: dict[str, Any]) -> list[str]:
+    """Rows per condition (``not run`` for conditions without any result), then the groups."""
+    th = "  ".join(f"{f'({t[0]:g}m,{t[1]:g}deg)':>14}" for t in pose["thresholds"])
+    lines = [f"{'condition':<18}{'n':>6}  {th}"]
+    not_run = pose.get("not_run", {})
+    rows = dict(pose["conditions"]) | dict.fromkeys(not_run)
+    for c in sorted(rows):
+        lines.append(_row(c, rows[c], not_run.get(c, 0)))
+    lines.append("-" * len(lines[0]))
+    for label, conds in (("day-all", DAY_CONDITIONS), ("night-all", NIGHT_CONDITIONS)):
+        if label in pose["summary"]:
+            lines.append(_row(label, pose["summary"][label], 0))
+        elif any(c in not_run for c in conds):
+            lines.append(_row(label, None, sum(not_run.get(c, 0) for c in conds)))
+    lines.append(_row("all", pose["summary"]["all"], 0))
+    return lines
+
+
+def _row(label: str, group: dict[str, Any] | None, n_not_run: int) -> str:
+    if group is None:
+        return f"{label:<18}{n_not_run:>6}  {'not run':>14}"
+    pct = "  ".join(f"{p:>14.1f}" for p in group["localized_pct"])
+    return f"{label:<18}{group['n']:>6}  {pct}"
+
+
+def default_jsonl(results: str | os.PathLike) -> Path:
+    """The run's JSON-lines file beside a result file: RESULTS with suffix ``.jsonl``."""
+    return Path(results).with_suffix(".jsonl")
+
+
+def _has_places(ds: Dataset) -> bool:
+    """Whether Recall@k applies: queries and every database image have a place id."""
+    return (
+        any(q.place is not None for q in ds.queries)
+        and bool(ds.database)
+        and all(r.place is not None for r in ds.database)
+    )
 
 
 def evaluate(
@@ -290,6 +362,8 @@ def evaluate(
     """Everything ``nightloc-eval`` reports, as a dict.
 
     ``split`` ("all", "train" or "test") keeps only the queries of that RobotCar v2 split list.
+    An empty result file is an error (unless Recall@k is scored from the JSON lines), and so
+    is one none of whose names is a ground-truth query.
     """
     results = Path(results)
     ds = gt if isinstance(gt, Dataset) else _open_gt(Path(gt))
@@ -297,17 +371,20 @@ def evaluate(
         ds = _only_split(ds, split)
     report: dict[str, Any] = {"results": str(results), "gt": str(ds.root)}
     poses = read_result_file(results)
-    if any(q.pose is not None for q in ds.queries):
-        report["poses"] = evaluate_poses(poses, ds.queries)
-    jpath = Path(jsonl) if jsonl else results.with_suffix(".jsonl")
+    jpath = Path(jsonl) if jsonl else default_jsonl(results)
     rows = read_jsonl(jpath) if jpath.is_file() else []
+    has_recall = _has_places(ds)
+    if not poses and not has_recall:
+        raise FormatError(results, "empty result file: no query has a pose to score")
+    if poses and any(q.pose is not None for q in ds.queries):
+        report["poses"] = evaluate_poses(poses, ds.queries, attempted=[str(r.get("name", "")) for r in rows])
+        if not report["poses"]["gt_with_result"]:
+            raise FormatError(
+                results, f"no result name is a query of {ds.root}: {match_line(report['poses'], results)}"
+            )
     if rows:
         report["timings_ms"] = timing_summary(rows)
-    if (
-        any(q.place is not None for q in ds.queries)
-        and ds.database
-        and all(r.place is not None for r in ds.database)
-    ):
+    if has_recall:
         if not rows:
             raise FormatError(jpath, "Recall@k needs the run's results.jsonl (pass --jsonl)")
         report["recall"] = evaluate_recall(rows, ds)
@@ -344,13 +421,26 @@ def evaluate(
 @click.option(
     "--json", "json_out", type=click.Path(path_type=Path), default=None, help="write the report as JSON"
 )
+@click.option("--overwrite", is_flag=True, help="replace an existing --json report and --plots files")
 @friendly_errors
 def cli(
-    results: Path, gt: Path, jsonl: Path | None, plots: Path | None, split: str, json_out: Path | None
+    results: Path,
+    gt: Path,
+    jsonl: Path | None,
+    plots: Path | None,
+    split: str,
+    json_out: Path | None,
+    overwrite: bool,
 ) -> None:
-    """Score RESULTS (a nightloc-run / benchmark result file) against the ground truth of --gt."""
+    """Score RESULTS (a nightloc-run / benchmark result file) against the ground truth of --gt.
+
+    Conditions without any result are shown as "not run" and left out of the groups.
+    """
+    check_outputs(_eval_outputs(json_out, plots), _eval_inputs(results, gt, jsonl), overwrite)
     report = evaluate(results, gt, jsonl, plots, split)
     click.echo(format_table(report))
+    if "poses" in report:
+        click.echo(match_line(report["poses"], results))
     if "plots_skipped" in report:
         click.echo(f"plots skipped: {report['plots_skipped']}", err=True)
     elif report.get("plots"):
@@ -358,6 +448,19 @@ def cli(
     if json_out is not None:
         write_json_atomic(json_out, report)
         click.echo(f"report: {json_out}")
+
+
+def _eval_outputs(json_out: Path | None, plots: Path | None) -> list[Output]:
+    """The report and the plot files an evaluation writes."""
+    outs = [Output(json_out, "--json")] if json_out is not None else []
+    if plots is not None:
+        outs += [Output(plots / f, "--plots") for f in PLOT_FILES]
+    return outs
+
+
+def _eval_inputs(results: Path, gt: Path, jsonl: Path | None) -> list[Input]:
+    """The result file, the ground truth and the run's JSON lines: no output may touch them."""
+    return [("RESULTS", results), ("--gt", gt), ("--jsonl", jsonl or default_jsonl(results))]
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -4,13 +4,15 @@ Layout of ``INDEX_DIR`` (written whole, by renaming a finished temporary directo
 
     index.json      metadata: format, model manifest sha256, descriptor dim, count,
                     HNSW settings (space 'ip', M, ef_construction, ef), hnsw.bin size,
-                    header and sha256, dataset, precision, skipped images
+                    header and sha256, records.jsonl sha256, dataset, precision, skipped images
     hnsw.bin        hnswlib index over L2-normalised descriptors (ids = record positions)
     records.jsonl   one database image per line: name, path, condition, camera, pose, place
 
 While it runs, descriptor shards go to ``INDEX_DIR.work/`` (``plan.json`` + one
 ``shard_NNNNN.npz`` per ``shard_size`` images, each written atomically); an interrupted
-build resumes from the finished shards, and the work directory is removed on success.
+build resumes from the finished shards, and the work directory is removed on success (and
+when no image at all could be described). ``load_index`` checks both files against their
+sha256 and refuses a model or precision that the index was not built with.
 """
 
 from __future__ import annotations
@@ -32,12 +34,13 @@ import hnswlib
 import numpy as np
 
 from .cli_common import friendly_errors
-from .conditions import ROBOTCAR_CONDITIONS
+from .conditions import REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
 from .describe import Describer
 from .errors import FormatError, ImageError, MismatchError, NightlocError, UnknownConditionError
 from .images import list_images
 from .io_utils import atomic_dir, atomic_open, read_json, sha256_file, write_json_atomic
 from .manifest import Manifest, load_manifest, manifest_sha256
+from .outputs import Input, Output, check_outputs
 from .pose import Pose
 from .prefetch import prefetch_images
 from .records import Dataset, ImageRecord
@@ -113,6 +116,26 @@ def load_database(
     return label, recs
 
 
+def plain_folder_note(dataset: object, condition: str | None) -> str | None:
+    """The note that a plain folder (no poses.csv, no ``condition``) is taken as the reference."""
+    if condition is not None or not isinstance(dataset, (str, os.PathLike)):
+        return None
+    from .readers import detect_kind
+    from .readers.folder import POSES_CSV
+
+    path = Path(dataset)
+    try:
+        kind = detect_kind(path)
+    except FormatError:
+        return None
+    if kind != "folder" or (path / POSES_CSV).is_file():
+        return None
+    return (
+        f"note: {path} is a plain folder of images (no poses.csv): every image is taken as condition "
+        f"{REFERENCE_CONDITION!r}, without pose (pass --condition to choose another)"
+    )
+
+
 def _with_condition(r: ImageRecord, condition: str) -> ImageRecord:
     return ImageRecord(r.name, r.path, condition, r.camera, r.pose, r.place, r.points)
 
@@ -164,6 +187,25 @@ def work_dir_of(out_dir: str | os.PathLike) -> Path:
     """Where the shards of an unfinished build of ``out_dir`` live."""
     out_dir = Path(out_dir)
     return out_dir.with_name(out_dir.name + ".work")
+
+
+def index_outputs(out_dir: str | os.PathLike) -> list[Output]:
+    """The index folder (replaced only if it holds an index.json) and its resumable work folder."""
+    out_dir = Path(out_dir)
+    return [
+        Output(out_dir, "-o/--out", is_dir=True, marker=META_NAME),
+        Output(work_dir_of(out_dir), "-o/--out (work folder)", is_dir=True, reusable=True),
+    ]
+
+
+def _build_inputs(model_dir: str | os.PathLike | None, dataset: object) -> list[Input]:
+    """Model folder and dataset of a build, as inputs that no output may touch."""
+    ins: list[Input] = [("--model", model_dir)] if model_dir is not None else []
+    if isinstance(dataset, Dataset):
+        ins.append(("--db", dataset.root))
+    elif isinstance(dataset, (str, os.PathLike)):
+        ins.append(("--db", dataset))
+    return ins
 
 
 def _plan(describer: Describer, recs: list[ImageRecord], shard_size: int) -> dict[str, Any]:
@@ -231,8 +273,11 @@ def build_index(
     """Describe every database image with its condition's bin and write ``out_dir``."""
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
-    if out_dir.exists() and not overwrite:
-        raise FileExistsError(f"{out_dir}: already exists (use --overwrite to replace it)")
+    check_outputs(
+        index_outputs(out_dir),
+        _build_inputs(describer.model_dir if describer else model_dir, dataset),
+        overwrite,
+    )
     if shard_size < 1 or M < 2 or ef_construction < 1 or (ef is not None and ef < 1):
         raise ValueError("shard_size, ef_construction and ef must be >= 1 and M >= 2")
     describer = describer or Describer(model_dir, precision=precision, threads=threads)
@@ -291,6 +336,7 @@ def build_index(
     ]
     ok = [int(i) for s in shards for i in s["ok"]]
     if not ok:
+        shutil.rmtree(work, ignore_errors=True)  # nothing worth resuming
         raise NightlocError(f"{label}: no database image could be described ({len(skipped)} failed)")
     ef = ef or default_ef(len(ok))
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
@@ -307,6 +353,7 @@ def build_index(
         with atomic_open(tmp / RECORDS_NAME, "w", encoding="utf-8") as f:
             for i in ok:
                 f.write(json.dumps(record_to_json(recs[i])) + "\n")
+        rfile = tmp / RECORDS_NAME
         hfile = tmp / HNSW_NAME
         header = _read_header(hfile)
         m = describer.manifest
@@ -333,6 +380,7 @@ def build_index(
                 "ef_construction": header[12],
             },
             "records_file": RECORDS_NAME,
+            "records_sha256": sha256_file(rfile),
             "dataset": label,
             "skipped": [{"path": p, "error": e} for p, e in skipped],
             "created": time.strftime("%Y-%m-%dT%H:%M:%S%z"),
@@ -457,9 +505,13 @@ def _read_meta(index_dir: Path) -> dict[str, Any]:
 
 
 def check_compatible(
-    meta: dict[str, Any], where: Path, manifest: Manifest | None, manifest_hash: str | None
+    meta: dict[str, Any],
+    where: Path,
+    manifest: Manifest | None,
+    manifest_hash: str | None,
+    precision: str | None = None,
 ) -> None:
-    """MismatchError when an index was not built with this model."""
+    """MismatchError when an index was not built with this model (or at this precision)."""
     if manifest is not None and int(manifest.descriptor_dim) != int(meta["descriptor_dim"]):
         raise MismatchError(
             f"{where}: index descriptors have dim {meta['descriptor_dim']}, the model gives "
@@ -470,6 +522,32 @@ def check_compatible(
             f"{where}: index was built with model manifest {meta['model_manifest_sha256'][:12]}..., "
             f"this model is {manifest_hash[:12]}...: rebuild the index with this model"
         )
+    built = meta.get("precision")
+    if precision is not None and built is not None and built != precision:
+        raise MismatchError(
+            f"{where}: the index holds {built} descriptors but the queries would be described with "
+            f"the {precision} graphs: pass --precision {built} (or rebuild the index with "
+            f"--precision {precision})"
+        )
+
+
+def _read_records_text(rpath: Path, meta: dict[str, Any], verify: bool) -> str:
+    """records.jsonl as text, its sha256 checked against index.json (indexes that have one)."""
+    try:
+        raw = rpath.read_bytes()
+    except FileNotFoundError:
+        raise FormatError(rpath, "records file missing") from None
+    want = meta.get("records_sha256")
+    if verify and want is not None and hashlib.sha256(raw).hexdigest() != want:
+        raise FormatError(
+            rpath,
+            "records do not match index.json (sha256 differs: the file was edited, reordered or "
+            "corrupted); rebuild the index",
+        )
+    try:
+        return raw.decode("utf-8")
+    except UnicodeDecodeError:
+        raise FormatError(rpath, "records file is not UTF-8 text") from None
 
 
 def load_index(
@@ -479,11 +557,13 @@ def load_index(
     threads: int | None = None,
     verify: bool = True,
     ef: int | None = None,
+    precision: str | None = None,
 ) -> ImageIndex:
     """Load ``INDEX_DIR``; with ``manifest`` (a Manifest or a model dir) check it belongs to that model.
 
-    Every check (model match, records count, hnsw.bin size, header, sha256) runs before
-    hnswlib reads the file. ``ef`` overrides the search ef stored in index.json.
+    Every check (model match, ``precision`` match, records sha256 and count, hnsw.bin size,
+    header, sha256) runs before hnswlib reads the file; ``verify=False`` skips the two
+    hashes. ``ef`` overrides the search ef stored in index.json.
     """
     if ef is not None and ef < 1:
         raise ValueError(f"ef must be >= 1, got {ef}")
@@ -492,12 +572,9 @@ def load_index(
     if isinstance(manifest, (str, os.PathLike)):
         manifest_hash = manifest_hash or manifest_sha256(manifest)
         manifest = load_manifest(manifest, verify=False)
-    check_compatible(meta, index_dir, manifest, manifest_hash)
+    check_compatible(meta, index_dir, manifest, manifest_hash, precision)
     rpath = index_dir / meta.get("records_file", RECORDS_NAME)
-    try:
-        lines = rpath.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise FormatError(rpath, "records file missing") from None
+    lines = _read_records_text(rpath, meta, verify).splitlines()
     records = []
     for i, line in enumerate(lines, 1):
         try:
@@ -538,9 +615,16 @@ def load_index(
     "--condition",
     default=None,
     help="condition (or bin) of every database image, e.g. for a plain folder "
-    f"({', '.join(ROBOTCAR_CONDITIONS)})",
+    f"({', '.join(ROBOTCAR_CONDITIONS)}); a plain folder without it is taken as "
+    f"{REFERENCE_CONDITION}",
 )
-@click.option("--precision", type=click.Choice(["fp32", "int8"]), default="fp32", show_default=True)
+@click.option(
+    "--precision",
+    type=click.Choice(["fp32", "int8"]),
+    default="fp32",
+    show_default=True,
+    help="graphs to describe the database with; nightloc-run must use the same",
+)
 @click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
 @click.option("--hnsw-m", "M", type=int, default=16, show_default=True, help="HNSW M (graph degree)")
 @click.option("--ef-construction", type=int, default=200, show_default=True)
@@ -574,7 +658,15 @@ def cli(
     restart: bool,
     quiet: bool,
 ) -> None:
-    """Describe the database of DATASET with MODEL and write an HNSW index to INDEX_DIR."""
+    """Describe the database of DATASET with MODEL and write an HNSW index to INDEX_DIR.
+
+    A plain folder of images (no poses.csv) without --condition is taken as the reference
+    condition (overcast-reference), without poses.
+    """
+    check_outputs(index_outputs(out_dir), _build_inputs(model_dir, dataset), overwrite)
+    note = plain_folder_note(dataset, condition)
+    if note:
+        click.echo(note, err=True)
     try:
         s = build_index(
             model_dir,

@@ -6,6 +6,7 @@ import contextlib
 import hashlib
 import json
 import os
+import re
 import shutil
 import tempfile
 from collections.abc import Iterator
@@ -27,12 +28,66 @@ def _umask() -> int:
     return mask
 
 
+def _tmp_prefix(path: Path) -> str:
+    """Prefix of this process's temporaries of ``path``: ``.<name>.pid<pid>.``."""
+    return f".{path.name}.pid{os.getpid()}."
+
+
+def _alive(pid: int) -> bool:
+    """Whether a process with this id runs (on this machine); unknown counts as alive."""
+    if pid == os.getpid() or os.name == "nt":
+        return True
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except OSError:
+        return True
+    return True
+
+
+def clean_stale_temps(path: str | os.PathLike) -> list[Path]:
+    """Remove temporaries of ``path`` left by writers that no longer run (killed, crashed).
+
+    Only ``.<name>.pid<pid>.*.tmp`` siblings whose process is gone are removed, so a
+    concurrent writer of the same output keeps its temporary.
+    """
+    path = Path(path)
+    start = f".{path.name}.pid"
+    pattern = re.compile(rf"^{re.escape(start)}(\d+)\.[^/]*\.tmp$")
+    removed: list[Path] = []
+    try:
+        entries = [e for e in os.scandir(path.parent) if e.name.startswith(start)]
+    except (FileNotFoundError, NotADirectoryError):
+        return removed
+    for e in entries:
+        m = pattern.match(e.name)
+        if m is None or _alive(int(m.group(1))):
+            continue
+        _remove(Path(e.path))
+        removed.append(Path(e.path))
+    return removed
+
+
+def _remove(path: Path) -> None:
+    """Delete a file, link or directory tree; a missing path is fine."""
+    if path.is_dir() and not path.is_symlink():
+        shutil.rmtree(path, ignore_errors=True)
+    else:
+        with contextlib.suppress(FileNotFoundError):
+            path.unlink()
+
+
 @contextlib.contextmanager
 def atomic_open(path: str | os.PathLike, mode: str = "w", **kwargs: Any) -> Iterator[IO]:
-    """Open a temporary file beside ``path``; rename it over ``path`` only on success."""
+    """Open a temporary file beside ``path``; rename it over ``path`` only on success.
+
+    Temporaries of ``path`` left behind by a killed writer are removed first.
+    """
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    clean_stale_temps(path)
+    fd, tmp = tempfile.mkstemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
         os.chmod(tmp, 0o666 & ~_umask())  # mkstemp makes 0600; outputs follow the umask
@@ -63,26 +118,40 @@ def atomic_dir(path: str | os.PathLike, overwrite: bool = False) -> Iterator[Pat
     """Build a directory in a temporary sibling, then rename it to ``path`` on success.
 
     With ``overwrite`` an existing ``path`` is replaced only once the new one is complete.
+    An existing file at ``path`` is refused (FileExistsError), before any work.
     """
     path = Path(path)
     if path.exists() and not overwrite:
         raise FileExistsError(f"{path}: already exists (use --overwrite to replace it)")
+    if path.exists() and not path.is_dir():
+        raise FileExistsError(f"{path}: exists and is a file, not a folder (remove it or choose another)")
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = Path(tempfile.mkdtemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent))
+    clean_stale_temps(path)
+    _remove(path.with_name(f".{path.name}.old"))  # left by the swap of earlier versions
+    tmp = Path(tempfile.mkdtemp(prefix=_tmp_prefix(path), suffix=".tmp", dir=path.parent))
     os.chmod(tmp, 0o777 & ~_umask())  # mkdtemp makes 0700
     try:
         yield tmp
-        if path.exists():
-            old = path.with_name(f".{path.name}.old")
-            shutil.rmtree(old, ignore_errors=True)
-            os.replace(path, old)
-            os.replace(tmp, path)
-            shutil.rmtree(old, ignore_errors=True)
-        else:
-            os.replace(tmp, path)
+        _swap_in(tmp, path)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
+
+
+def _swap_in(tmp: Path, path: Path) -> None:
+    """Rename the finished ``tmp`` to ``path``, replacing an existing ``path`` last."""
+    if not path.exists():
+        os.replace(tmp, path)
+        return
+    old = path.with_name(f"{_tmp_prefix(path)}old.tmp")
+    _remove(old)
+    os.replace(path, old)
+    try:
+        os.replace(tmp, path)
+    except BaseException:
+        os.replace(old, path)
+        raise
+    _remove(old)
 
 
 def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:

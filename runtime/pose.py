@@ -8,6 +8,25 @@ import numpy as np
 
 #: (metres, degrees) thresholds of the long-term localization benchmark.
 THRESHOLDS: tuple[tuple[float, float], ...] = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+#: how far from 1 the norm of a quaternion read from a user file may be (text rounding)
+UNIT_TOLERANCE = 1e-3
+
+
+def quaternion_problem(q: list[float] | np.ndarray, tol: float = UNIT_TOLERANCE) -> str | None:
+    """Why ``q`` (w, x, y, z) read from a file is not a unit quaternion, or None when it is.
+
+    :class:`Pose` normalises whatever it is given (internal constructions rely on that);
+    readers of user files call this first so that ``(2, 0, 0, 0)`` is an error, not a rotation.
+    """
+    v = np.asarray(q, dtype=np.float64).reshape(-1)
+    if v.shape != (4,) or not np.all(np.isfinite(v)):
+        return f"quaternion {v.tolist()} is not 4 finite numbers"
+    n = float(np.linalg.norm(v))
+    if n < 1e-12:
+        return "quaternion has zero norm"
+    if abs(n - 1.0) > tol:
+        return f"quaternion (qw,qx,qy,qz) = {v.tolist()} has norm {n:.6g}, not 1 (tolerance {tol:g})"
+    return None
 
 
 def quat_to_rot(q: np.ndarray) -> np.ndarray:
@@ -154,5 +173,6 @@ def average_poses(poses: list[Pose], weights: list[float] | None = None) -> Pose
     Q = np.stack([p.q for p in poses])
     M = (Q * w[:, None]).T @ Q
     q = np.linalg.eigh(M)[1][:, -1]
+    q = q if q[0] >= 0 else -q  # the eigenvector's sign is arbitrary: w >= 0 as in rot_to_quat
     c = (np.stack([p.center for p in poses]) * w[:, None]).sum(0)
     return Pose.from_center(q, c)

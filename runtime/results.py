@@ -1,7 +1,8 @@
 """The benchmark result file: one ``camera/<ts>.jpg qw qx qy qz tx ty tz`` line per query.
 
-q is the world-to-camera unit quaternion (w first) and t the translation (not the centre),
-as the online benchmark (RobotCar Seasons, Aachen, CMU) expects. Names are written as given
+q is the world-to-camera unit quaternion (w first; read back, its norm must be 1 within 1e-3)
+and t the translation (not the centre), as the online benchmark (RobotCar Seasons, Aachen,
+CMU) expects. Names are written as given
 after :func:`submission_name` (a ``condition/camera/<ts>.jpg`` name loses its condition
 folder). The file is written atomically: it appears whole or not at all.
 """
@@ -15,7 +16,7 @@ from pathlib import Path
 
 from .errors import FormatError
 from .io_utils import atomic_open
-from .pose import Pose
+from .pose import Pose, quaternion_problem
 
 
 def submission_name(name: str) -> str:
@@ -81,6 +82,9 @@ def read_results(path: str | os.PathLike) -> dict[str, Pose]:
                 raise FormatError(path, "non-finite number", i)
             if math.sqrt(sum(x * x for x in v[:4])) < 1e-9:
                 raise FormatError(path, "quaternion is zero", i)
+            why = quaternion_problem(v[:4])
+            if why is not None:
+                raise FormatError(path, why, i)
             if toks[0] in out:
                 raise FormatError(path, f"{toks[0]} appears twice (first on line {first[toks[0]]})", i)
             out[toks[0]] = Pose.from_list(v)

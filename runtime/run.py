@@ -2,7 +2,8 @@
 
 Outputs the benchmark result file (``camera/<ts>.jpg qw qx qy qz tx ty tz``) and a JSON-lines
 file with, per query, the top-k database names and scores, the pose and per-stage timings.
-Both are written atomically: an interrupted run leaves neither behind half-written.
+Both are written atomically: an interrupted run leaves neither behind half-written, and
+both are checked before any work (never an input, never replaced without ``--overwrite``).
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import json
 import os
 import sys
 import time
-from collections.abc import Iterable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -24,14 +25,17 @@ from .cli_common import friendly_errors
 from .conditions import BinTable
 from .describe import Describer
 from .errors import FormatError, ImageError, NightlocError, UnknownConditionError
-from .images import IMAGE_SUFFIXES, list_images, read_image
+from .images import IMAGE_SUFFIXES, MAX_PIXELS, check_array, list_images, read_image
 from .index import ImageIndex, load_index
 from .io_utils import atomic_open
+from .outputs import Input, Output, check_outputs
 from .pose import Pose, average_poses
 from .prefetch import prefetch_images
 from .results import submission_name, write_results
 
 STAGES = ("decode", "describe", "search", "pose")
+#: exit status of a run in which no query image could be localized (bad input is 2)
+ALL_FAILED_STATUS = 1
 
 
 # -- inputs ------------------------------------------------------------------------------
@@ -101,7 +105,11 @@ def _rel(f: Path, base: Path) -> str:
 
 
 def _read_list(path: Path, root: Path) -> list[QueryItem]:
-    """A list file: one image per line (first whitespace token; ``#`` comments, blanks skipped)."""
+    """A list file: one image path per line (``#`` comments and blank lines skipped).
+
+    A path may hold spaces; anything after it (the camera columns of
+    ``queries_with_intrinsics.txt``) is ignored, see :func:`list_line_path`.
+    """
     try:
         text = path.read_text(encoding="utf-8")
     except UnicodeDecodeError:
@@ -111,14 +119,30 @@ def _read_list(path: Path, root: Path) -> list[QueryItem]:
         line = line.strip()
         if not line or line.startswith("#"):
             continue
-        tok = line.split()[0]
+        tok = list_line_path(line)
+        if tok is None:
+            raise FormatError(path, f"{line.split()[0]!r} is not an image name", i)
         f = Path(tok) if Path(tok).is_absolute() else root / tok
-        if Path(tok).suffix.lower() not in IMAGE_SUFFIXES:
-            raise FormatError(path, f"{tok!r} is not an image name", i)
         items.append(QueryItem(f, tok.replace("\\", "/")))
     if not items:
         raise FormatError(path, "the list file names no image")
     return items
+
+
+def list_line_path(line: str) -> str | None:
+    """The image path of a list-file line: its longest start that ends in an image suffix and
+    is followed by whitespace or the end (``a b.jpg`` -> ``a b.jpg``;
+    ``night/rear/1.jpg SIMPLE_RADIAL 1024 ...`` -> ``night/rear/1.jpg``); None if there is none."""
+    best = None
+    low = line.lower()
+    for suf in IMAGE_SUFFIXES:
+        at = low.find(suf)
+        while at >= 0:
+            end = at + len(suf)
+            if end == len(line) or line[end].isspace():
+                best = max(best or 0, end)
+            at = low.find(suf, at + 1)
+    return line[:best] if best else None
 
 
 def check_unique(items: list[QueryItem]) -> None:
@@ -200,7 +224,13 @@ class Localizer:
     ) -> None:
         self.describer = Describer(model_dir, precision=precision, threads=threads, verify=verify)
         self.index: ImageIndex = load_index(
-            index_dir, self.describer.manifest, self.describer.manifest_hash, threads=1, verify=verify, ef=ef
+            index_dir,
+            self.describer.manifest,
+            self.describer.manifest_hash,
+            threads=1,
+            verify=verify,
+            ef=ef,
+            precision=self.describer.precision,
         )
         if k < 1 or fuse_topk < 1:
             raise ValueError("k and fuse_topk must be >= 1")
@@ -215,14 +245,18 @@ class Localizer:
         k: int | None = None,
         fuse_topk: int | None = None,
     ) -> Localization:
-        """Localize one image (an RGB uint8 array, or a path decoded with OpenCV)."""
+        """Localize one image (an RGB uint8 array, or a path decoded with OpenCV).
+
+        An array must be ``(H, W)``, ``(H, W, 1|3|4)`` uint8 or uint16 with ``H, W >= 1`` and at
+        most ``NIGHTLOC_MAX_PIXELS`` pixels (ImageError otherwise, also a ValueError).
+        """
         bin_name = self.describer.bin_for(condition)
         t0 = time.perf_counter()
         if isinstance(image, (str, os.PathLike)):
             name = name or Path(image).name
             img = read_image(image)
         else:
-            img = _as_rgb(image)
+            img = _as_rgb(image, name or "<array>")
         decode = time.perf_counter() - t0
         return self._localize(img, name or "<array>", condition, bin_name, decode, k, fuse_topk)
 
@@ -270,6 +304,10 @@ class Localizer:
             return None
         return average_poses([p for p, _ in cand], [max(s, 0.0) for _, s in cand])
 
+    def inputs(self) -> list[Input]:
+        """The model and index folders, as inputs that no output may touch."""
+        return [("--model", self.describer.model_dir), ("--index", self.index.path)]
+
     def localize_paths(
         self, items: list[QueryItem], conditions: list[str], queue_size: int = 8
     ) -> Iterator[tuple[QueryItem, Localization | None, ImageError | None]]:
@@ -283,20 +321,16 @@ class Localizer:
             yield it, self._localize(d.image, it.name, conditions[d.item], bins[d.item], d.seconds), None
 
 
-def _as_rgb(image: np.ndarray) -> np.ndarray:
-    """An RGB(A) or grayscale array (uint8 or uint16) as RGB uint8."""
-    img = np.asarray(image)
+def _as_rgb(image: np.ndarray, source: str = "<array>", max_pixels: int = MAX_PIXELS) -> np.ndarray:
+    """An RGB(A) or grayscale array (uint8 or uint16) as RGB uint8, checked first."""
+    img = check_array(np.asarray(image), source, max_pixels, dtypes=(np.uint8, np.uint16))
     if img.dtype == np.uint16:
         img = (img.astype(np.float32) / 257.0).round().astype(np.uint8)
-    if img.dtype != np.uint8:
-        raise ValueError(f"expected a uint8 or uint16 image array, got {img.dtype}")
     if img.ndim == 3 and img.shape[2] == 1:
         img = img[:, :, 0]
     if img.ndim == 2:
         return np.ascontiguousarray(np.repeat(img[:, :, None], 3, axis=2))
-    if img.ndim == 3 and img.shape[2] in (3, 4):
-        return np.ascontiguousarray(img[:, :, :3])
-    raise ValueError(f"expected an (H, W), (H, W, 3) or (H, W, 4) image array, got shape {img.shape}")
+    return np.ascontiguousarray(img[:, :, :3])  # (H, W, 3) or (H, W, 4): check_array allows no other
 
 
 # -- result files ------------------------------------------------------------------------
@@ -308,6 +342,13 @@ class RunSummary:
     failed: list[tuple[str, str]] = field(default_factory=list)
     stage_sums: dict[str, float] = field(default_factory=lambda: dict.fromkeys(STAGES, 0.0))
     seconds: float = 0.0
+    #: paths of ``failed`` already reported while the run went (names the result file cannot hold)
+    reported: set[str] = field(default_factory=set)
+
+    @property
+    def all_failed(self) -> bool:
+        """Whether no query image at all could be localized or retrieved."""
+        return self.total > 0 and len(self.failed) == self.total
 
     def line(self, out: Path, jsonl: Path) -> str:
         n = max(1, self.total - len(self.failed))
@@ -316,6 +357,41 @@ class RunSummary:
             f"localized {self.localized}/{self.total} images ({len(self.failed)} failed, "
             f"{self.no_pose} without pose) in {self.seconds:.1f} s; mean ms/query: {per} -> {out}, {jsonl}"
         )
+
+    def no_pose_note(self, jsonl: Path) -> str | None:
+        """Why queries retrieved fine but got no pose, and where their matches are."""
+        if not self.no_pose:
+            return None
+        return (
+            f"note: retrieval worked for {self.no_pose} queries, but their database matches have no pose "
+            f"(the indexed database has none), so the result file has no line for them; their top-k "
+            f"database names and scores are in {jsonl}"
+        )
+
+    def failure_line(self) -> str:
+        """The summary of a run in which every query image failed."""
+        return f"no query image could be localized: all {self.total} failed (see the skipped lines above)"
+
+
+def default_jsonl(out: str | os.PathLike) -> Path:
+    """The JSON-lines file that goes with a result file: OUT with suffix ``.jsonl``."""
+    return Path(out).with_suffix(".jsonl")
+
+
+def run_outputs(out: str | os.PathLike, jsonl: str | os.PathLike | None = None) -> list[Output]:
+    """The two files a run writes, for :func:`check_outputs`."""
+    return [Output(Path(out), "-o/--out"), Output(Path(jsonl) if jsonl else default_jsonl(out), "--jsonl")]
+
+
+def name_problem(item: QueryItem) -> str | None:
+    """Why a query's name cannot go into the space-separated result file, or None."""
+    n = item.submission_name
+    if not n or any(c.isspace() for c in n):
+        return (
+            f"its result name {n!r} has whitespace, which the space-separated result file cannot "
+            "hold (rename the file)"
+        )
+    return None
 
 
 def run_queries(
@@ -327,44 +403,84 @@ def run_queries(
     strict: bool = False,
     progress: bool = False,
     queue_size: int = 8,
+    overwrite: bool = False,
+    log: Callable[[str], None] | None = None,
 ) -> RunSummary:
-    """Localize ``items`` and write the result file and the JSON-lines file atomically."""
+    """Localize ``items`` and write the result file and the JSON-lines file atomically.
+
+    Outputs are checked first (:func:`check_outputs`). Queries whose name the result file
+    cannot hold are skipped from the start (``log`` gets one line each), the rest still run.
+    """
     out = Path(out)
-    jsonl = Path(jsonl) if jsonl else out.with_suffix(".jsonl")
-    if jsonl.resolve() == out.resolve():
-        raise ValueError(f"{out}: the result file and the JSON-lines file must differ")
+    jsonl = Path(jsonl) if jsonl else default_jsonl(out)
+    check_outputs(
+        run_outputs(out, jsonl),
+        [*localizer.inputs(), *(("query image", it.path) for it in items)],
+        overwrite,
+    )
     summary = RunSummary(total=len(items))
     t0 = time.perf_counter()
+    keep, keep_conds, bad = _split_names(items, conditions)
     poses: list[tuple[str, Pose]] = []
-    bar = click.progressbar(length=len(items), label="localizing", file=sys.stderr) if progress else None
+    bar = click.progressbar(length=len(keep), label="localizing", file=sys.stderr) if progress else None
     with atomic_open(jsonl, "w", encoding="utf-8") as fj:
+        for it, why in bad:
+            if strict:
+                raise NightlocError(f"{it.path}: {why} (--strict)")
+            _record_failure(summary, fj, it, f"{it.path}: {why}")
+            summary.reported.add(str(it.path))
+            if log is not None:
+                log(f"skipped {it.path}: {why}")
         if bar is not None:
             bar.__enter__()
         try:
-            for it, loc, err in localizer.localize_paths(items, conditions, queue_size):
+            for it, loc, err in localizer.localize_paths(keep, keep_conds, queue_size):
                 if bar is not None:
                     bar.update(1)
                 if err is not None:
                     if strict:
                         raise ImageError(f"{err} (--strict)")
-                    summary.failed.append((str(it.path), str(err)))
-                    fj.write(json.dumps({"name": it.name, "path": str(it.path), "error": str(err)}) + "\n")
+                    _record_failure(summary, fj, it, str(err))
                     continue
                 assert loc is not None
-                for s in STAGES:
-                    summary.stage_sums[s] += loc.timings[s]
-                fj.write(json.dumps({**loc.to_json(), "path": str(it.path)}) + "\n")
-                if loc.pose is None:
-                    summary.no_pose += 1
-                else:
-                    summary.localized += 1
-                    poses.append((loc.name, loc.pose))
+                _record(summary, fj, it, loc, poses)
         finally:
             if bar is not None:
                 bar.__exit__(None, None, None)
         write_results(out, poses)
     summary.seconds = time.perf_counter() - t0
     return summary
+
+
+def _split_names(
+    items: list[QueryItem], conditions: list[str]
+) -> tuple[list[QueryItem], list[str], list[tuple[QueryItem, str]]]:
+    """(items the result file can name, their conditions, [(item, problem)] of the others)."""
+    keep, conds, bad = [], [], []
+    for it, c in zip(items, conditions, strict=True):
+        why = name_problem(it)
+        if why is None:
+            keep.append(it)
+            conds.append(c)
+        else:
+            bad.append((it, why))
+    return keep, conds, bad
+
+
+def _record_failure(summary: RunSummary, fj: Any, it: QueryItem, err: str) -> None:
+    summary.failed.append((str(it.path), err))
+    fj.write(json.dumps({"name": it.name, "path": str(it.path), "error": err}) + "\n")
+
+
+def _record(summary: RunSummary, fj: Any, it: QueryItem, loc: Localization, poses: list) -> None:
+    for s in STAGES:
+        summary.stage_sums[s] += loc.timings[s]
+    fj.write(json.dumps({**loc.to_json(), "path": str(it.path)}) + "\n")
+    if loc.pose is None:
+        summary.no_pose += 1
+    else:
+        summary.localized += 1
+        poses.append((loc.name, loc.pose))
 
 
 # -- CLI ---------------------------------------------------------------------------------
@@ -403,11 +519,18 @@ def run_queries(
     show_default=True,
     help="pose = score-weighted mean of the top-K database poses (1: top-1 pose)",
 )
-@click.option("--precision", type=click.Choice(["fp32", "int8"]), default="fp32", show_default=True)
+@click.option(
+    "--precision",
+    type=click.Choice(["fp32", "int8"]),
+    default="fp32",
+    show_default=True,
+    help="graphs to run; must be the precision the index was built with",
+)
 @click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
 @click.option("--ef", type=int, default=None, help="HNSW search ef [default: the index's, see index.json]")
 @click.option("--queue", "queue_size", type=int, default=8, show_default=True, help="images decoded ahead")
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
+@click.option("--overwrite", is_flag=True, help="replace existing OUT and JSONL files")
 @click.option("-q", "--quiet", is_flag=True, help="no progress bar")
 @friendly_errors
 def cli(
@@ -426,32 +549,75 @@ def cli(
     ef: int | None,
     queue_size: int,
     strict: bool,
+    overwrite: bool,
     quiet: bool,
 ) -> None:
-    """Localize IMAGES (folders, globs, list files or image files) against INDEX with MODEL."""
+    """Localize IMAGES (folders, globs, list files or image files) against INDEX with MODEL.
+
+    Exit status: 0 when at least one query was localized or retrieved, 1 when every query
+    image failed, 2 for bad input (nothing is written then).
+    """
     if (condition is None) == (not condition_from_path):
         raise NightlocError("give exactly one of --condition NAME or --condition-from-path")
+    jsonl = jsonl or default_jsonl(out)
+    items = resolve_inputs(images, root)
+    check_outputs(run_outputs(out, jsonl), _cli_inputs(model_dir, index_dir, root, images, items), overwrite)
     loc = Localizer(
         model_dir, index_dir, precision=precision, threads=threads, k=k, fuse_topk=fuse_topk, ef=ef
     )
-    table = loc.describer.manifest.bin_table
-    items = resolve_inputs(images, root)
-    if condition_from_path:
-        conds = [condition_of_path(it.path, table) for it in items]
-        items = [QueryItem(it.path, robotcar_name(it.path)) for it in items]
-    else:
-        try:
-            table.bin_of(condition)
-        except UnknownConditionError:
-            raise UnknownConditionError(
-                f"unknown condition {condition!r}; valid names: {', '.join(table.conditions + table.names)}"
-            ) from None
-        conds = [condition] * len(items)
+    items, conds = _conditions(items, condition, condition_from_path, loc.describer.manifest.bin_table)
     check_unique(items)
-    s = run_queries(loc, items, conds, out, jsonl, strict=strict, progress=not quiet, queue_size=queue_size)
+    s = run_queries(
+        loc,
+        items,
+        conds,
+        out,
+        jsonl,
+        strict=strict,
+        progress=not quiet,
+        queue_size=queue_size,
+        overwrite=overwrite,
+        log=lambda m: click.echo(m, err=True),
+    )
     for path, err in s.failed:
-        click.echo(f"skipped {path}: {err.removeprefix(path + ': ')}", err=True)
-    click.echo(s.line(out, jsonl or out.with_suffix(".jsonl")))
+        if path not in s.reported:
+            click.echo(f"skipped {path}: {err.removeprefix(path + ': ')}", err=True)
+    click.echo(s.line(out, jsonl))
+    note = s.no_pose_note(jsonl)
+    if note:
+        click.echo(note, err=True)
+    if s.all_failed:
+        click.echo(f"Error: {s.failure_line()}", err=True)
+        sys.exit(ALL_FAILED_STATUS)
+
+
+def _cli_inputs(
+    model_dir: Path, index_dir: Path, root: Path | None, specs: tuple[str, ...], items: list[QueryItem]
+) -> list[Input]:
+    """Every input of a run: model, index, list-file root, query folders / list files, images."""
+    ins: list[Input] = [("--model", model_dir), ("--index", index_dir)]
+    if root is not None:
+        ins.append(("--root", root))
+    ins += [("IMAGES", s) for s in specs if not _is_glob(s)]
+    ins += [("query image", it.path) for it in items]
+    return ins
+
+
+def _conditions(
+    items: list[QueryItem], condition: str | None, from_path: bool, table: BinTable
+) -> tuple[list[QueryItem], list[str]]:
+    """(items, their conditions): from ``--condition`` or from each path."""
+    if from_path:
+        conds = [condition_of_path(it.path, table) for it in items]
+        return [QueryItem(it.path, robotcar_name(it.path)) for it in items], conds
+    assert condition is not None
+    try:
+        table.bin_of(condition)
+    except UnknownConditionError:
+        raise UnknownConditionError(
+            f"unknown condition {condition!r}; valid names: {', '.join(table.conditions + table.names)}"
+        ) from None
+    return items, [condition] * len(items)
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -52,6 +52,7 @@ import numpy as np
 from .cli_common import friendly_errors
 from .conditions import DAY_CONDITIONS, NIGHT_CONDITIONS, REFERENCE_CONDITION
 from .io_utils import atomic_dir, write_json_atomic, write_text_atomic
+from .outputs import Output, check_outputs
 from .pose import Pose
 from .readers.nvm import write_nvm
 
@@ -776,7 +777,7 @@ def _write(
     write_json_atomic(root / "synth.json", info)
 
 
-@click.command()
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("out_dir", type=click.Path(file_okay=False))
 @click.option("--seed", default=0, show_default=True, help="random seed (same seed, same files)")
 @click.option("--image-size", type=int, default=None, help="image side in pixels [default: 160, quick: 96]")
@@ -785,6 +786,7 @@ def _write(
 @friendly_errors
 def cli(out_dir: str, seed: int, image_size: int | None, quick: bool, overwrite: bool) -> None:
     """Write a miniature RobotCar Seasons world (day and night conditions) to OUT_DIR."""
+    check_outputs([Output(Path(out_dir), "OUT_DIR", is_dir=True, marker="synth.json")], [], overwrite)
     cfg = SynthConfig.quick(seed) if quick else SynthConfig(seed=seed)
     if image_size is not None:
         cfg.image_size = image_size

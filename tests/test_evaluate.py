@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 from pathlib import Path
 
@@ -9,6 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from nightloc.runtime.errors import FormatError
 from nightloc.runtime.evaluate import cli, evaluate, evaluate_poses, evaluate_recall, plot_cdfs
 from nightloc.runtime.pose import Pose, quat_to_rot, rot_to_quat
 from nightloc.runtime.records import Dataset, ImageRecord
@@ -160,16 +162,26 @@ def test_bad_result_file_names_line(tmp_path):
 def test_evaluate_library_returns_dict(tmp_path):
     gt = _gt_folder(tmp_path / "gt")
     res = tmp_path / "r.txt"
-    write_results(res, {})
+    qs = _queries()
+    write_results(res, {qs[0].submission_name: qs[0].pose})  # one exact night estimate
     rep = evaluate(res, gt)
-    assert rep["poses"]["summary"]["all"]["localized_pct"] == [0.0, 0.0, 0.0]  # no estimate = failure
+    assert rep["poses"]["conditions"]["night"]["localized_pct"] == [20.0, 20.0, 20.0]  # 4 failures
+    assert rep["poses"]["gt_with_result"] == 1 and rep["poses"]["not_run"] == {"dawn": 3, "night-rain": 1}
+
+
+def test_empty_result_file_is_an_error_naming_it(tmp_path):
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "r.txt"
+    write_results(res, {})
+    with pytest.raises(FormatError, match=f"{res}: empty result file"):
+        evaluate(res, gt)
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt)])
+    assert r.exit_code == 2 and f"Error: {res}: empty result file" in r.output
 
 
 def test_synthetic_world_end_to_end(tmp_path):
     """synthesize -> index the reference traversal -> run every query -> eval (tiny model: plumbing)."""
-    synth = pytest.importorskip("nightloc.runtime.synth")
-    if not hasattr(synth, "synthesize"):
-        pytest.skip("synthetic world not landed yet")
+    from nightloc.runtime import synth
     from nightloc.runtime.conditions import ROBOTCAR_CONDITIONS
     from nightloc.runtime.index import cli as index_cli
     from nightloc.runtime.readers import open_dataset
@@ -232,3 +244,80 @@ def test_name_matching_never_crosses_cameras():
     assert rep["results_not_in_gt"] == 1 and rep["summary"]["all"]["estimated"] == 0
     rep = evaluate_poses({"/data/images/night/rear/1.jpg": Pose.from_list(make_pose(1))}, gt)
     assert rep["summary"]["all"]["localized_pct"] == [100.0, 100.0, 100.0]
+
+
+def _sha(path: Path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def test_outputs_never_replace_inputs(tmp_path):
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "r.txt"
+    write_results(res, _results(_queries()))
+    jsonl = tmp_path / "r.jsonl"
+    jsonl.write_text(json.dumps({"name": "night/rear/1000.jpg", "timings_ms": {"decode": 1.0}}) + "\n")
+    before = {p: _sha(p) for p in (res, jsonl, gt / "poses.csv")}
+    for extra in (
+        ["--json", str(res)],
+        ["--json", str(jsonl)],
+        ["--json", str(gt / "report.json")],
+        ["--plots", str(gt)],
+        ["--json", str(gt / "poses.csv")],
+    ):
+        r = CliRunner().invoke(cli, [str(res), "--gt", str(gt), *extra, "--overwrite"])
+        assert r.exit_code == 2 and "the input" in r.output and "condition" not in r.output, r.output
+    assert {p: _sha(p) for p in before} == before
+    assert not (gt / "report.json").exists() and not (gt / "cdf_position.png").exists()
+
+
+def test_existing_report_needs_overwrite(tmp_path):
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "r.txt"
+    write_results(res, _results(_queries()))
+    rep = tmp_path / "rep.json"
+    rep.write_text("{}")
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt), "--json", str(rep)])
+    assert r.exit_code == 2 and f"{rep} (--json): already exists (pass --overwrite" in r.output
+    assert rep.read_text() == "{}" and "night" not in r.output  # refused before scoring
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt), "--json", str(rep), "--overwrite"])
+    assert r.exit_code == 0 and json.loads(rep.read_text())["poses"]["summary"]["all"]["n"] == 9
+
+
+def test_night_only_run_marks_other_conditions_not_run(tmp_path):
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "r.txt"
+    qs = _queries()
+    night = {k: v for k, v in _results(qs).items() if k in {q.submission_name for q in qs[:5]}}
+    write_results(res, night)  # night queries only (4 estimates, one failure)
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt), "--json", str(tmp_path / "rep.json")])
+    assert r.exit_code == 0, r.output
+    lines = {ln.split()[0]: ln.split()[1:] for ln in r.output.splitlines() if ln.strip()}
+    assert lines["night"] == ["5", "20.0", "60.0", "60.0"]
+    assert lines["night-all"] == lines["all"] == ["5", "20.0", "60.0", "60.0"]  # dawn left out of all
+    assert lines["dawn"] == ["3", "not", "run"] and lines["night-rain"] == ["1", "not", "run"]
+    assert lines["day-all"] == ["3", "not", "run"]
+    assert "0.0" not in {tok for ln in r.output.splitlines() for tok in ln.split()}
+    rep = json.loads((tmp_path / "rep.json").read_text())["poses"]
+    assert rep["not_run"] == {"dawn": 3, "night-rain": 1} and "day-all" not in rep["summary"]
+    # a failed query listed in results.jsonl makes its condition count as run (a failure, not "not run")
+    failed = {"name": "night-rain/rear/1005.jpg", "error": "boom"}
+    (tmp_path / "r.jsonl").write_text(json.dumps(failed) + "\n")
+    rep = evaluate(res, gt)["poses"]
+    assert rep["not_run"] == {"dawn": 3}
+    assert rep["conditions"]["night-rain"]["localized_pct"] == [0.0, 0.0, 0.0]
+
+
+def test_unmatched_names_are_counted_and_listed(tmp_path):
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "r.txt"
+    p = Pose.from_list(make_pose(0))
+    extra = {f"front/{i}.jpg": p for i in range(7)}
+    write_results(res, {**_results(_queries()), **extra})
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt)])
+    assert r.exit_code == 0, r.output
+    assert f"7 of 9 ground-truth queries have a result in {res}" in r.output
+    assert "7 result names are not in the ground truth: front/0.jpg, front/1.jpg" in r.output
+    assert "(and 2 more)" in r.output
+    write_results(res, extra)
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt)])
+    assert r.exit_code == 2 and "no result name is a query of" in r.output and "front/0.jpg" in r.output

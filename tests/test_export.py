@@ -198,4 +198,4 @@ def test_deployed_recipe_is_the_checkpoints_unless_overridden(tmp_path) -> None:
     assert "1024 px at scales 1, 0.7071, 0.5" in res.output
     assert m.extra["checkpoint_recipe"] == {"max_side": 160, "scales": [1.0, 0.7071]}
     res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(tmp_path / "bad"), "--scales", "1,x"])
-    assert res.exit_code != 0 and "scales" in res.output and not (tmp_path / "bad").exists()
+    assert res.exit_code == 2 and "'--scales'" in res.output and not (tmp_path / "bad").exists()

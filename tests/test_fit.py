@@ -4,12 +4,14 @@
 from __future__ import annotations
 
 import json
+import os
 
 import numpy as np
 import pytest
 import torch
 from click.testing import CliRunner
 
+from nightloc.runtime.errors import UnknownConditionError
 from nightloc.runtime.readers import open_dataset
 from nightloc.runtime.synth import SynthConfig, synthesize
 from nightloc.train import fit as fit_module
@@ -239,11 +241,11 @@ def test_trainer_recipe(world, tmp_path, monkeypatch):
     monkeypatch.setattr(fit_module, "extract_descriptors", spy)
     val = tr.validate()
     assert {"R@1", "R@5", "raw R@1", "n"} <= set(val)
-    assert {c[1:] for c in calls} == {(56, [1.0, 0.5])}  # val_max_side, the test scales
+    assert {(c[1], tuple(c[2])) for c in calls} == {(56, (1.0, 0.5))}  # val_max_side, the test scales
     assert {c[0] for c in calls} == {"validation queries", "validation database", "whitening"}
     calls.clear()
     tr.fit_whitening()
-    assert {c[1:] for c in calls} == {(80, [1.0, 0.5])}  # the final whitening at the deployed size
+    assert {(c[1], tuple(c[2])) for c in calls} == {(80, (1.0, 0.5))}  # whitening at the deployed size
 
 
 def test_best_epoch_and_early_stop(world, tmp_path):
@@ -272,3 +274,35 @@ def test_day_night_bins_from_condition_names():
     assert rc.members("night") == ("night", "night-rain") and rc.bin_of("dusk") == "day"
     with pytest.raises(Exception, match="day-night"):
         resolve_bins("day-night", ["summer", "winter"])
+
+
+class _Payload:
+    """Pickles to a call of os.system: loading it with weights_only=False would run it."""
+
+    def __reduce__(self):
+        return (os.system, ("touch PWNED_BY_TRAIN_STATE",))
+
+
+def test_bad_setup_writes_nothing_and_a_pickled_state_is_refused(world, tmp_path, monkeypatch):
+    bins = tmp_path / "bins.toml"
+    bins.write_text('[bins]\nday = ["sun"]\n')
+    cfg = small_config(world, tmp_path / "nobins", 1).override({"model.bins": str(bins)})
+    with pytest.raises(UnknownConditionError, match="night"):
+        fit(cfg, show_progress=False)
+    assert not (tmp_path / "nobins").exists()  # no empty output folder left behind
+    res = CliRunner().invoke(
+        main, ["fit", "--data", str(world), "--device", "tpu", "-o", str(tmp_path / "tpu")]
+    )
+    assert res.exit_code == 2 and "optim.device = 'tpu'" in res.output and "Traceback" not in res.output
+    assert not (tmp_path / "tpu").exists()
+    # a training state carrying pickled code: nightloc's one-line refusal, nothing executed
+    monkeypatch.chdir(tmp_path)
+    run = tmp_path / "evil"
+    run.mkdir()
+    torch.save({"format": "nightloc-train-state", "x": _Payload()}, run / STATE_NAME)
+    toml = tmp_path / "evil.toml"
+    toml.write_text(small_config(world, run, 1).to_toml())
+    res = CliRunner().invoke(main, ["fit", "--config", str(toml), "--resume", "--quiet"])
+    assert res.exit_code == 2, res.output
+    assert "train_state.pt: refusing to load: it carries pickled code" in res.output
+    assert not (tmp_path / "PWNED_BY_TRAIN_STATE").exists()

@@ -85,6 +85,8 @@ def test_conditions_checked_against_bins(folder):
         (f"{HEADER}\nday/0001.jpg,sun,1,0,0,0,x,0,0\n", 2, "bad number"),
         (f"{HEADER}\nday/0001.jpg,sun,1,0,0,0,0,0,\n", 2, "all of qw"),
         (f"{HEADER}\nday/0001.jpg,sun,0,0,0,0,0,0,0\n", 2, "zero norm"),
+        (f"{HEADER}\nday/0001.jpg,sun,2,0,0,0,0,0,0\n", 2, "has norm 2, not 1"),
+        (f"{HEADER}\n#c\nday/0001.jpg,sun,0.5,0.5,0.5,0.49,0,0,0\n", 3, "has norm 0.995"),
         (f"{HEADER}\nday/0001.jpg,sun,1,0,0,0,inf,0,0\n", 2, "non-finite"),
         (f"{HEADER}\nday/0001.jpg,,1,0,0,0,0,0,0\n", 2, "empty condition"),
         (f"{HEADER}\n,sun,1,0,0,0,0,0,0\n", 2, "empty name"),

@@ -2,13 +2,17 @@
 
 from __future__ import annotations
 
+import re
+import struct
+
 import cv2
 import numpy as np
 import pytest
 
 from conftest import data_dir
-from nightloc.runtime.errors import ImageError
-from nightloc.runtime.images import list_images, read_image, to_rgb8
+from nightloc.runtime import images as images_mod
+from nightloc.runtime.errors import ImageArrayError, ImageError
+from nightloc.runtime.images import check_array, header_size, list_images, read_image, to_rgb8
 
 
 def _write(path, arr):
@@ -98,3 +102,121 @@ def test_real_robotcar_jpeg():
     d = data_dir("robotcar-night-demo")
     img = read_image(d / "query" / "query1.jpg")
     assert img.shape == (1024, 1024, 3) and img.dtype == np.uint8
+
+
+# -- sizes from headers, before any decoding ---------------------------------------------
+def _tiff(w: int, h: int, big: bool = False, order: str = "<") -> bytes:
+    """A TIFF (or BigTIFF) whose first IFD claims w x h (LONG / LONG8 values), a few dozen bytes."""
+    bo = b"II" if order == "<" else b"MM"
+    if big:
+        head = bo + struct.pack(order + "HHHQ", 43, 8, 0, 16)
+        ifd = struct.pack(order + "Q", 2)
+        ifd += struct.pack(order + "HHQQ", 256, 16, 1, w) + struct.pack(order + "HHQQ", 257, 16, 1, h)
+        return head + ifd + struct.pack(order + "Q", 0)
+    head = bo + struct.pack(order + "HI", 42, 8)
+    ifd = struct.pack(order + "H", 2)
+    ifd += struct.pack(order + "HHII", 256, 4, 1, w)  # ImageWidth, LONG
+    ifd += struct.pack(order + "HHIHH", 257, 3, 1, h, 0)  # ImageLength, SHORT (left-justified)
+    return head + ifd + struct.pack(order + "I", 0) + bytes(64)
+
+
+def _webp(kind: str, w: int, h: int) -> bytes:
+    if kind == "VP8 ":
+        body = b"\x00\x00\x00" + b"\x9d\x01\x2a" + struct.pack("<HH", w, h) + bytes(32)
+    elif kind == "VP8L":
+        body = b"\x2f" + struct.pack("<I", (w - 1) | ((h - 1) << 14)) + bytes(32)
+    else:
+        body = b"\x00\x00\x00\x00" + (w - 1).to_bytes(3, "little") + (h - 1).to_bytes(3, "little")
+    chunk = kind.encode() + struct.pack("<I", len(body)) + body
+    return b"RIFF" + struct.pack("<I", 4 + len(chunk)) + b"WEBP" + chunk
+
+
+def _bmp(w: int, h: int) -> bytes:
+    info = struct.pack("<IiiHHIIiiII", 40, w, h, 1, 24, 0, 0, 2835, 2835, 0, 0)
+    return b"BM" + struct.pack("<IHHI", 54 + 64, 0, 0, 54) + info + bytes(64)
+
+
+HUGE = {
+    "tiff_20000.tif": _tiff(20000, 20000),
+    "tiff_be.tif": _tiff(20000, 20000, order=">"),
+    "bigtiff.tif": _tiff(20000, 20000, big=True),
+    "webp_lossy.webp": _webp("VP8 ", 16000, 16000),
+    "webp_lossless.webp": _webp("VP8L", 16000, 16000),
+    "webp_extended.webp": _webp("VP8X", 16000, 16000),
+    "bmp.bmp": _bmp(20000, -20000),  # negative height: top-down rows
+    "ppm.ppm": b"P6\n# made by hand\n20000 20000\n255\n" + bytes(64),
+    "pgm.pgm": b"P5 20000\n20000 255\n" + bytes(64),
+    "pam.ppm": b"P7\nWIDTH 20000\nHEIGHT 20000\nDEPTH 3\nMAXVAL 255\nTUPLTYPE RGB\nENDHDR\n" + bytes(64),
+}
+
+
+@pytest.mark.parametrize("name", sorted(HUGE))
+def test_huge_images_refused_from_header_without_decoding(tmp_path, monkeypatch, name):
+    p = tmp_path / name
+    p.write_bytes(HUGE[name])
+    assert p.stat().st_size < 500
+    monkeypatch.setattr(images_mod.cv2, "imdecode", lambda *a: pytest.fail("decoded before the size check"))
+    w, h = (16000, 16000) if name.startswith("webp") else (20000, 20000)
+    assert header_size(p.read_bytes(), p) == (w, h)
+    with pytest.raises(ImageError, match=f"{re.escape(str(p))}: {w}x{h} exceeds"):
+        read_image(p)
+
+
+@pytest.mark.parametrize(
+    "ext,params,shape",
+    [
+        (".tif", [], (37, 53, 3)),
+        (".tiff", [cv2.IMWRITE_TIFF_COMPRESSION, 1], (37, 53)),
+        (".webp", [], (37, 53, 3)),
+        (".webp", [cv2.IMWRITE_WEBP_QUALITY, 101], (37, 53, 3)),  # lossless
+        (".webp", [], (5, 300, 4)),  # alpha: extended format
+        (".bmp", [], (37, 53, 3)),
+        (".ppm", [], (37, 53, 3)),
+        (".pgm", [], (37, 53)),
+        (".jpg", [cv2.IMWRITE_JPEG_PROGRESSIVE, 1], (37, 53, 3)),
+    ],
+)
+def test_every_accepted_format_gives_its_true_size(tmp_path, ext, params, shape):
+    img = np.random.default_rng(0).integers(0, 255, shape, dtype=np.uint8)
+    ok, buf = cv2.imencode(ext, img, params)
+    assert ok
+    assert header_size(buf.tobytes()) == (shape[1], shape[0])
+    p = tmp_path / f"x{ext}"
+    p.write_bytes(buf.tobytes())
+    assert read_image(p).shape == (shape[0], shape[1], 3)
+    assert read_image(p, max_pixels=shape[0] * shape[1]).shape[:2] == shape[:2]
+    with pytest.raises(ImageError, match="exceeds"):
+        read_image(p, max_pixels=shape[0] * shape[1] - 1)
+
+
+def test_formats_without_a_cheap_size_are_refused(tmp_path):
+    for name, data in (
+        ("a.jp2", b"\x00\x00\x00\x0cjP  \r\n\x87\n" + bytes(64)),  # JPEG 2000
+        ("a.exr", b"\x76\x2f\x31\x01" + bytes(64)),  # OpenEXR
+        ("a.gif", b"GIF89a" + bytes(64)),
+    ):
+        p = tmp_path / name
+        p.write_bytes(data)
+        with pytest.raises(ImageError, match="unknown or unsupported format; nightloc reads JPEG, PNG, TIFF"):
+            read_image(p)
+    p = tmp_path / "cut.jpg"
+    p.write_bytes(b"\xff\xd8\xff\xe0\x00\x10JFIF\x00")  # a JPEG cut before its frame header
+    with pytest.raises(ImageError, match="cut.jpg: not a readable image .corrupt or truncated JPEG header"):
+        read_image(p)
+
+
+@pytest.mark.parametrize(
+    "arr,problem",
+    [
+        (np.zeros((0, 0, 3), np.uint8), "empty image array"),
+        (np.zeros((3, 0), np.uint8), "empty image array"),
+        (np.zeros((4, 4), np.int32), "expected a uint8 image array, got int32"),
+        (np.zeros((4, 4, 5), np.uint8), "got shape (4, 4, 5)"),
+        (np.broadcast_to(np.zeros(1, np.uint8), (5000, 5000)), "5000x5000 exceeds 1000000"),
+        ([[1, 2], [3, 4]], "expected a numpy image array, got list"),
+    ],
+)
+def test_check_array(arr, problem):
+    with pytest.raises(ImageArrayError, match=re.escape(problem)):
+        check_array(arr, "frame", max_pixels=1_000_000)
+    assert check_array(np.zeros((2, 3, 3), np.uint8)).shape == (2, 3, 3)

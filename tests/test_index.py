@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+import shutil
 
 import numpy as np
 import pytest
@@ -10,7 +12,13 @@ from click.testing import CliRunner
 
 from nightloc.runtime import index as index_mod
 from nightloc.runtime.describe import Describer
-from nightloc.runtime.errors import FormatError, ImageError, MismatchError, UnknownConditionError
+from nightloc.runtime.errors import (
+    FormatError,
+    ImageError,
+    MismatchError,
+    NightlocError,
+    UnknownConditionError,
+)
 from nightloc.runtime.index import build_index, cli, load_index, work_dir_of
 from tiny_model import make_db_folder, make_images, make_pose, make_tiny_model, noisy, write_rgb
 
@@ -67,8 +75,6 @@ def test_model_mismatch_before_any_work(world, tmp_path):
 
 
 def test_truncated_and_garbage_index_are_clear_errors(world, tmp_path):
-    import shutil
-
     bad = tmp_path / "bad"
     shutil.copytree(world["idx"], bad)
     h = bad / "hnsw.bin"
@@ -76,9 +82,13 @@ def test_truncated_and_garbage_index_are_clear_errors(world, tmp_path):
     h.write_bytes(data[: len(data) // 2])
     with pytest.raises(FormatError, match="truncated HNSW index"):
         load_index(bad)
+    # a file shorter than hnswlib's header, with index.json agreeing on its size: the header read fails
+    meta = json.loads((bad / "index.json").read_text())
+    (bad / "index.json").write_text(json.dumps({**meta, "hnsw_size": 40}))
     h.write_bytes(data[:40])
-    with pytest.raises(FormatError, match="truncated"):
-        load_index(bad)
+    with pytest.raises(FormatError, match=r"truncated HNSW index \(40 bytes, header needs 96\)"):
+        load_index(bad, verify=False)
+    (bad / "index.json").write_text(json.dumps(meta))
     h.write_bytes(bytes(len(data)))  # right size, garbage header
     with pytest.raises(FormatError, match="header does not match"):
         load_index(bad)
@@ -191,16 +201,31 @@ def test_header_layout_matches_hnswlib(world):
     assert (h[2], h[10], h[12]) == (N, 16, 200)
 
 
-def test_default_ef_grows_with_database_size():
-    assert [index_mod.default_ef(n) for n in (1, 20_862, 50_000, 50_001, 200_000, 500_001, 1_000_000)] == [
-        64,
-        64,
-        64,
-        128,
-        128,
-        256,
-        256,
-    ]
+def test_default_ef_steps_at_every_ef_by_size_boundary():
+    """Up to and including each limit the step's ef, one image more the next step's (or EF_LARGE)."""
+    steps = index_mod.EF_BY_SIZE
+    efs = [ef for _, ef in steps] + [index_mod.EF_LARGE]
+    assert efs == sorted(set(efs)) and [lim for lim, _ in steps] == sorted({lim for lim, _ in steps})
+    assert index_mod.default_ef(1) == efs[0]
+    for j, (limit, ef) in enumerate(steps):
+        assert index_mod.default_ef(limit) == ef
+        assert index_mod.default_ef(limit + 1) == efs[j + 1]
+
+
+@pytest.mark.parametrize(
+    "table,expect",
+    [
+        (((N - 1, 16), (N, 32)), 32),  # N images: exactly at the second limit
+        (((N, 16), (N + 1, 32)), 16),  # exactly at the first limit
+        (((N - 1, 16),), None),  # one image past the last limit: EF_LARGE
+    ],
+)
+def test_build_stores_the_ef_of_its_size_step(world, tmp_path, monkeypatch, table, expect):
+    monkeypatch.setattr(index_mod, "EF_BY_SIZE", table)
+    build_index(world["model"], world["db"], tmp_path / "i", threads=1)
+    stored = json.loads((tmp_path / "i" / "index.json").read_text())["ef"]
+    assert stored == (index_mod.EF_LARGE if expect is None else expect)
+    assert load_index(tmp_path / "i", world["model"]).hnsw.ef == stored
 
 
 def test_build_picks_ef_from_size_and_run_can_override(world, tmp_path, monkeypatch):
@@ -215,3 +240,105 @@ def test_build_picks_ef_from_size_and_run_can_override(world, tmp_path, monkeypa
     assert load_index(tmp_path / "i", world["model"]).ef == index_mod.EF_LARGE
     with pytest.raises(ValueError, match="ef must be >= 1"):
         load_index(tmp_path / "i", world["model"], ef=0)
+
+
+# -- integrity of records.jsonl, precision, outputs -------------------------------------
+def _sha(path) -> str:
+    return hashlib.sha256(path.read_bytes()).hexdigest()
+
+
+def _tree(root) -> dict[str, str]:
+    return {str(p.relative_to(root)): _sha(p) for p in sorted(root.rglob("*")) if p.is_file()}
+
+
+def test_edited_or_reordered_records_are_refused(world, tmp_path):
+    meta = json.loads((world["idx"] / "index.json").read_text())
+    assert meta["records_sha256"] == _sha(world["idx"] / "records.jsonl")
+    bad = tmp_path / "bad"
+    shutil.copytree(world["idx"], bad)
+    lines = (bad / "records.jsonl").read_text().splitlines(keepends=True)
+    (bad / "records.jsonl").write_text("".join([lines[1], lines[0], *lines[2:]]))  # same count, swapped
+    with pytest.raises(FormatError, match=r"records.jsonl: records do not match index.json \(sha256"):
+        load_index(bad, world["model"])
+    edited = json.loads(lines[3])
+    edited["pose"][4] += 1.0  # a moved database pose
+    (bad / "records.jsonl").write_text("".join([*lines[:3], json.dumps(edited) + "\n", *lines[4:]]))
+    with pytest.raises(FormatError, match="records do not match"):
+        load_index(bad, world["model"])
+
+
+def test_precision_mismatch_is_refused_with_the_fix(world):
+    with pytest.raises(MismatchError, match="holds fp32 descriptors .* int8 graphs: pass --precision fp32"):
+        load_index(world["idx"], world["model"], precision="int8")
+    assert load_index(world["idx"], world["model"], precision="fp32").meta["precision"] == "fp32"
+
+
+def _cli_args(world, out, *extra):
+    return [
+        "--model",
+        str(world["model"]),
+        "--db",
+        str(world["db"]),
+        "-o",
+        str(out),
+        "--threads",
+        "1",
+        "-q",
+        *extra,
+    ]
+
+
+def test_output_that_is_an_input_is_refused_before_work(world, monkeypatch):
+    def refuse(*a, **k):
+        raise AssertionError("work started")
+
+    monkeypatch.setattr(index_mod, "Describer", refuse)
+    model_before, db_before = _tree(world["model"]), _tree(world["db"])
+    for out in (world["model"], world["db"], world["db"] / "db", world["model"] / "idx"):
+        r = CliRunner().invoke(cli, _cli_args(world, out, "--overwrite"))
+        assert r.exit_code == 2 and "the input" in r.output and str(out) in r.output, r.output
+    assert _tree(world["model"]) == model_before and _tree(world["db"]) == db_before
+
+
+def test_existing_file_or_foreign_folder_is_never_replaced(world, tmp_path):
+    f = tmp_path / "F"
+    f.write_text("keep me")
+    r = CliRunner().invoke(cli, _cli_args(world, f, "--overwrite"))
+    assert r.exit_code == 2 and "is a file, not a folder" in r.output
+    assert f.read_text() == "keep me" and sorted(p.name for p in tmp_path.iterdir()) == ["F"]
+    mine = tmp_path / "mine"
+    mine.mkdir()
+    (mine / "notes.txt").write_text("precious")
+    r = CliRunner().invoke(cli, _cli_args(world, mine, "--overwrite"))
+    assert r.exit_code == 2 and "no index.json" in r.output and (mine / "notes.txt").read_text() == "precious"
+    r = CliRunner().invoke(cli, _cli_args(world, tmp_path / "ok"))
+    assert r.exit_code == 0, r.output
+    for _ in range(2):  # repeated --overwrite runs keep working and leave nothing beside the index
+        r = CliRunner().invoke(cli, _cli_args(world, tmp_path / "ok", "--overwrite"))
+        assert r.exit_code == 0, r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["F", "mine", "ok"]
+
+
+def test_build_where_every_image_is_bad_leaves_no_work_dir(world, tmp_path):
+    db = make_db_folder(tmp_path / "d", world["images"][:3])
+    for p in (db / "db").iterdir():
+        p.write_bytes(b"")
+    with pytest.raises(NightlocError, match="no database image could be described"):
+        build_index(world["model"], db, tmp_path / "i", threads=1)
+    assert not (tmp_path / "i").exists() and not work_dir_of(tmp_path / "i").exists()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+
+
+def test_plain_folder_without_condition_says_it_is_the_reference(world, tmp_path):
+    for i, img in enumerate(world["images"][:3]):
+        write_rgb(tmp_path / "plain" / f"{i}.png", img)
+    args = ["--model", str(world["model"]), "--db", str(tmp_path / "plain"), "--threads", "1", "-q"]
+    r = CliRunner().invoke(cli, [*args, "-o", str(tmp_path / "i")])
+    assert r.exit_code == 0, r.output
+    assert "plain folder of images (no poses.csv)" in r.output and "'overcast-reference'" in r.output
+    assert {x.condition for x in load_index(tmp_path / "i").records} == {"overcast-reference"}
+    r = CliRunner().invoke(cli, [*args, "-o", str(tmp_path / "j"), "--condition", "sun"])
+    assert r.exit_code == 0 and "plain folder" not in r.output
+    assert "a plain folder without it is taken as overcast-reference" in " ".join(
+        CliRunner().invoke(cli, ["-h"]).output.split()
+    )

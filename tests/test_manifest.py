@@ -52,11 +52,11 @@ def test_round_trip_and_bins(tmp_path):
 
 
 def test_tampered_graph_is_refused(tmp_path):
-    d, _ = _model_dir(tmp_path)
+    d, m = _model_dir(tmp_path)
     (d / "night.onnx").write_bytes(b"another graph")
     with pytest.raises(MismatchError, match="night.onnx: bin 'night': sha256"):
         load_manifest(d)
-    load_manifest(d, verify=False)  # an explicit opt-out still reads it
+    assert load_manifest(d, verify=False) == m  # an explicit opt-out still reads it, unchanged
 
 
 def test_missing_file_and_foreign_manifest(tmp_path):

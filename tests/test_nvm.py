@@ -100,6 +100,7 @@ def test_several_models_read_the_first_and_say_so(nvm):
         ("NVM_V3\n\n1\n" + R1 + " extra\n", 4, "needs 11 tokens"),
         ("NVM_V3\n\n1\n" + R1.replace(" 400 ", " 4x0 ") + "\n", 4, "bad number '4x0'"),
         ("NVM_V3\n\n1\n" + R1.replace(" 1 0 0 0 ", " 0 0 0 0 ") + "\n", 4, "quaternion is zero"),
+        ("NVM_V3\n\n1\n" + R1.replace(" 1 0 0 0 ", " 2 0 0 0 ") + "\n", 4, "camera quaternion (qw,qx,qy,qz)"),
         ("NVM_V3\n\n1\n" + R1 + "\n\n", 5, "expected the point count"),
         ("NVM_V3\n\n1\n" + R1 + "\n\n2\n1 2 3 0 0 0 0\n", 7, "point line 2 of 2"),
         ("NVM_V3\n\n1\n" + R1 + "\n\n1\n1 2 3 0 0 0 1 0 0 1\n", 7, "needs 11 tokens, got 10"),

@@ -15,6 +15,7 @@ from nightloc.runtime.pose import (
     pose_errors,
     position_error,
     quat_to_rot,
+    quaternion_problem,
     rot_to_quat,
     rotation_error,
 )
@@ -71,7 +72,9 @@ def test_cam_to_world_round_trip_and_matrix_forms():
     np.testing.assert_allclose(back.R, p.R, atol=1e-12)
     np.testing.assert_allclose(back.t, p.t, atol=1e-12)
     again = Pose.from_world_to_cam(p.world_to_cam())
+    np.testing.assert_allclose(again.R, p.R, atol=1e-12)
     np.testing.assert_allclose(again.t, p.t, atol=1e-12)
+    np.testing.assert_allclose(again.world_to_cam(), p.world_to_cam(), atol=1e-12)
     assert Pose.from_list(p.to_list()).to_list() == pytest.approx(p.to_list())
 
 
@@ -133,3 +136,22 @@ def test_average_poses():
     assert position_error(w, a) == pytest.approx(0, abs=1e-12)
     with pytest.raises(ValueError):
         average_poses([])
+
+
+def test_quaternions_from_files_must_be_unit():
+    assert quaternion_problem([1, 0, 0, 0]) is None
+    assert quaternion_problem([S, 0, 0, S + 4e-4]) is None  # text rounding is tolerated
+    assert "norm 2, not 1" in quaternion_problem([2, 0, 0, 0])
+    assert "norm 1.002" in quaternion_problem([1.002, 0, 0, 0])
+    assert "zero norm" in quaternion_problem([0, 0, 0, 0])
+    assert "not 4 finite numbers" in quaternion_problem([1, 0, float("nan"), 0])
+    # internal constructions still normalise: rotation matrices and averaged poses
+    np.testing.assert_allclose(Pose([2, 0, 0, 0], [0, 0, 0]).q, [1, 0, 0, 0])
+    assert quaternion_problem(Pose.from_Rt(quat_to_rot([S, 0, 0, S]), [0, 0, 0]).q) is None
+
+
+def test_average_pose_quaternion_has_w_positive():
+    a = Pose.from_center([np.cos(1.2), 0, np.sin(1.2), 0], [0, 0, 0])
+    b = Pose.from_center([np.cos(1.3), 0, np.sin(1.3), 0], [1, 0, 0])
+    m = average_poses([a, b])
+    assert m.q[0] >= 0 and rotation_error(m, a) == pytest.approx(rotation_error(m, b), abs=1e-9)

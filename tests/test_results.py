@@ -66,6 +66,7 @@ def test_bad_results_write_nothing(tmp_path):
         ("\nrear/1.jpg 1 0 0 0 0 0 zero\n", 2, "bad number"),
         ("rear/1.jpg 1 0 0 0 0 0 nan\n", 1, "non-finite"),
         ("rear/1.jpg 0 0 0 0 0 0 0\n", 1, "quaternion is zero"),
+        ("rear/0.jpg 1 0 0 0 0 0 0\nrear/1.jpg 2 0 0 0 0 0 0\n", 2, "has norm 2, not 1"),
         ("rear/1.jpg 1 0 0 0 0 0 0\nrear/1.jpg 1 0 0 0 0 0 0\n", 2, "appears twice (first on line 1)"),
     ],
 )

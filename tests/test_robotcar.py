@@ -166,7 +166,8 @@ def test_spec_example_train_line(tmp_path):
     p.write_text("night/rear/1418235223450115.jpg 1 0 0 10.0 0 1 0 -5.0 0 0 1 2.0 0 0 0 1\n")
     pl = read_pose_list(p)
     pose = pl.poses["night/rear/1418235223450115.jpg"]
-    np.testing.assert_allclose(pose.center, [10, -5, 2]) and np.testing.assert_allclose(pose.q, [1, 0, 0, 0])
+    np.testing.assert_allclose(pose.center, [10, -5, 2])
+    np.testing.assert_allclose(pose.q, [1, 0, 0, 0])
     assert pl.extensions == {".jpg"} and pl.lines["night/rear/1418235223450115.jpg"] == 1
     p.write_text("\nnight/rear/1418235223450115.png 1 0 0 10.0 0 1 0 -5.0 0 0 1 2.0 0 0 0 1\n")
     pl = read_pose_list(p)
@@ -316,4 +317,8 @@ def test_pose_list_duplicates(tmp_path):
     p.write_text(line + line.replace(".jpg", ".png"))
     with pytest.raises(FormatError, match=r"t.txt:2: .* listed twice \(first on line 1\)"):
         read_pose_list(p)
-    assert isinstance(Pose.from_cam_to_world(np.eye(4)), Pose)
+    p.write_text(line)  # once: read back as the camera-to-world matrix it spells
+    pose = read_pose_list(p).poses["night/rear/1418235223450115.jpg"]
+    T = [[1, 0, 0, 10], [0, 1, 0, -5], [0, 0, 1, 2], [0, 0, 0, 1]]
+    np.testing.assert_allclose(pose.cam_to_world(), T, atol=1e-12)
+    np.testing.assert_allclose(Pose.from_cam_to_world(np.eye(4)).world_to_cam(), np.eye(4), atol=1e-12)

@@ -2,7 +2,12 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
+import signal
+import subprocess
+import sys
 import zlib
 
 import cv2
@@ -11,10 +16,11 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
+from nightloc.runtime import run as run_mod
 from nightloc.runtime.errors import ImageError, MismatchError
 from nightloc.runtime.index import build_index
-from nightloc.runtime.pose import Pose, average_poses
-from nightloc.runtime.run import Localizer, QueryItem, cli, resolve_inputs, run_queries
+from nightloc.runtime.pose import Pose
+from nightloc.runtime.run import Localizer, QueryItem, cli, list_line_path, resolve_inputs, run_queries
 from tiny_model import make_db_folder, make_images, make_pose, make_tiny_model, noisy, write_rgb
 
 N = 16
@@ -70,20 +76,42 @@ def test_result_file_format_exactly(world, tmp_path):
     assert rows[0]["condition"] == "night" and rows[0]["bin"] == "night"
 
 
+def _rot_y(a: float) -> np.ndarray:
+    return np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+
+
+def _expected_fused(ids: list[int], scores: list[float]) -> tuple[np.ndarray, np.ndarray]:
+    """(q, t) of the score-weighted mean of make_pose(i), computed without runtime.pose.
+
+    make_pose(i) is a rotation of 0.1 i about y with t = (2i, 0.5i, -1): the weighted mean
+    rotation about one axis is the circular mean of the angles, the centre the weighted mean.
+    """
+    w = np.clip(np.asarray(scores, dtype=np.float64), 0, None)
+    w = w / w.sum()
+    angles = 0.1 * np.asarray(ids, dtype=np.float64)
+    centres = [-_rot_y(a).T @ np.array([2.0 * i, 0.5 * i, -1.0]) for a, i in zip(angles, ids, strict=True)]
+    a = np.arctan2((w * np.sin(angles)).sum(), (w * np.cos(angles)).sum())
+    c = (np.stack(centres) * w[:, None]).sum(0)
+    return np.array([np.cos(a / 2), 0.0, np.sin(a / 2), 0.0]), -_rot_y(a) @ c
+
+
 def test_fuse_topk_is_score_weighted_mean(world, tmp_path):
     out = tmp_path / "res.txt"
     r = _run(world, world["q"], "--condition", "night", "--fuse-topk", "3", "-o", out)
     assert r.exit_code == 0, r.output
     rows = [json.loads(x) for x in (tmp_path / "res.jsonl").read_text().splitlines()]
-    by = {
-        int(n.split("/")[-1][:3]): Pose.from_list(make_pose(int(n.split("/")[-1][:3])))
-        for row in rows
-        for n in row["topk_names"]
-    }
+    loc = Localizer(world["model"], world["idx"], threads=1, fuse_topk=3)
+    moved = 0
     for row in rows:
-        ids = [int(n.split("/")[-1][:3]) for n in row["topk_names"][:3]]
-        exp = average_poses([by[i] for i in ids], row["topk_scores"][:3])
-        np.testing.assert_allclose(row["pose"][4:], exp.t, atol=1e-3)
+        exact = loc.localize(row["path"], "night")  # the same search, scores not rounded
+        assert exact.topk_names == row["topk_names"]
+        np.testing.assert_allclose(exact.topk_scores, row["topk_scores"], atol=1e-6)
+        ids = [int(n.split("/")[-1][:3]) for n in exact.topk_names[:3]]
+        q, t = _expected_fused(ids, exact.topk_scores[:3])
+        np.testing.assert_allclose(row["pose"][:4], q, atol=1e-9)
+        np.testing.assert_allclose(row["pose"][4:], t, atol=1e-9)
+        moved += not np.allclose(t, make_pose(ids[0])[4:], atol=1e-3)
+    assert moved == len(rows)  # the fused pose is not the top-1 pose
 
 
 def _png_with_size(path, w, h):
@@ -136,6 +164,10 @@ def test_bad_images_reported_and_skipped(world, mixed):
     assert "error" in rows["night/rear/001.png"]
     # unreadable (missing) file named by a list file
     r = _run(world, mixed / "list.txt", "--root", mixed / "mixed", "--condition", "night", "-o", out)
+    assert r.exit_code == 2 and f"{out} (-o/--out): already exists (pass --overwrite" in r.output
+    r = _run(
+        world, mixed / "list.txt", "--root", mixed / "mixed", "--condition", "night", "-o", out, "--overwrite"
+    )
     assert r.exit_code == 0 and "missing.png: file not found" in r.output
 
 
@@ -267,3 +299,189 @@ def test_robotcar_demo_smoke(tmp_path):
     assert [x["name"] for x in rows] == ["query1.jpg", "query2.jpg", "query3.jpg"]
     assert all(len(x["topk_names"]) == 5 and x["pose"] is None for x in rows)  # demo db has no poses
     assert "3 without pose" in r.output and (tmp_path / "r.txt").read_text() == ""
+
+
+# -- outputs never destroy inputs; the rest of the bad-input sweep -----------------------
+def _hashes(*roots) -> dict[str, str]:
+    """sha256 of every file under the given folders / files."""
+    files = [f for r in roots for f in ([r] if r.is_file() else sorted(r.rglob("*"))) if f.is_file()]
+    return {str(f): hashlib.sha256(f.read_bytes()).hexdigest() for f in files}
+
+
+@pytest.fixture()
+def no_work(monkeypatch):
+    """Fail the test if nightloc-run gets as far as loading the model and index."""
+
+    def refuse(*a, **k):
+        raise AssertionError("the run started work before refusing its outputs")
+
+    monkeypatch.setattr(run_mod, "Localizer", refuse)
+
+
+@pytest.mark.parametrize(
+    "flag,target",
+    [
+        ("-o", "idx/hnsw.bin"),
+        ("--jsonl", "idx/records.jsonl"),
+        ("-o", "idx/new.txt"),
+        ("-o", "model/manifest.json"),
+        ("-o", "q/night/rear/000.png"),
+        ("-o", "q/results.txt"),
+    ],
+)
+def test_outputs_that_are_or_lie_inside_inputs_are_refused_before_work(
+    world, tmp_path, no_work, flag, target
+):
+    before = _hashes(world["idx"], world["model"], world["q"])
+    target = world["root"] / target
+    args = [world["q"], "--condition", "night", "--overwrite"]
+    args += ["-o", target] if flag == "-o" else ["-o", tmp_path / "r.txt", "--jsonl", target]
+    r = _run(world, *args)
+    assert r.exit_code == 2, r.output
+    assert str(target) in r.output and "the input" in r.output and "choose another path" in r.output
+    assert _hashes(world["idx"], world["model"], world["q"]) == before
+    assert not list(tmp_path.iterdir())
+
+
+def test_output_through_a_symlink_to_an_input_is_refused(world, tmp_path, no_work):
+    before = _hashes(world["idx"])
+    link = tmp_path / "looks_new.txt"
+    link.symlink_to(world["idx"] / "hnsw.bin")
+    r = _run(world, world["q"], "--condition", "night", "-o", link, "--overwrite")
+    assert r.exit_code == 2 and f"lies inside the input {world['idx']} (--index)" in r.output
+    assert _hashes(world["idx"]) == before
+
+
+def test_existing_outputs_need_overwrite_and_bad_paths_fail_before_work(world, tmp_path):
+    out = tmp_path / "r.txt"
+    assert _run(world, world["q"], "--condition", "night", "-o", out).exit_code == 0
+    first = out.read_bytes()
+    for extra in ([], ["--jsonl", tmp_path / "r.jsonl"]):
+        r = _run(world, world["q"], "--condition", "night", "-o", out, *extra)
+        assert r.exit_code == 2 and f"{out} (-o/--out): already exists (pass --overwrite" in r.output
+    out.unlink()  # only the JSON-lines file is left: it still needs --overwrite
+    r = _run(world, world["q"], "--condition", "night", "-o", out)
+    assert r.exit_code == 2 and "r.jsonl (--jsonl): already exists" in r.output and not out.exists()
+    r = _run(world, world["q"], "--condition", "night", "-o", out, "--overwrite")
+    assert r.exit_code == 0 and out.read_bytes() == first
+    (tmp_path / "adir").mkdir()
+    (tmp_path / "afile").write_text("x")
+    for bad, why in (
+        (tmp_path / "adir", "is a folder; give a file path"),
+        (tmp_path / "afile" / "r.txt", "is not a folder"),
+    ):
+        with pytest.MonkeyPatch.context() as mp:
+            mp.setattr(run_mod, "Localizer", lambda *a, **k: pytest.fail("work started"))
+            r = _run(world, world["q"], "--condition", "night", "-o", bad, "--overwrite")
+        assert r.exit_code == 2 and why in r.output and str(bad) in r.output, r.output
+
+
+def test_names_with_spaces_skipped_at_the_start_and_good_results_kept(world, tmp_path):
+    d = tmp_path / "q"
+    for i in range(3):
+        write_rgb(d / f"{i:03d}.png", noisy(world["images"][i], seed=i))
+    write_rgb(d / "with space.png", noisy(world["images"][3]))
+    out = tmp_path / "r.txt"
+    r = _run(world, d, "--condition", "night", "-o", out)
+    assert r.exit_code == 0, r.output
+    skipped = [ln for ln in r.output.splitlines() if ln.startswith("skipped")]
+    assert len(skipped) == 1 and "with space.png" in skipped[0] and "whitespace" in skipped[0]
+    assert r.output.index("skipped") < r.output.index("localized 3/4 images (1 failed")
+    assert [ln.split()[0] for ln in out.read_text().splitlines()] == ["000.png", "001.png", "002.png"]
+    rows = [json.loads(x) for x in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert [x["name"] for x in rows if "error" in x] == ["with space.png"]
+
+
+def test_list_files_allow_names_with_spaces(world, tmp_path):
+    write_rgb(tmp_path / "night" / "rear" / "a b.png", world["images"][0])
+    write_rgb(tmp_path / "night" / "rear" / "c.png", world["images"][1])
+    lst = tmp_path / "l.txt"
+    lst.write_text("night/rear/a b.png\nnight/rear/c.png SIMPLE_RADIAL 1024 1024 400 512 512 0\n")
+    items = resolve_inputs([lst])
+    assert [i.name for i in items] == ["night/rear/a b.png", "night/rear/c.png"]
+    assert all(i.path.is_file() for i in items)
+    assert list_line_path("x/a b.jpg SIMPLE_RADIAL 1 1 1 1 1 0") == "x/a b.jpg"
+    assert list_line_path("readme") is None
+
+
+def test_every_image_failing_exits_1_with_a_summary(world, tmp_path):
+    d = tmp_path / "q"
+    d.mkdir()
+    (d / "a.png").write_bytes(b"")
+    (d / "b.jpg").write_text("not an image")
+    r = _run(world, d, "--condition", "night", "-o", tmp_path / "r.txt")
+    assert r.exit_code == 1, r.output
+    assert "localized 0/2 images (2 failed" in r.output
+    assert "no query image could be localized: all 2 failed" in r.output
+
+
+def test_killed_run_leaves_a_temp_that_the_next_run_removes(world, tmp_path):
+    out = tmp_path / "r.txt"
+    script = (
+        "import os, signal, sys\n"
+        "from nightloc.runtime.io_utils import atomic_open\n"
+        "with atomic_open(sys.argv[1]) as f:\n"
+        "    f.write('half a line'); f.flush(); os.kill(os.getpid(), signal.SIGKILL)\n"
+    )
+    p = subprocess.run([sys.executable, "-c", script, str(tmp_path / "r.jsonl")], timeout=60)
+    assert p.returncode == -signal.SIGKILL
+    stale = [f.name for f in tmp_path.iterdir() if f.name.startswith(".r.jsonl.") and f.name.endswith(".tmp")]
+    assert len(stale) == 1
+    r = _run(world, world["q"], "--condition", "night", "-o", out)
+    assert r.exit_code == 0, r.output
+    assert sorted(f.name for f in tmp_path.iterdir()) == ["r.jsonl", "r.txt"]
+
+
+def test_database_without_poses_says_retrieval_worked(world, tmp_path):
+    db = make_db_folder(tmp_path / "data", world["images"][:6], poses=False)
+    build_index(world["model"], db, tmp_path / "idx", threads=1)
+    out = tmp_path / "r.txt"
+    base = ["--model", str(world["model"]), "--index", str(tmp_path / "idx"), "--threads", "1", "-q"]
+    r = CliRunner().invoke(cli, [*base, str(world["q"]), "--condition", "night", "-o", str(out)])
+    assert r.exit_code == 0, r.output
+    assert "localized 0/6 images (0 failed, 6 without pose)" in r.output
+    assert (
+        "retrieval worked for 6 queries" in r.output
+        and f"top-k database names and scores are in {tmp_path / 'r.jsonl'}" in r.output
+    )
+    assert out.read_text() == ""
+    rows = [json.loads(x) for x in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert [x["topk_names"][0] for x in rows] == [f"db/{i:03d}.png" for i in range(6)]
+
+
+@pytest.mark.parametrize(
+    "arr,problem",
+    [
+        (np.zeros((0, 0, 3), np.uint8), "empty image array"),
+        (np.zeros((0, 5), np.uint8), "empty image array"),
+        (np.zeros((4, 4, 3), np.float32), "uint8 or uint16"),
+        (np.zeros((4, 4, 2), np.uint8), "got shape (4, 4, 2)"),
+        (np.zeros((2, 4, 4, 3), np.uint8), "got shape (2, 4, 4, 3)"),
+        (np.broadcast_to(np.zeros(1, np.uint8), (9000, 9000)), "9000x9000 exceeds"),  # no 81 MB allocated
+    ],
+)
+def test_localize_validates_arrays(world, arr, problem):
+    loc = Localizer(world["model"], world["idx"], threads=1)
+    with pytest.raises(ImageError, match=re.escape(problem)) as e:
+        loc.localize(arr, "night", name="frame.png")
+    assert isinstance(e.value, ValueError) and "frame.png" in str(e.value)
+    assert loc.describer.sessions.loaded == ()  # refused before any inference
+
+
+def test_precision_mismatch_between_index_and_localizer(world, tmp_path):
+    model = make_tiny_model(tmp_path / "m8", int8=True)
+    build_index(
+        model,
+        make_db_folder(tmp_path / "d", world["images"][:4]),
+        tmp_path / "i8",
+        precision="int8",
+        threads=1,
+    )
+    with pytest.raises(MismatchError, match="holds int8 descriptors .* fp32 graphs: pass --precision int8"):
+        Localizer(model, tmp_path / "i8", threads=1)
+    assert Localizer(model, tmp_path / "i8", precision="int8", threads=1).index.meta["precision"] == "int8"
+    base = ["--model", str(model), "--index", str(tmp_path / "i8"), "--threads", "1", "-q"]
+    r = CliRunner().invoke(
+        cli, [*base, str(world["q"]), "--condition", "night", "-o", str(tmp_path / "r.txt")]
+    )
+    assert r.exit_code == 2 and "pass --precision int8" in r.output and not (tmp_path / "r.txt").exists()

@@ -30,10 +30,18 @@ def test_only_requested_branch_is_loaded(model):
     assert s.loaded == ("night", "sun")
 
 
-def test_threads_default_and_explicit(model):
-    m = load_manifest(model)
-    assert BranchSessions(model, m).threads == (os.cpu_count() or 1)
-    assert BranchSessions(model, m, threads=1).threads == 1
+@pytest.mark.parametrize("cores,expect", [(3, 3), (None, 1)])
+def test_threads_default_to_the_machine_cores(model, monkeypatch, cores, expect):
+    """Without ``threads`` the sessions use every core the machine reports (1 when unknown)."""
+    monkeypatch.setattr(os, "cpu_count", lambda: cores)
+    s = BranchSessions(model, load_manifest(model))
+    assert s.threads == expect
+    assert s.get("night").get_session_options().intra_op_num_threads == expect
+
+
+def test_explicit_threads_reach_the_onnxruntime_session(model):
+    s = BranchSessions(model, load_manifest(model), threads=2)
+    assert s.get("sun").get_session_options().intra_op_num_threads == 2
 
 
 def test_int8_variant_is_a_different_file_with_close_output(model):

@@ -94,15 +94,13 @@ def save_checkpoint(
     return path
 
 
-def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
-    """The raw checkpoint dict, validated; ``config`` parsed to a dict. Never runs pickled code."""
-    path = Path(path)
-    if not path.is_file():
-        raise FormatError(path, "checkpoint not found" if not path.exists() else "not a file")
+def load_tensors(path: Path, what: str = "torch checkpoint") -> Any:
+    """``torch.load(path, weights_only=True)`` with one-line errors naming the file: a file that
+    carries pickled code or objects is refused, a corrupt one says so (``what`` names the kind)."""
     try:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")
-            raw = torch.load(path, map_location="cpu", weights_only=True)
+            return torch.load(path, map_location="cpu", weights_only=True)
     except pickle.UnpicklingError as e:
         lines = [ln.strip() for ln in str(e).splitlines()]
         glob = next((ln for ln in lines if "GLOBAL" in ln or "global" in ln), None)
@@ -111,10 +109,18 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
                 path,
                 f"refusing to load: it carries pickled code or objects, not plain tensors ({glob[:120]})",
             ) from None
-        raise FormatError(path, "corrupt or not a torch checkpoint (unreadable pickle data)") from None
+        raise FormatError(path, f"corrupt or not a {what} (unreadable pickle data)") from None
     except (RuntimeError, EOFError, ValueError, OSError, KeyError, AttributeError, IndexError) as e:
         first = (str(e).splitlines() or [type(e).__name__])[0][:100]
-        raise FormatError(path, f"corrupt or not a torch checkpoint ({first})") from None
+        raise FormatError(path, f"corrupt or not a {what} ({first})") from None
+
+
+def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
+    """The raw checkpoint dict, validated; ``config`` parsed to a dict. Never runs pickled code."""
+    path = Path(path)
+    if not path.is_file():
+        raise FormatError(path, "checkpoint not found" if not path.exists() else "not a file")
+    raw = load_tensors(path, "torch checkpoint")
     if not isinstance(raw, dict) or raw.get("format") != FORMAT:
         what = (
             "a bare state_dict"

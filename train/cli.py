@@ -8,7 +8,7 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.cli_common import friendly_errors, parse_scales
+from nightloc.runtime.cli_common import friendly_errors, scales_option
 from nightloc.runtime.conditions import load_bins
 
 from .backbones import ARCHS
@@ -26,7 +26,7 @@ n_specific_option = click.option(
 )
 
 
-@click.group()
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
 def main() -> None:
     """Condition-expert descriptor networks: parameter table, checkpoints, training."""
     import torch
@@ -65,7 +65,9 @@ def params(arch: str, n_specific: int) -> None:
     show_default=True,
     help="longest image side at scale 1",
 )
-@click.option("--scales", default="1,0.7071,0.5", show_default=True, help="multi-scale factors")
+@click.option(
+    "--scales", default="1,0.7071,0.5", show_default=True, callback=scales_option, help="multi-scale factors"
+)
 @click.option(
     "--weights",
     type=click.Path(dir_okay=False, path_type=Path),
@@ -85,7 +87,7 @@ def init(
     n_specific: int,
     bins_file: Path | None,
     max_side: int,
-    scales: str,
+    scales: list[float],
     weights: Path | None,
     output: Path,
 ) -> None:
@@ -94,10 +96,9 @@ def init(
     from .model import build_model, parameter_counts
 
     bins = load_bins(bins_file)
-    scale_list = parse_scales(scales)
     pretrained: bool | str = str(weights) if weights is not None else True
     model = build_model(arch, n_specific, bins, pretrained=pretrained)
-    save_checkpoint(output, model, {"max_side": max_side, "scales": scale_list, "pretrained": pretrained})
+    save_checkpoint(output, model, {"max_side": max_side, "scales": scales, "pretrained": pretrained})
     counts = parameter_counts(model)
     click.echo(
         f"wrote {output}: {arch}, N_S={n_specific}, {len(bins)} bins ({', '.join(bins.names)}), "

@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import dataclasses
 import os
+import re
 from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
@@ -274,7 +275,13 @@ class TrainConfig:
         for ok, msg in checks:
             if not ok:
                 raise FormatError(source, msg)
+        from .backbones import ARCHS
+
         m = self.model
+        if m.arch not in ARCHS:
+            raise FormatError(source, f"model.arch = {m.arch!r}: unknown; choose one of {', '.join(ARCHS)}")
+        if not re.fullmatch(r"auto|cpu|mps|cuda(:\d+)?", self.optim.device):
+            raise FormatError(source, f"optim.device = {self.optim.device!r}: use auto, cpu, cuda or cuda:N")
         if m.arch == "resnet50" and m.pretrained is True and not m.weights:
             raise FormatError(
                 source,

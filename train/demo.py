@@ -70,7 +70,7 @@ def _test_queries(world: Path, out: Path) -> Path:
     return lst
 
 
-@click.command()
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path), default="runs/demo")
 @click.option("--epochs", default=4, show_default=True, help="training epochs")
 @click.option("--n-specific", default=1, show_default=True, help="condition-specific blocks N_S")
@@ -137,13 +137,23 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) 
                 str(index),
                 "-o",
                 str(results),
+                "--overwrite",
                 "-q",
             ],
         )
         _step(
             "nightloc-eval",
             eval_cli,
-            [str(results), "--gt", str(world), "--split", "test", "--json", str(work / "eval.json")],
+            [
+                str(results),
+                "--gt",
+                str(world),
+                "--split",
+                "test",
+                "--json",
+                str(work / "eval.json"),
+                "--overwrite",
+            ],
         )
         reports[label] = json.loads((work / "eval.json").read_text())
     click.echo("\nheld-out rear test queries, % localized at (0.25m,2deg) / (0.5m,5deg) / (5m,10deg):")

@@ -43,7 +43,7 @@ from nightloc.runtime.io_utils import atomic_open, write_json_atomic
 from nightloc.runtime.records import Dataset, ImageRecord
 
 from .augment import SYNTHETIC_NIGHT, AugmentingLoader, find_night_bin, night_twins
-from .checkpoint import load_checkpoint, save_checkpoint
+from .checkpoint import load_checkpoint, load_tensors, save_checkpoint
 from .config import TrainConfig, load_config
 from .extract import ImageLoader, extract_descriptors, forward_images, progress
 from .loss import contrastive_loss, pair_distances
@@ -73,7 +73,10 @@ def resolve_device(name: str) -> torch.device:
     """``auto`` -> CUDA when present, else CPU; ``cuda`` without a GPU is an error."""
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    dev = torch.device(name)
+    try:
+        dev = torch.device(name)
+    except RuntimeError:
+        raise NightlocError(f"optim.device = {name!r}: unknown device (use auto, cpu or cuda:N)") from None
     if dev.type == "cuda" and not torch.cuda.is_available():
         raise NightlocError(f"device {name!r} requested but CUDA is not available (use --device cpu)")
     return dev
@@ -415,10 +418,7 @@ class Trainer:
         path = self.out_dir / STATE_NAME
         if not path.is_file():
             raise FormatError(path, "nothing to resume: no training state in this output folder")
-        try:
-            st = torch.load(path, map_location="cpu", weights_only=True)
-        except Exception as e:  # noqa: BLE001 - any unreadable state is one clear error
-            raise FormatError(path, f"unreadable training state ({str(e).splitlines()[0][:120]})") from None
+        st = load_tensors(path, "nightloc training state")
         if not isinstance(st, dict) or st.get("format") != STATE_FORMAT:
             raise FormatError(path, "not a nightloc training state")
         old = _flat(json.loads(st["config"]))
@@ -530,8 +530,8 @@ def fit(
         if not config.data.path:
             raise NightlocError("no dataset: set [data] path in the config or pass --data")
         dataset = open_dataset(config.data.path, kind=config.data.kind)
+    tr = Trainer(config, dataset, out_dir, log, show_progress)  # bad bins, data or weights: nothing written
     out_dir.mkdir(parents=True, exist_ok=True)
-    tr = Trainer(config, dataset, out_dir, log, show_progress)
     log(f"{tr.miner.summary()}; device {tr.device}; bins {', '.join(tr.bins.names)}")
     if resume:
         tr.restore()
@@ -572,7 +572,7 @@ def fit(
     return final
 
 
-@click.command("fit")
+@click.command("fit", context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--config", "config_path", type=click.Path(dir_okay=False), help="training config (TOML)")
 @click.option("--data", "data_path", help="dataset folder (overrides [data] path)")
 @click.option("--resume", is_flag=True, help="continue the run in the output folder")

@@ -10,7 +10,8 @@
 * ``condition``: any name; RobotCar names map onto the paper's bins, other names need a
   bin table (``--bins``) that lists them;
 * ``qw..tz``: world-to-camera pose ``X_c = R(q) X_w + t`` as in the benchmark (q w first,
-  t the translation, not the centre); leave all seven empty when unknown;
+  a unit quaternion within 1e-3, t the translation, not the centre); leave all seven empty
+  when unknown;
 * ``camera`` (optional): a camera label; ``place`` (optional): an integer place id;
 * ``role`` (optional): ``db`` or ``query``. Without a role column (or with an empty cell) an
   image goes to the database when its condition is ``db_condition`` (default
@@ -32,7 +33,7 @@ from pathlib import Path
 from ..conditions import REFERENCE_CONDITION, BinTable
 from ..errors import FormatError, UnknownConditionError
 from ..images import list_images
-from ..pose import Pose
+from ..pose import Pose, quaternion_problem
 from ..records import Dataset, ImageRecord
 
 log = logging.getLogger(__name__)
@@ -174,7 +175,7 @@ def _pose(cell: dict[str, str], path: Path, lineno: int) -> Pose | None:
         raise FormatError(path, f"bad number in pose {vals}", lineno) from None
     if not all(math.isfinite(x) for x in v):
         raise FormatError(path, "non-finite number in pose", lineno)
-    try:
-        return Pose.from_list(v)
-    except ValueError:
-        raise FormatError(path, "quaternion has zero norm", lineno) from None
+    why = quaternion_problem(v[:4])
+    if why is not None:
+        raise FormatError(path, why, lineno)
+    return Pose.from_list(v)

@@ -33,7 +33,7 @@ import numpy as np
 
 from ..errors import FormatError
 from ..io_utils import atomic_open
-from ..pose import Pose
+from ..pose import Pose, quaternion_problem
 
 log = logging.getLogger(__name__)
 
@@ -186,6 +186,9 @@ def _read(lines: _Lines, with_points: bool, keep_xyz: bool) -> NvmModel:
         q = np.asarray(v[1:5])
         if np.linalg.norm(q) < 1e-9:
             raise FormatError(path, "camera quaternion is zero", lineno)
+        why = quaternion_problem(q)
+        if why is not None:
+            raise FormatError(path, f"camera {why}", lineno)
         pose = Pose.from_center(q, np.asarray(v[5:8]))
         cameras.append(NvmCamera(normalize_name(toks[0]), toks[0], v[0], pose, v[8]))
 
