@@ -74,7 +74,7 @@ def main(
     summary += f", {m.max_side} px at scales {', '.join(f'{s:g}' for s in m.scales)}"
     if int8:
         cos = ", ".join(f"{b} {br.int8_cosine:.4f}" for b, br in m.branches.items())
-        summary += f"; int8 cosine to fp32 on held-out images: {cos}"
+        summary += f"; int8 cosine to fp32 on {m.extra['int8']['cosine_on']}: {cos}"
     click.echo(summary)
 
 

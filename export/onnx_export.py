@@ -228,6 +228,7 @@ def export_model(
                 "calibration": str(calibration),
                 "calibration_inputs": len(calib.calibrate),
                 "held_out_images": len(calib.held_out),
+                "cosine_on": calib.cosine_on,
                 "skipped": calib.skipped,
                 "quantized_ops": list(QUANTIZED_OPS),
                 "format": "QDQ (static, per-channel weights)",

@@ -1,7 +1,9 @@
 """Static int8 (QDQ) quantisation of an exported graph with onnxruntime.quantization.
 
 Calibration images are fed at every scale of the manifest (as the runtime will feed them);
-every 5th image is held out and the mean cosine of int8 to fp32 descriptors on those is reported.
+every 5th image is held out and the mean cosine of int8 to fp32 descriptors on those is reported
+(with fewer than 5 images none is held out: the cosine is then measured on the first calibration
+input, and ``Calibration.cosine_on`` says so).
 """
 
 from __future__ import annotations
@@ -35,6 +37,8 @@ class Calibration:
     calibrate: list[np.ndarray] = field(default_factory=list)
     held_out: list[np.ndarray] = field(default_factory=list)
     skipped: list[str] = field(default_factory=list)
+    #: what the reported cosine is measured on (the export writes it to the manifest)
+    cosine_on: str = "held-out images"
 
 
 def load_calibration(
@@ -66,6 +70,7 @@ def load_calibration(
         raise NightlocError(f"{folder}: no readable calibration images (need at least 1, ideally 20+)")
     if not calib.held_out:  # too few images to hold any out: check on the calibration set itself
         calib.held_out = calib.calibrate[:1]
+        calib.cosine_on = "calibration images (too few images to hold one out)"
     return calib
 
 

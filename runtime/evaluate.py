@@ -372,7 +372,7 @@ def evaluate(
     report: dict[str, Any] = {"results": str(results), "gt": str(ds.root)}
     poses = read_result_file(results)
     jpath = Path(jsonl) if jsonl else default_jsonl(results)
-    rows = read_jsonl(jpath) if jpath.is_file() else []
+    rows = read_jsonl(jpath) if jsonl or jpath.is_file() else []  # a --jsonl given must exist
     has_recall = _has_places(ds)
     if not poses and not has_recall:
         raise FormatError(results, "empty result file: no query has a pose to score")

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import csv
 import math
 import re
 
@@ -10,10 +11,14 @@ import pytest
 import torch
 
 from conftest import data_dir
+from nightloc.runtime.conditions import BinTable
 from nightloc.runtime.errors import FormatError
 from nightloc.runtime.images import read_image
 from nightloc.runtime.preprocess import resize_max_side, to_input
+from nightloc.runtime.records import ImageRecord
 from nightloc.train.backbones import create_backbone, efficientnet, normalization, resnet
+from nightloc.train.extract import extract_descriptors
+from nightloc.train.model import build_model
 
 torch.set_num_threads(2)
 
@@ -159,3 +164,28 @@ def test_tf_same_padding_beats_symmetric_padding(street_photos) -> None:
             )
     sym = _probs(net, norm, imgs)[:, street].sum(1).mean()
     assert same > sym
+
+
+def test_offtheshelf_model_finds_demo_night_queries_within_top_2() -> None:
+    """README, RobotCar Seasons night demo: the off-the-shelf ImageNet EfficientNet-Lite0 at
+    1024 px, scales 1, 0.7071, 0.5 ranks each night query's day image (pairs.csv) among the 5
+    day images at rank 1 (query3 -> db3) or 2 (query1 -> db4, query2 -> db1)."""
+    root = data_dir("robotcar-night-demo")
+    with open(root / "pairs.csv", newline="", encoding="utf-8") as f:
+        pairs = {row["query"]: row["db"] for row in csv.DictReader(f)}
+    db_names = sorted(f"db/{p.name}" for p in (root / "db").glob("*.jpg"))
+    assert len(db_names) == 5 and len(pairs) == 3 and set(pairs.values()) < set(db_names)
+    model = build_model("efficientnet_lite0", 0, BinTable.paper(), True)
+    recipe = {"max_side": 1024, "scales": [1.0, 0.7071, 0.5], "show_progress": False}
+    db = extract_descriptors(
+        model, [ImageRecord(n, root / n, "overcast-reference") for n in db_names], **recipe
+    )
+    q_names = sorted(pairs)
+    q = extract_descriptors(model, [ImageRecord(n, root / n, "night") for n in q_names], **recipe)
+    assert db.index.tolist() == list(range(5)) and q.index.tolist() == [0, 1, 2]  # every photo read
+    scores = q.descriptors @ db.descriptors.T
+    rank = {}
+    for i, name in enumerate(q_names):
+        order = [db_names[j] for j in np.argsort(-scores[i], kind="stable")]
+        rank[name] = order.index(pairs[name]) + 1
+    assert rank == {"query/query1.jpg": 2, "query/query2.jpg": 2, "query/query3.jpg": 1}

@@ -321,3 +321,117 @@ def test_unmatched_names_are_counted_and_listed(tmp_path):
     write_results(res, extra)
     r = CliRunner().invoke(cli, [str(res), "--gt", str(gt)])
     assert r.exit_code == 2 and "no result name is a query of" in r.output and "front/0.jpg" in r.output
+
+
+# -- place-aligned sets and --split through the CLI -------------------------------------------
+N_PLACES = 12
+#: winter query of place 3 shows place 9 (a miss: 6 places away), that of place 6 shows place 7
+#: (a hit at R@1 within the Nordland tolerance of 1 frame); the others show their own place
+SHOWN = {3: 9, 6: 7}
+
+
+def _frame(p: int) -> str:
+    return f"images-{(p + 1) * 10:05d}.png"
+
+
+@pytest.fixture(scope="module")
+def nordland_run(tmp_path_factory):
+    """A Nordland-style folder (summer database, winter queries), indexed and run with a tiny model."""
+    from nightloc.runtime.index import cli as index_cli
+    from nightloc.runtime.run import cli as run_cli
+    from tiny_model import make_images, make_tiny_model, noisy
+
+    root = tmp_path_factory.mktemp("nordland")
+    images = make_images(N_PLACES, seed=5)
+    gt = root / "nordland"
+    for p, img in enumerate(images):
+        write_rgb(gt / "summer" / _frame(p), img)
+        write_rgb(gt / "winter" / _frame(p), noisy(images[SHOWN.get(p, p)], seed=p))
+    model = make_tiny_model(root / "model", bins={"day": ["summer"], "night": ["winter"]})
+    runner = CliRunner()
+    r = runner.invoke(
+        index_cli, ["--model", str(model), "--db", str(gt), "-o", str(root / "idx"), "--threads", "1", "-q"]
+    )
+    assert r.exit_code == 0, r.output
+    res = root / "run" / "results.txt"
+    res.parent.mkdir()
+    args = [str(gt / "winter"), "--condition", "winter", "--model", str(model), "--index", str(root / "idx")]
+    r = runner.invoke(run_cli, [*args, "-o", str(res), "--threads", "1", "-q"])
+    assert r.exit_code == 0, r.output
+    return {"gt": gt, "results": res, "jsonl": res.with_suffix(".jsonl")}
+
+
+def _place(name: str) -> int:
+    return int(name.rsplit("-", 1)[1].split(".")[0]) // 10 - 1
+
+
+def test_cli_recall_on_a_place_aligned_set(nordland_run, tmp_path):
+    gt, res = nordland_run["gt"], nordland_run["results"]
+    rows = [json.loads(x) for x in nordland_run["jsonl"].read_text().splitlines()]
+    assert len(rows) == N_PLACES and all(x["pose"] is None for x in rows)  # no poses: recall only
+    # Recall@k recomputed from the run's own top-k lists, tolerance 1 frame
+    want = {}
+    for k in (1, 5, 10):
+        hits = [any(abs(_place(n) - _place(x["name"])) <= 1 for n in x["topk_names"][:k]) for x in rows]
+        want[f"R@{k}"] = 100.0 * np.mean(hits)
+    assert want["R@1"] == pytest.approx(100.0 * (N_PLACES - 1) / N_PLACES)  # only place 3 misses
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt), "--json", str(tmp_path / "rep.json")])
+    assert r.exit_code == 0, r.output
+    lines = {ln.split()[0]: ln.split()[1:] for ln in r.output.splitlines() if ln.strip()}
+    assert lines["recall"] == ["(tol", "1)", "n", "R@1", "R@5", "R@10"]  # the Recall@k table, not poses
+    assert lines["winter"] == lines["all"] == [f"{want[k]:.1f}" for k in ("R@1", "R@5", "R@10")]
+    assert "ground-truth queries have a result" not in r.output  # no pose table on a place set
+    rep = json.loads((tmp_path / "rep.json").read_text())
+    assert "poses" not in rep and rep["recall"]["tolerance"] == 1 and rep["recall"]["n"] == N_PLACES
+    assert rep["recall"]["all"] == pytest.approx(want) and rep["recall"]["answered"] == N_PLACES
+
+
+def test_cli_recall_needs_the_runs_jsonl(nordland_run, tmp_path):
+    gt = nordland_run["gt"]
+    res = tmp_path / "results.txt"  # the result file alone, without its results.jsonl
+    res.write_bytes(nordland_run["results"].read_bytes())
+    missing = tmp_path / "x.jsonl"
+    for extra, error in (
+        ([], f"{tmp_path / 'results.jsonl'}: Recall@k needs the run's results.jsonl (pass --jsonl)"),
+        (["--jsonl", str(missing)], f"{missing}: JSON-lines file not found"),  # a mistyped --jsonl
+    ):
+        args = [str(res), "--gt", str(gt), "--json", str(tmp_path / "rep.json"), *extra]
+        r = CliRunner().invoke(cli, args)
+        assert r.exit_code == 2 and "Traceback" not in r.output
+        assert f"Error: {error}" in r.output
+        assert not (tmp_path / "rep.json").exists()
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt), "--jsonl", str(nordland_run["jsonl"])])
+    assert r.exit_code == 0 and "recall (tol 1)" in r.output
+
+
+def test_cli_split_train_on_the_synthetic_world(tmp_path):
+    """Exact poses for the robotcar_v2_train.txt queries, 10 m off for every other query:
+    --split train scores 100 % on the train queries only, --split test 0 %, all in between."""
+    from nightloc.runtime import synth
+    from nightloc.runtime.readers import open_dataset
+    from nightloc.runtime.readers.robotcar import split_names
+
+    world = synth.synthesize(tmp_path / "world", seed=0, quick=True)
+    queries = [q for q in open_dataset(world, test_poses=True).queries if q.pose is not None]
+    train = split_names(world)["train"]
+    assert 0 < sum(q.name in train for q in queries) < len(queries)
+    res = tmp_path / "results.txt"
+    write_results(
+        res, {q.submission_name: q.pose if q.name in train else _moved(q.pose, 10.0) for q in queries}
+    )
+    n_train = sum(q.name in train for q in queries)
+    reps = {}
+    for split in ("train", "test", "all"):
+        out = tmp_path / f"{split}.json"
+        r = CliRunner().invoke(cli, [str(res), "--gt", str(world), "--split", split, "--json", str(out)])
+        assert r.exit_code == 0, r.output
+        reps[split] = json.loads(out.read_text())["poses"]
+        if split == "train":
+            assert f"{n_train} of {n_train} ground-truth queries have a result" in r.output
+            assert f"{len(queries) - n_train} result names are not in the ground truth" in r.output
+    assert reps["train"]["summary"]["all"]["n"] == n_train
+    assert reps["train"]["summary"]["all"]["localized_pct"] == [100.0, 100.0, 100.0]
+    assert set(reps["train"]["conditions"]) == {q.condition for q in queries if q.name in train}
+    assert reps["test"]["summary"]["all"]["localized_pct"] == [0.0, 0.0, 0.0]
+    assert reps["all"]["summary"]["all"]["n"] == len(queries)
+    np.testing.assert_allclose(reps["all"]["summary"]["all"]["localized_pct"], 100.0 * n_train / len(queries))

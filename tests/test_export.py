@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import collections
+import json
 
 import cv2
 import numpy as np
@@ -13,12 +14,19 @@ from click.testing import CliRunner
 
 from nightloc.export.cli import main as export_cli
 from nightloc.export.onnx_export import DescriptorGraph, cosine, export_graph, export_model, session
+from nightloc.export.quantize import load_calibration
 from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import MismatchError
+from nightloc.runtime.describe import Describer
+from nightloc.runtime.errors import MismatchError, NightlocError
+from nightloc.runtime.images import read_image
+from nightloc.runtime.index import cli as index_cli
+from nightloc.runtime.index import load_index
 from nightloc.runtime.manifest import load_manifest
 from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
+from nightloc.runtime.run import cli as run_cli
 from nightloc.train.checkpoint import save_checkpoint
 from nightloc.train.model import build_model
+from tiny_model import make_db_folder, make_images, make_tiny_model, noisy, write_rgb
 
 torch.set_num_threads(2)
 
@@ -133,24 +141,167 @@ def test_export_writes_one_verified_graph_per_bin(tmp_path) -> None:
         load_manifest(out)
 
 
-def test_int8_export_reports_its_cosine(tmp_path) -> None:
-    ckpt, _, _ = _checkpoint(tmp_path, n_specific=0, white=False, max_side=64)
-    calib = tmp_path / "calib"
-    calib.mkdir()
-    for i in range(6):
-        cv2.imwrite(str(calib / f"{i}.png"), _street_like(i)[:, :, ::-1])
-    (calib / "broken.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
-    out = tmp_path / "model"
+def _calibration_folder(folder, seeds, broken: bool = False):
+    folder.mkdir(parents=True)
+    for i in seeds:
+        cv2.imwrite(str(folder / f"{i}.png"), _street_like(i)[:, :, ::-1])
+    if broken:
+        (folder / "broken.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    return folder
+
+
+@pytest.fixture(scope="module")
+def int8_export(tmp_path_factory):
+    """nightloc-export --int8 of an ImageNet EfficientNet-Lite0 (N_S=0, 64 px, scales 1, 0.7071,
+    0.5), calibrated on 6 street-like images (the 5th held out) and one broken file."""
+    tmp = tmp_path_factory.mktemp("int8")
+    ckpt, _, _ = _checkpoint(tmp, n_specific=0, white=False, max_side=64)
+    calib = _calibration_folder(tmp / "calib", range(6), broken=True)
+    out = tmp / "model"
     res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--int8", "--calibration", str(calib)])
     assert res.exit_code == 0, res.output
-    assert "int8 cosine" in res.output and "broken.jpg" in res.output
+    return {"ckpt": ckpt, "calib": calib, "dir": out, "output": res.output}
+
+
+def _int8_vs_fp32(model_dir, br, images, side: int) -> list[float]:
+    """Cosine of the int8 graph's descriptor to the fp32 graph's, run by onnxruntime, per image."""
+    fp32, q8 = session(model_dir / br.file), session(model_dir / br.int8_file)
+    out = []
+    for img in images:
+        x = to_input(resize_max_side(img, side))
+        a, b = (s.run(["descriptor"], {"image": x})[0] for s in (fp32, q8))
+        out.append(float(cosine(a, b)[0]))
+    return out
+
+
+def test_int8_graphs_agree_with_fp32_on_held_out_images(int8_export) -> None:
+    out, res = int8_export["dir"], int8_export["output"]
+    assert "int8 cosine to fp32 on held-out images" in res and "broken.jpg" in res
     m = load_manifest(out)
+    assert m.extra["int8"]["held_out_images"] == 1 and len(m.extra["int8"]["skipped"]) == 1
+    assert m.extra["int8"]["cosine_on"] == "held-out images"
+    fresh = [_street_like(100 + i) for i in range(8)]  # seen neither by calibration nor the hold-out
     for b in BINS.names:
         br = m.branches[b]
-        assert br.int8_file == f"{b}.int8.onnx" and 0.97 < br.int8_cosine <= 1.0 + 1e-6
+        assert br.int8_file == f"{b}.int8.onnx"
         ops = {n.op_type for n in onnx.load(str(out / br.int8_file)).graph.node}
         assert {"QuantizeLinear", "DequantizeLinear"} <= ops
-    assert m.extra["int8"]["held_out_images"] == 1 and len(m.extra["int8"]["skipped"]) == 1
+        # the manifest's number is the cosine on the held-out calibration image (the 5th, 4.png)
+        (held,) = _int8_vs_fp32(out, br, [_street_like(4)], m.max_side)
+        assert br.int8_cosine == pytest.approx(held, abs=1e-5)
+        # on images the quantiser never saw, the int8 graph stays close to fp32, near that number
+        cos = _int8_vs_fp32(out, br, fresh, m.max_side)
+        assert min(cos) > 0.97 and np.mean(cos) == pytest.approx(br.int8_cosine, abs=0.02)
+        assert max(cos) < 0.99999  # and it is a different (quantised) graph, not a copy of fp32
+
+
+def test_int8_precision_through_index_and_run(int8_export, tmp_path) -> None:
+    """nightloc-index / nightloc-run --precision int8 on the int8 export; mixing is refused."""
+    model = int8_export["dir"]
+    images = [_street_like(200 + i) for i in range(8)]
+    db = make_db_folder(tmp_path / "data", images)
+    for i in range(4):
+        write_rgb(tmp_path / "q" / f"{i:03d}.png", noisy(images[i], sigma=6, seed=i))
+    runner = CliRunner()
+
+    def index(out, *extra):
+        args = ["--model", str(model), "--db", str(db), "-o", str(out), "--threads", "1", "-q", *extra]
+        return runner.invoke(index_cli, args)
+
+    def run(idx, out, *extra):
+        args = [str(tmp_path / "q"), "--condition", "night", "--model", str(model), "--index", str(idx)]
+        return runner.invoke(run_cli, [*args, "-o", str(out), "--threads", "1", "-q", *extra])
+
+    r = index(tmp_path / "idx8", "--precision", "int8")
+    assert r.exit_code == 0, r.output
+    assert "indexed 8 images (0 skipped" in r.output
+    assert json.loads((tmp_path / "idx8" / "index.json").read_text())["precision"] == "int8"
+    # the index holds the int8 graphs' descriptors (which differ from the fp32 ones)
+    ix = load_index(tmp_path / "idx8", model, precision="int8")
+    img0 = read_image(db / "db" / "000.png")
+    v8 = Describer(model, precision="int8", threads=1).describe(img0, "overcast-reference")
+    v32 = Describer(model, threads=1).describe(img0, "overcast-reference")
+    stored = np.asarray(ix.hnsw.get_items([0]), dtype=np.float32)
+    assert cosine(stored, v8[None])[0] > 0.99999 and cosine(v8[None], v32[None])[0] < 0.9999
+    # end to end at int8: every query finds its database image and its pose
+    r = run(tmp_path / "idx8", tmp_path / "r8.txt", "--precision", "int8")
+    assert r.exit_code == 0, r.output
+    assert "localized 4/4 images (0 failed" in r.output
+    rows = [json.loads(x) for x in (tmp_path / "r8.jsonl").read_text().splitlines()]
+    assert [x["topk_names"][0] for x in rows] == [f"db/{i:03d}.png" for i in range(4)]
+    # an int8 index queried with fp32 graphs, and an fp32 index with int8 graphs: refused, nothing written
+    r = run(tmp_path / "idx8", tmp_path / "mixed.txt", "--precision", "fp32")
+    assert r.exit_code == 2, r.output
+    assert "holds int8 descriptors but the queries would be described with the fp32 graphs" in r.output
+    assert "pass --precision int8" in r.output
+    assert index(tmp_path / "idx32").exit_code == 0
+    assert json.loads((tmp_path / "idx32" / "index.json").read_text())["precision"] == "fp32"
+    r = run(tmp_path / "idx32", tmp_path / "mixed.txt", "--precision", "int8")
+    assert r.exit_code == 2 and "holds fp32 descriptors" in r.output and "pass --precision fp32" in r.output
+    assert not (tmp_path / "mixed.txt").exists() and not (tmp_path / "mixed.jsonl").exists()
+
+
+def test_int8_precision_needs_int8_graphs(tmp_path) -> None:
+    model = make_tiny_model(tmp_path / "model")  # fp32 graphs only
+    db = make_db_folder(tmp_path / "data", make_images(3))
+    args = ["--model", str(model), "--db", str(db), "-o", str(tmp_path / "idx"), "--precision", "int8", "-q"]
+    r = CliRunner().invoke(index_cli, args)
+    assert r.exit_code == 2 and "no int8 graph for bin(s)" in r.output and "Traceback" not in r.output
+    assert not (tmp_path / "idx").exists()
+
+
+def test_calibration_errors_write_nothing(int8_export, tmp_path) -> None:
+    ckpt = int8_export["ckpt"]
+    bad = tmp_path / "unreadable"
+    bad.mkdir()
+    (bad / "a.jpg").write_bytes(b"\xff\xd8 not really a jpeg")
+    (bad / "b.png").write_bytes(b"")
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    for folder, problem in (
+        (tmp_path / "missing", "calibration folder not found"),
+        (bad, "no readable calibration images"),
+        (empty, "no readable calibration images"),
+    ):
+        with pytest.raises(NightlocError, match=problem):
+            load_calibration(folder, 64, [1.0])
+        out = tmp_path / f"model-{folder.name}"
+        res = CliRunner().invoke(
+            export_cli, [str(ckpt), "-o", str(out), "--int8", "--calibration", str(folder)]
+        )
+        assert res.exit_code == 2, res.output
+        assert f"Error: {folder}: {problem}" in res.output and "Traceback" not in res.output
+        assert not out.exists()
+    res = CliRunner().invoke(
+        export_cli, [str(ckpt), "-o", str(tmp_path / "m"), "--int8", "--calibration", str(bad)]
+    )
+    assert "a.jpg" in res.output and "b.png" in res.output  # each unreadable file is named
+
+
+def test_fewer_than_five_calibration_images_check_on_calibration(int8_export, tmp_path) -> None:
+    """No image is held out: the cosine is that of the first calibration input, and the
+    manifest and the CLI say it was measured on calibration images."""
+    folder = _calibration_folder(tmp_path / "calib", range(3))
+    calib = load_calibration(folder, 64, [1.0, 0.5])
+    assert len(calib.calibrate) == 3 * 2 and len(calib.held_out) == 1
+    assert calib.held_out[0] is calib.calibrate[0]  # image 0 at scale 1
+    np.testing.assert_array_equal(calib.held_out[0], to_input(resize_max_side(_street_like(0), 64)))
+    assert calib.cosine_on.startswith("calibration images")
+    full = load_calibration(int8_export["calib"], 64, [1.0, 0.5])  # 6 images: the 5th held out
+    assert full.cosine_on == "held-out images" and len(full.held_out) == 1
+    np.testing.assert_array_equal(full.held_out[0], to_input(resize_max_side(_street_like(4), 64)))
+    out = tmp_path / "model"
+    res = CliRunner().invoke(
+        export_cli, [str(int8_export["ckpt"]), "-o", str(out), "--int8", "--calibration", str(folder)]
+    )
+    assert res.exit_code == 0, res.output
+    assert "int8 cosine to fp32 on calibration images (too few images to hold one out)" in res.output
+    m = load_manifest(out)
+    assert m.extra["int8"]["cosine_on"] == calib.cosine_on and m.extra["int8"]["held_out_images"] == 1
+    assert m.extra["int8"]["calibration_inputs"] == 3 * len(m.scales)
+    for br in m.branches.values():
+        (first,) = _int8_vs_fp32(out, br, [_street_like(0)], m.max_side)
+        assert br.int8_cosine == pytest.approx(first, abs=1e-5)
 
 
 @pytest.mark.parametrize("kind", ["missing", "corrupt", "foreign"])

@@ -11,7 +11,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from nightloc.runtime.errors import UnknownConditionError
+from nightloc.runtime.errors import FormatError, NightlocError, UnknownConditionError
 from nightloc.runtime.readers import open_dataset
 from nightloc.runtime.synth import SynthConfig, synthesize
 from nightloc.train import fit as fit_module
@@ -135,10 +135,16 @@ def test_checkpoint_reloads_weights_only_with_config_and_whitening(trained):
     ex = extract_descriptors(model, ds.database[:4], 64, [1.0, 0.7071], whitening=white, show_progress=False)
     assert ex.descriptors.shape == (4, 64)
     assert np.allclose(np.linalg.norm(ex.descriptors, axis=1), 1, atol=1e-4)
-    # the per-epoch checkpoint and the training state also load with weights_only
-    torch.load(path.parent / "last.pt", weights_only=True)
+    # the per-epoch checkpoint and the training state also load with weights_only: the last
+    # epoch's network (epoch 3, the parameter names of model.pt) and the state after it
+    last = torch.load(path.parent / "last.pt", weights_only=True)
+    assert last["format"] == "nightloc-checkpoint" and json.loads(last["config"])["epoch"] == 3
+    assert last["state_dict"].keys() == raw["state_dict"].keys()
     state = torch.load(path.parent / STATE_NAME, weights_only=True)
     assert state["epoch"] == 3
+    assert [h["epoch"] for h in json.loads(state["history"])] == [0, 1, 2, 3]
+    for k, v in last["state_dict"].items():  # the state resumes from the last epoch's weights
+        assert torch.equal(state["model"][k], v), k
 
 
 def small_config(world, out, epochs: int) -> TrainConfig:
@@ -168,10 +174,10 @@ def test_resume_continues_exactly(world, tmp_path):
     assert [h["epoch"] for h in hist_b] == [0, 1, 2]
     assert abs(hist_a[-1]["loss"] - hist_b[-1]["loss"]) < 1e-5
     # a changed config is refused, naming the key
-    with pytest.raises(Exception, match="optim.lr"):
+    with pytest.raises(FormatError, match="optim.lr"):
         fit(small_config(world, tmp_path / "b", 3).override({"optim.lr": 1e-3}), resume=True)
     # an existing run is not overwritten by accident
-    with pytest.raises(Exception, match="already holds a training run"):
+    with pytest.raises(NightlocError, match="already holds a training run"):
         fit(small_config(world, tmp_path / "b", 1))
 
 
@@ -250,12 +256,15 @@ def test_trainer_recipe(world, tmp_path, monkeypatch):
 
 def test_best_epoch_and_early_stop(world, tmp_path):
     hist = [
-        {"epoch": 0, "val": {"R@1": 0.5, "R@5": 0.8}},
-        {"epoch": 1, "val": {"R@1": 0.6, "R@5": 0.7}},
-        {"epoch": 2, "val": {"R@1": 0.6, "R@5": 0.9}},
-        {"epoch": 3, "val": {"R@1": 0.6, "R@5": 0.9}},
+        {"epoch": 0, "val": {"R@1": 0.5, "R@5": 0.8, "MRR": 0.6}},
+        {"epoch": 1, "val": {"R@1": 0.6, "R@5": 0.7, "MRR": 0.7}},
+        {"epoch": 2, "val": {"R@1": 0.6, "R@5": 0.9, "MRR": 0.7}},
+        {"epoch": 3, "val": {"R@1": 0.6, "R@5": 0.9, "MRR": 0.7}},
+        {"epoch": 4, "val": {"R@1": 0.6, "R@5": 0.9, "MRR": 0.75}},
     ]
-    assert best_epoch(hist)[0] == 2 and best_epoch([{"epoch": 0, "val": None}]) is None
+    assert best_epoch(hist)[0] == 4  # R@1 and R@5 tie: the finer MRR decides
+    assert best_epoch(hist[:4])[0] == 2  # a full tie keeps the earlier epoch
+    assert best_epoch([{"epoch": 0, "val": None}]) is None
     # a learning rate that wrecks the network: validation never beats epoch 0, training stops
     # after `patience` epochs and the untrained network is kept
     cfg = train_config(world, tmp_path / "es", lr=0.05, epochs=6, patience=2)
@@ -272,7 +281,7 @@ def test_day_night_bins_from_condition_names():
     assert bins.to_dict() == {"day": ["day_left", "day_right"], "night": ["night_right"]}
     rc = resolve_bins("day-night", ["overcast-reference", "night", "night-rain", "dusk"])
     assert rc.members("night") == ("night", "night-rain") and rc.bin_of("dusk") == "day"
-    with pytest.raises(Exception, match="day-night"):
+    with pytest.raises(NightlocError, match="day-night"):
         resolve_bins("day-night", ["summer", "winter"])
 
 

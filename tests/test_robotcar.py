@@ -33,6 +33,28 @@ SPEC_COUNTS = {
     "snow": 489,
     "sun": 460,
 }
+#: the first two rear-camera names per condition of queries_with_intrinsics.txt (copied from the
+#: real list, so the reader fixtures below need no shared data; test_inline_names_are_real checks them)
+REAL_REAR_NAMES = (
+    "dawn/rear/1418721354984638.jpg",
+    "dawn/rear/1418721355075498.jpg",
+    "dusk/rear/1424450251914125.jpg",
+    "dusk/rear/1424450252005000.jpg",
+    "night/rear/1418235223450115.jpg",
+    "night/rear/1418235223540977.jpg",
+    "night-rain/rear/1418840405770055.jpg",
+    "night-rain/rear/1418840406020022.jpg",
+    "overcast-summer/rear/1432293482453153.jpg",
+    "overcast-summer/rear/1432293482544153.jpg",
+    "overcast-winter/rear/1447410673200056.jpg",
+    "overcast-winter/rear/1447410673563758.jpg",
+    "rain/rear/1416907251866820.jpg",
+    "rain/rear/1416907251957808.jpg",
+    "snow/rear/1422953219645359.jpg",
+    "snow/rear/1422953219736235.jpg",
+    "sun/rear/1425997174178646.jpg",
+    "sun/rear/1425997174269522.jpg",
+)
 PICKED: dict = {}
 CAM1 = "./overcast-reference/rear/1.png 400 1 0 0 0 0 0 0 0 0"
 REF_TS = ["1417176458999821", "1417176459999821", "1417176460999821"]
@@ -69,6 +91,20 @@ def test_real_list_counts_match_the_spec():
     assert set(per_ts.values()) == {3}
 
 
+def test_inline_names_are_real():
+    """The fixture's inline names are the first two rear names per condition of the real list."""
+    names = real_query_names()
+    first: dict[str, list[str]] = {}
+    for n in names:
+        cond, cam, _ = n.split("/")
+        if cam == "rear" and len(first.setdefault(cond, [])) < 2:
+            first[cond].append(n)
+    assert sorted(n for v in first.values() for n in v) == sorted(REAL_REAR_NAMES)
+    # each inline timestamp exists for the left and right cameras too
+    have = set(names)
+    assert all(n.replace("/rear/", f"/{cam}/") in have for n in REAL_REAR_NAMES for cam in ("left", "right"))
+
+
 def c2w(name: str, c) -> str:
     T = np.eye(4)
     T[:3, 3] = c
@@ -78,12 +114,10 @@ def c2w(name: str, c) -> str:
 @pytest.fixture
 def root(tmp_path):
     """A miniature RobotCar Seasons v2 root: 2 real query timestamps per condition."""
-    names = real_query_names()
     picked: dict[str, list[str]] = {}
-    for n in names:
-        cond, cam, f = n.split("/")
-        if cam == "rear" and len(picked.setdefault(cond, [])) < 2:
-            picked[cond].append(f[:-4])
+    for n in REAL_REAR_NAMES:
+        cond, _, f = n.split("/")
+        picked.setdefault(cond, []).append(f[:-4])
     r = tmp_path / "robotcar"
     for cond, tss in [("overcast-reference", REF_TS), *picked.items()]:
         for cam in ("left", "rear", "right"):

@@ -9,6 +9,7 @@ import numpy as np
 import pytest
 
 from conftest import data_dir
+from nightloc.runtime.errors import NightlocError
 from nightloc.runtime.pose import Pose
 from nightloc.runtime.records import Dataset, ImageRecord
 from nightloc.train.config import TupleConfig
@@ -275,7 +276,7 @@ def test_tuples_fall_back_to_random_negatives_without_descriptors():
 
 def test_no_ground_truth_is_a_clear_error():
     recs = [ImageRecord(f"a/{i}.jpg", Path(f"/{i}.jpg"), "night") for i in range(3)]
-    with pytest.raises(Exception, match="no training anchor has a positive"):
+    with pytest.raises(NightlocError, match="no training anchor has a positive"):
         TupleMiner(recs, [], TupleConfig())
 
 
@@ -300,6 +301,7 @@ def test_recall_at_k():
     ranks = np.array([[0, 1, 2], [1, 2, 4], [0, 1, 2]])
     r = recall_at_k(ranks, gt, (1, 3))
     assert r["n"] == 2 and r["R@1"] == 0.5 and r["R@3"] == 1.0
+    assert r["MRR"] == pytest.approx((1 / 1 + 1 / 3) / 2)  # first correct at ranks 1 and 3
 
 
 def test_nordland_place_positives_and_negatives():
@@ -339,3 +341,99 @@ def test_nordland_place_split_is_disjoint():
     gt = retrieval_ground_truth(s.val_queries, s.val_db, TupleConfig(), ds.place_tolerance)
     for q, g in zip(s.val_queries, gt, strict=True):
         assert all(abs(s.val_db[j].place - q.place) <= 1 for j in g) and len(g) >= 2
+
+
+def _cell(r: ImageRecord) -> int:
+    """The 25 m cell of a route image (the route runs along x)."""
+    return int(np.floor(r.pose.center[0] / 25.0))
+
+
+def test_random_pose_split_holds_out_whole_cells_with_a_gap():
+    refs, queries = route_world()
+    ds = Dataset("route", Path("/"), refs, queries)
+    vals = []
+    for seed in range(5):
+        s = split_dataset(ds, 0.25, "random", seed=seed, gap_m=25.0)
+        val, train = {r.name for r in s.val_db}, {r.name for r in s.train_db}
+        assert val and train and val.isdisjoint(train)
+        # two of the route's eight 25 m cells, each held out whole
+        picked = {_cell(r) for r in s.val_db}
+        assert len(picked) == 2 and val == {r.name for r in refs if _cell(r) in picked}
+        # no training image within the gap of a validation one; only those are dropped
+        vc = np.array([r.pose.center for r in s.val_db])
+        near = {r.name for r in refs if np.linalg.norm(vc - r.pose.center, axis=1).min() <= 25.0}
+        assert train == {r.name for r in refs} - near
+        # each query follows its nearest reference image (one without a pose trains)
+        assert len(s.train_queries) + len(s.val_queries) == len(queries)
+        val_q = {q.name for q in s.val_queries}
+        for q in queries:
+            if q.pose is None:
+                assert q.name not in val_q
+                continue
+            nearest = min(refs, key=lambda r: np.linalg.norm(r.pose.center - q.pose.center))
+            assert (nearest.name in val) == (q.name in val_q)
+        # seeded: the same seed gives the same split
+        again = split_dataset(ds, 0.25, "random", seed=seed, gap_m=25.0)
+        assert [r.name for r in again.val_db] == [r.name for r in s.val_db]
+        vals.append(frozenset(picked))
+    assert len(set(vals)) > 1  # other seeds hold out other cells
+    tail = {_cell(r) for r in split_dataset(ds, 0.25, "tail", gap_m=25.0).val_db}
+    assert any(v != tail for v in vals)  # not the tail split
+
+
+def test_random_place_split_is_disjoint_and_seeded():
+    db = [ImageRecord(f"summer/{p:04d}.png", Path(f"/s/{p}.png"), "summer", place=p) for p in range(50)]
+    db.append(ImageRecord("summer/unplaced.png", Path("/s/u.png"), "summer"))
+    qs = [ImageRecord(f"winter/{p:04d}.png", Path(f"/w/{p}.png"), "winter", place=p) for p in range(50)]
+    ds = Dataset("places", Path("/"), db, qs, place_tolerance=1)
+    picked = []
+    for seed in range(4):
+        s = split_dataset(ds, 0.2, "random", seed=seed)
+        val = {r.place for r in s.val_db}
+        assert len(val) == 10 and {r.place for r in s.val_queries} == val
+        train = {r.place for r in s.train_db + s.train_queries}
+        assert train.isdisjoint(val) and train | val == set(range(50))
+        assert all(r.place is not None for r in s.train_db + s.val_db)  # an unplaced image goes nowhere
+        assert split_dataset(ds, 0.2, "random", seed=seed).val_db == s.val_db
+        picked.append(frozenset(val))
+    assert len(set(picked)) == 4 and frozenset(range(40, 50)) not in picked  # random, not the tail
+
+
+def test_pool_has_only_located_records_capped_and_seeded():
+    refs, queries = route_world()
+    unposed = [ImageRecord(f"night/rear/u{k}.jpg", Path(f"/u{k}.jpg"), "night", "rear") for k in range(20)]
+    miner = TupleMiner(refs, [*queries, *unposed], TupleConfig(neg_pool_size=30))
+    located = set(np.flatnonzero(miner.has_loc).tolist())
+    assert len(located) == len(refs) + len(queries) - 1  # every record with a pose, nothing else
+    pool = miner.sample_pool(np.random.default_rng(0))
+    assert len(pool) == 30 and len(set(pool.tolist())) == 30 and np.all(np.diff(pool) > 0)
+    assert set(pool.tolist()) <= located
+    assert np.array_equal(miner.sample_pool(np.random.default_rng(0)), pool)
+    assert not np.array_equal(miner.sample_pool(np.random.default_rng(1)), pool)
+    big = TupleMiner(refs, [*queries, *unposed], TupleConfig(neg_pool_size=10_000))
+    assert set(big.sample_pool(np.random.default_rng(0)).tolist()) == located  # capped by the data
+
+
+def test_small_pool_is_topped_up_with_random_valid_negatives():
+    refs, queries = route_world()
+    miner = TupleMiner(refs, queries, TupleConfig(n_neg=5, neg_min_m=25.0, neg_place_m=25.0))
+    anchor = 20  # x = 40 m
+    # a pool with one place of valid negatives (x = 150..156 m) and two images beside the anchor
+    pool = np.array([21, 22, 75, 76, 77, 78])
+    rng = np.random.default_rng(3)
+    desc = rng.normal(size=(len(miner.records), 8))
+    neg = miner.mine_negatives(anchor, desc[anchor], pool, desc[pool], np.random.default_rng(0))
+    assert len(neg) == 5 and len(set(neg)) == 5
+    ok_pool = [int(j) for j in pool if miner.far_mask(anchor, np.array([j]))[0]]
+    assert ok_pool == [75, 76, 77, 78]
+    hardest = min(ok_pool, key=lambda j: ((desc[j] - desc[anchor]) ** 2).sum())
+    assert neg[0] == hardest and not set(neg[1:]) & set(pool.tolist())  # the rest come from outside
+    assert all(miner.far_mask(anchor, np.array(neg)))  # all valid: far, no shared point
+    cs = np.array([miner.records[j].pose.center for j in neg])
+    d = np.linalg.norm(cs[:, None] - cs[None], axis=-1)
+    assert np.all(d[np.triu_indices(5, 1)] >= 25.0)  # one per place, pool and top-up together
+    again = miner.mine_negatives(anchor, desc[anchor], pool, desc[pool], np.random.default_rng(0))
+    assert again == neg  # seeded
+    # a pool without any valid negative: all five are random valid ones
+    none = miner.mine_negatives(anchor, desc[anchor], pool[:2], desc[pool[:2]], np.random.default_rng(0))
+    assert len(none) == 5 and all(miner.far_mask(anchor, np.array(none)))

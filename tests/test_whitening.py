@@ -28,6 +28,12 @@ def recall1(X: np.ndarray, pid: np.ndarray, n: int) -> float:
     return float(np.mean(np.argmax(q @ db.T, 1) == pid[n:]))
 
 
+def recall1_of(X: np.ndarray, pid: np.ndarray, n: int, places: np.ndarray) -> float:
+    """Recall@1 of the queries (second view) of ``places`` against the whole database."""
+    q, db = X[n:][places], X[:n]
+    return float(np.mean(np.argmax(q @ db.T, 1) == pid[n:][places]))
+
+
 def pos_neg_ratio(X: np.ndarray, n: int) -> float:
     q, db = X[n:], X[:n]
     d = np.linalg.norm(q[:, None] - db[None], axis=-1)
@@ -85,9 +91,14 @@ def test_near_singular_covariance_is_regularised():
         check_whitening(w)
         Y = apply_whitening(X, w)
         assert np.all(np.isfinite(Y))
-    # still useful on the pairs' places with moderate shrinkage
-    w = learn_whitening(X, q, p, shrinkage=0.1, dim=16)
-    assert recall1(apply_whitening(X, w), pid, 40) >= recall1(X, pid, 40) - 0.1
+    # regularised, whitening from these few pairs still does not lower recall: neither on the
+    # pairs' own places nor on the 20 places no pair came from (raw descriptors: R@1 0.5 / 0.3)
+    pairs_places, other_places = np.arange(20), np.arange(20, 40)
+    for shrink in (0.1, "auto"):
+        Y = apply_whitening(X, learn_whitening(X, q, p, shrinkage=shrink, dim=16))
+        for places in (pairs_places, other_places):
+            assert recall1_of(Y, pid, 40, places) >= recall1_of(X, pid, 40, places)
+        assert recall1(Y, pid, 40) >= recall1(X, pid, 40) + 0.2  # and it helps: not a no-op
     # identical pairs (S_w = 0) fall back to plain PCA, no division by zero
     w0 = learn_whitening(X, q, q)
     assert np.all(np.isfinite(w0["proj"]))

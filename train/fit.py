@@ -305,7 +305,7 @@ class Trainer:
                 continue
             qd = apply_whitening(q.descriptors, w) if w is not None else q.descriptors
             dd = apply_whitening(d.descriptors, w) if w is not None else d.descriptors
-            ranks = d.index[np.argsort(-(qd @ dd.T), axis=1, kind="stable")[:, :5]]
+            ranks = d.index[np.argsort(-(qd @ dd.T), axis=1, kind="stable")]
             r = recall_at_k(ranks, [gt[i] for i in q.index], (1, 5))
             out.update({f"{tag}{k}": v for k, v in r.items() if k != "n"})
             out["n"] = r["n"]
@@ -480,11 +480,12 @@ class Trainer:
 
 
 def best_epoch(history: Sequence[dict[str, Any]]) -> tuple[int, dict[str, float]] | None:
-    """``(epoch, validation)`` of the best validation (R@1, then R@5; the earlier on ties), or None."""
+    """``(epoch, validation)`` of the best validation: R@1, then R@5, then the mean reciprocal
+    rank (ties in R@k are common on small validation sets); the earlier epoch on full ties."""
     scored = [(h["epoch"], h["val"]) for h in history if h.get("val")]
     if not scored:
         return None
-    return max(scored, key=lambda ev: (ev[1]["R@1"], ev[1]["R@5"], -ev[0]))
+    return max(scored, key=lambda ev: (ev[1]["R@1"], ev[1]["R@5"], ev[1].get("MRR", 0.0), -ev[0]))
 
 
 def _fmt(rec: dict[str, Any]) -> str:
@@ -495,7 +496,8 @@ def _fmt(rec: dict[str, Any]) -> str:
         parts.append(f"{rec['tuples']} tuples")
     if rec.get("val"):
         v = rec["val"]
-        parts.append(f"val R@1 {v['R@1']:.3f} R@5 {v['R@5']:.3f} ({int(v['n'])} queries)")
+        parts.append(f"val R@1 {v['R@1']:.3f} R@5 {v['R@5']:.3f} MRR {v.get('MRR', float('nan')):.3f}")
+        parts.append(f"({int(v['n'])} queries)")
         if "raw R@1" in v:
             parts.append(f"unwhitened R@1 {v['raw R@1']:.3f}")
     if "seconds" in rec:

@@ -494,10 +494,19 @@ def retrieval_ground_truth(
 
 
 def recall_at_k(ranks: np.ndarray, ground_truth: Sequence[np.ndarray], ks: Sequence[int] = (1, 5)) -> dict:
-    """Recall@k over queries that have any ground truth; ``ranks`` (Q, >=max k) database indices."""
+    """Recall@k over queries that have any ground truth; ``ranks`` (Q, >=max k) database indices.
+
+    ``MRR`` is the mean reciprocal rank of the first correct match within ``ranks`` (0 when
+    none is there): a finer signal than R@1 on a small validation set, where R@1 often ties.
+    """
     keep = [i for i, g in enumerate(ground_truth) if len(g)]
     out: dict[str, float] = {"n": float(len(keep))}
     for k in ks:
         hits = [bool(np.isin(ranks[i, :k], ground_truth[i]).any()) for i in keep]
         out[f"R@{k}"] = float(np.mean(hits)) if hits else float("nan")
+    rr = []
+    for i in keep:
+        where = np.flatnonzero(np.isin(ranks[i], ground_truth[i]))
+        rr.append(1.0 / (where[0] + 1) if len(where) else 0.0)
+    out["MRR"] = float(np.mean(rr)) if rr else float("nan")
     return out
