@@ -133,7 +133,7 @@ class BinTable:
 
     def describe(self) -> str:
         parts = [f"{b} = {' + '.join(cs)}" for b, cs in self.bins]
-        return "known bins: " + "; ".join(parts)
+        return f"known conditions: {', '.join(self.conditions)}; known bins: " + "; ".join(parts)
 
     # -- (de)serialisation -----------------------------------------------------------------
     def to_dict(self) -> dict[str, list[str]]:

@@ -43,6 +43,7 @@ from .manifest import Manifest, load_manifest, manifest_sha256
 from .outputs import Input, Output, check_outputs
 from .pose import Pose
 from .prefetch import prefetch_images
+from .progress import progress_bar
 from .records import Dataset, ImageRecord
 
 INDEX_FORMAT = "nightloc-index"
@@ -86,9 +87,12 @@ def folder_dataset(root: str | os.PathLike, condition: str) -> Dataset:
 
 
 def load_database(
-    dataset: str | os.PathLike | Dataset | Sequence[ImageRecord], condition: str | None = None
+    dataset: str | os.PathLike | Dataset | Sequence[ImageRecord],
+    condition: str | None = None,
+    missing: str = "error",
 ) -> tuple[str, list[ImageRecord]]:
-    """(dataset label, database records); ``condition`` overrides every record's condition."""
+    """(dataset label, database records); ``condition`` overrides every record's condition;
+    ``missing="skip"`` leaves out images that a dataset's lists name but that do not exist."""
     if isinstance(dataset, Dataset):
         label, recs = str(dataset.root), list(dataset.database)
     elif isinstance(dataset, (str, os.PathLike)):
@@ -101,7 +105,7 @@ def load_database(
         except ImportError:
             open_dataset = None
         if open_dataset is not None:
-            ds = open_dataset(path)
+            ds = open_dataset(path, missing=missing)
         elif path.is_dir():
             ds = folder_dataset(path, condition or "")
         else:
@@ -183,6 +187,12 @@ class BuildSummary:
         )
 
 
+def default_shard_size(n: int) -> int:
+    """Images per resumable shard: about a tenth of the database, 16..256, so that an
+    interrupted build of even a small database keeps most of its work."""
+    return max(16, min(256, -(-n // 10)))
+
+
 def work_dir_of(out_dir: str | os.PathLike) -> Path:
     """Where the shards of an unfinished build of ``out_dir`` live."""
     out_dir = Path(out_dir)
@@ -262,15 +272,19 @@ def build_index(
     M: int = 16,
     ef_construction: int = 200,
     ef: int | None = None,
-    shard_size: int = 256,
+    shard_size: int | None = None,
     strict: bool = False,
     overwrite: bool = False,
     restart: bool = False,
     progress: bool = False,
     seed: int = 0,
     describer: Describer | None = None,
+    missing: str = "error",
 ) -> BuildSummary:
-    """Describe every database image with its condition's bin and write ``out_dir``."""
+    """Describe every database image with its condition's bin and write ``out_dir``.
+
+    ``shard_size`` images per resumable shard (None: :func:`default_shard_size`).
+    """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
     check_outputs(
@@ -278,10 +292,16 @@ def build_index(
         _build_inputs(describer.model_dir if describer else model_dir, dataset),
         overwrite,
     )
-    if shard_size < 1 or M < 2 or ef_construction < 1 or (ef is not None and ef < 1):
+    if (
+        (shard_size is not None and shard_size < 1)
+        or M < 2
+        or ef_construction < 1
+        or (ef is not None and ef < 1)
+    ):
         raise ValueError("shard_size, ef_construction and ef must be >= 1 and M >= 2")
     describer = describer or Describer(model_dir, precision=precision, threads=threads)
-    label, recs = load_database(dataset, condition)
+    label, recs = load_database(dataset, condition, missing)
+    shard_size = shard_size or default_shard_size(len(recs))
     # every condition must map to a bin before any work
     bins = []
     for r in recs:
@@ -297,14 +317,7 @@ def build_index(
     n_shards = (len(recs) + shard_size - 1) // shard_size
     shards: list[dict[str, np.ndarray]] = []
     resumed = 0
-    bar = (
-        click.progressbar(length=len(recs), label="describing database", file=sys.stderr)
-        if progress
-        else None
-    )
-    try:
-        if bar is not None:
-            bar.__enter__()
+    with progress_bar(len(recs), "describing database", progress) as bar:
         for s in range(n_shards):
             path = work / f"shard_{s:05d}.npz"
             lo, hi = s * shard_size, min(len(recs), (s + 1) * shard_size)
@@ -323,11 +336,7 @@ def build_index(
                     "err_msg": done["err_msg"],
                 }
             )
-            if bar is not None:
-                bar.update(hi - lo)
-    finally:
-        if bar is not None:
-            bar.__exit__(None, None, None)
+            bar.update(hi - lo)
 
     skipped = [
         (str(recs[int(i)].path), str(m))
@@ -339,6 +348,12 @@ def build_index(
         shutil.rmtree(work, ignore_errors=True)  # nothing worth resuming
         raise NightlocError(f"{label}: no database image could be described ({len(skipped)} failed)")
     ef = ef or default_ef(len(ok))
+    say = (lambda msg: click.echo(msg, err=True)) if progress else (lambda msg: None)
+    t_hnsw = time.perf_counter()
+    say(
+        f"building the HNSW index: {len(ok)} descriptors of dim {dim}, M={M}, "
+        f"ef_construction={ef_construction}"
+    )
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         index = hnswlib.Index(space="ip", dim=dim)
         index.init_index(max_elements=len(ok), ef_construction=ef_construction, M=M, random_seed=seed)
@@ -350,6 +365,7 @@ def build_index(
                 index.add_items(s["desc"].astype(np.float32), np.arange(pos, pos + n))
             pos += n
         index.save_index(str(tmp / HNSW_NAME))
+        say(f"HNSW index built in {time.perf_counter() - t_hnsw:.1f} s")
         with atomic_open(tmp / RECORDS_NAME, "w", encoding="utf-8") as f:
             for i in ok:
                 f.write(json.dumps(record_to_json(recs[i])) + "\n")
@@ -634,12 +650,22 @@ def load_index(
     default=None,
     help=f"search ef, stored in index.json [default: by size, {_default_ef_text()}]",
 )
-@click.option("--shard-size", type=int, default=256, show_default=True, help="images per resumable shard")
+@click.option(
+    "--shard-size",
+    type=click.IntRange(1, None),
+    default=None,
+    help="images per resumable shard [default: a tenth of the database, 16..256]",
+)
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
 @click.option(
     "--overwrite", is_flag=True, help="replace an existing INDEX_DIR (once the new one is complete)"
 )
 @click.option("--restart", is_flag=True, help="discard shards left by an interrupted build")
+@click.option(
+    "--skip-missing",
+    is_flag=True,
+    help="leave out images that the dataset's lists name but that do not exist",
+)
 @click.option("-q", "--quiet", is_flag=True, help="no progress bar")
 @friendly_errors
 def cli(
@@ -652,10 +678,11 @@ def cli(
     M: int,
     ef_construction: int,
     ef: int | None,
-    shard_size: int,
+    shard_size: int | None,
     strict: bool,
     overwrite: bool,
     restart: bool,
+    skip_missing: bool,
     quiet: bool,
 ) -> None:
     """Describe the database of DATASET with MODEL and write an HNSW index to INDEX_DIR.
@@ -683,9 +710,19 @@ def cli(
             overwrite=overwrite,
             restart=restart,
             progress=not quiet,
+            missing="skip" if skip_missing else "error",
         )
     except ImageError as e:
         raise ImageError(f"{e} (--strict; finished shards are kept in {work_dir_of(out_dir)})") from None
+    except KeyboardInterrupt:
+        work = work_dir_of(out_dir)
+        kept = len(list(work.glob("shard_*.npz"))) if work.is_dir() else 0
+        click.echo(
+            f"interrupted: {kept} finished shard(s) kept in {work}; run the same command again to resume "
+            "(--restart discards them)",
+            err=True,
+        )
+        sys.exit(130)
     for path, err in s.skipped:
         click.echo(f"skipped {path}: {err.removeprefix(path + ': ')}", err=True)
     click.echo(s.line())

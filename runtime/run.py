@@ -31,6 +31,7 @@ from .io_utils import atomic_open
 from .outputs import Input, Output, check_outputs
 from .pose import Pose, average_poses
 from .prefetch import prefetch_images
+from .progress import progress_bar
 from .results import submission_name, write_results
 
 STAGES = ("decode", "describe", "search", "pose")
@@ -422,7 +423,6 @@ def run_queries(
     t0 = time.perf_counter()
     keep, keep_conds, bad = _split_names(items, conditions)
     poses: list[tuple[str, Pose]] = []
-    bar = click.progressbar(length=len(keep), label="localizing", file=sys.stderr) if progress else None
     with atomic_open(jsonl, "w", encoding="utf-8") as fj:
         for it, why in bad:
             if strict:
@@ -431,12 +431,9 @@ def run_queries(
             summary.reported.add(str(it.path))
             if log is not None:
                 log(f"skipped {it.path}: {why}")
-        if bar is not None:
-            bar.__enter__()
-        try:
+        with progress_bar(len(keep), "localizing", progress) as bar:
             for it, loc, err in localizer.localize_paths(keep, keep_conds, queue_size):
-                if bar is not None:
-                    bar.update(1)
+                bar.update(1)
                 if err is not None:
                     if strict:
                         raise ImageError(f"{err} (--strict)")
@@ -444,9 +441,6 @@ def run_queries(
                     continue
                 assert loc is not None
                 _record(summary, fj, it, loc, poses)
-        finally:
-            if bar is not None:
-                bar.__exit__(None, None, None)
         write_results(out, poses)
     summary.seconds = time.perf_counter() - t0
     return summary

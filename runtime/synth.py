@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import json
 import os
-import sys
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -54,6 +53,7 @@ from .conditions import DAY_CONDITIONS, NIGHT_CONDITIONS, REFERENCE_CONDITION
 from .io_utils import atomic_dir, write_json_atomic, write_text_atomic
 from .outputs import Output, check_outputs
 from .pose import Pose
+from .progress import progress_bar
 from .readers.nvm import write_nvm
 
 CAMERAS = ("left", "rear", "right")
@@ -780,7 +780,12 @@ def _write(
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("out_dir", type=click.Path(file_okay=False))
 @click.option("--seed", default=0, show_default=True, help="random seed (same seed, same files)")
-@click.option("--image-size", type=int, default=None, help="image side in pixels [default: 160, quick: 96]")
+@click.option(
+    "--image-size",
+    type=click.IntRange(32, 2048),
+    default=None,
+    help="image side in pixels, 32..2048 [default: 160, quick: 96]",
+)
 @click.option("--quick", is_flag=True, help="a tiny world for unit tests")
 @click.option("--overwrite", is_flag=True, help="replace OUT_DIR if it exists")
 @friendly_errors
@@ -791,7 +796,7 @@ def cli(out_dir: str, seed: int, image_size: int | None, quick: bool, overwrite:
     if image_size is not None:
         cfg.image_size = image_size
     n = (cfg.n_reference + cfg.n_queries * len(cfg.conditions)) * len(CAMERAS)
-    with click.progressbar(length=n, label="rendering", file=sys.stderr) as bar:
+    with progress_bar(n, "rendering") as bar:
         synthesize(out_dir, config=cfg, overwrite=overwrite, progress=bar.update)
     info = json.loads((Path(out_dir) / "synth.json").read_text())
     click.echo(

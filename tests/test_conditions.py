@@ -38,6 +38,9 @@ def test_unknown_condition_lists_the_known_bins():
     with pytest.raises(UnknownConditionError) as e:
         BinTable.paper().bin_of("fog")
     assert "'fog'" in str(e.value) and "night = night + night-rain" in str(e.value)
+    # condition names and bins are listed apart
+    assert "known conditions: dawn, snow, sun, night, night-rain, overcast-summer" in str(e.value)
+    assert "; known bins: dawn = dawn; snow = snow" in str(e.value)
     with pytest.raises(UnknownConditionError):
         BinTable.paper().members("nope")
 

@@ -162,7 +162,8 @@ def small_config(world, out, epochs: int) -> TrainConfig:
 
 def test_resume_continues_exactly(world, tmp_path):
     straight = fit(small_config(world, tmp_path / "a", 2), show_progress=False)
-    fit(small_config(world, tmp_path / "b", 1), show_progress=False)
+    fit(small_config(world, tmp_path / "b0", 1), show_progress=False)
+    (tmp_path / "b0").rename(tmp_path / "b")  # a moved run folder is still the run
     resumed = fit(small_config(world, tmp_path / "b", 2), resume=True, show_progress=False)
     a = torch.load(straight, weights_only=True)["state_dict"]
     b = torch.load(resumed, weights_only=True)["state_dict"]

@@ -342,3 +342,54 @@ def test_plain_folder_without_condition_says_it_is_the_reference(world, tmp_path
     assert "a plain folder without it is taken as overcast-reference" in " ".join(
         CliRunner().invoke(cli, ["-h"]).output.split()
     )
+
+
+def test_default_shard_size_keeps_work_of_a_small_interrupted_build(world, tmp_path, monkeypatch):
+    assert [index_mod.default_shard_size(n) for n in (5, 24, 1000, 10**6)] == [16, 16, 100, 256]
+    out = tmp_path / "idx"
+    calls = {"n": 0}
+    real = Describer.describe_bin
+
+    def interrupted(self, img, b):
+        calls["n"] += 1
+        if calls["n"] == 20:  # in the second shard of 16
+            raise KeyboardInterrupt
+        return real(self, img, b)
+
+    monkeypatch.setattr(Describer, "describe_bin", interrupted)
+    r = CliRunner().invoke(
+        cli, ["--model", str(world["model"]), "--db", str(world["db"]), "-o", str(out), "-q"]
+    )
+    # the 24-image build kept its first shard, and says how to resume
+    assert r.exit_code == 130
+    assert "interrupted: 1 finished shard(s) kept in" in r.output and "run the same command again" in r.output
+    assert sorted(p.name for p in work_dir_of(out).iterdir()) == ["plan.json", "shard_00000.npz"]
+    monkeypatch.setattr(Describer, "describe_bin", real)
+    s = build_index(world["model"], world["db"], out, threads=1)
+    assert s.resumed_shards == 1 and s.indexed == N
+
+
+def test_progress_lines_without_a_terminal(world, tmp_path):
+    """In a log (no terminal) the build prints progress lines and the HNSW start and end."""
+    r = CliRunner().invoke(
+        cli, ["--model", str(world["model"]), "--db", str(world["db"]), "-o", str(tmp_path / "i")]
+    )
+    assert r.exit_code == 0, r.output
+    lines = r.output.splitlines()
+    assert f"describing database: 0/{N} ..." in lines
+    assert any(ln.startswith(f"describing database: {N}/{N} (100 %) done in") for ln in lines)
+    assert any("describing database: 16/24 (67 %) after" in ln for ln in lines)  # after the first shard
+    assert any(ln.startswith(f"building the HNSW index: {N} descriptors") for ln in lines)
+    assert any(ln.startswith("HNSW index built in") for ln in lines)
+
+
+def test_skip_missing_images_named_by_poses_csv(world, tmp_path):
+    db = tmp_path / "db"
+    shutil.copytree(world["db"], db)
+    (db / "db" / "003.png").unlink()
+    args = ["--model", str(world["model"]), "--db", str(db), "-q"]
+    r = CliRunner().invoke(cli, [*args, "-o", str(tmp_path / "a")])
+    assert r.exit_code == 2 and "003.png not found" in r.output and "--skip-missing" in r.output
+    r = CliRunner().invoke(cli, [*args, "-o", str(tmp_path / "b"), "--skip-missing"])
+    assert r.exit_code == 0, r.output
+    assert f"indexed {N - 1} images" in r.output

@@ -318,7 +318,7 @@ def test_missing_images_error_or_skip(root):
     (root / "images" / "overcast-reference" / "left" / f"{REF_TS[1]}.jpg").unlink()
     with pytest.raises(FormatError) as e:
         open_dataset(root)
-    assert "1 more missing" in str(e.value) and "missing='skip'" in str(e.value)
+    assert "1 more missing" in str(e.value) and "--skip-missing" in str(e.value)
     ds = open_dataset(root, missing="skip")
     assert len(ds.database) == 8 and f"{cond}/rear/{tss[0]}.jpg" not in ds.by_name()
 

@@ -169,5 +169,6 @@ def test_cli(tmp_path):
     assert cv2.imread(str(next(out.glob("images/night/rear/*.jpg")))).shape[0] == 64
     r = CliRunner().invoke(cli, [str(out), "--quick"])
     assert r.exit_code == 2 and "already exists" in r.output
-    r = CliRunner().invoke(cli, [str(tmp_path / "x"), "--image-size", "8"])
-    assert r.exit_code == 2 and "too small" in r.output and not (tmp_path / "x").exists()
+    for size in ("8", "4096"):  # bounded both ways
+        r = CliRunner().invoke(cli, [str(tmp_path / "x"), "--image-size", size])
+        assert r.exit_code == 2 and "32<=x<=2048" in r.output and not (tmp_path / "x").exists()

@@ -44,6 +44,8 @@ class DataConfig:
     path: str = ""
     #: reader kind ("auto", "robotcar", "nordland", ...), passed to open_dataset
     kind: str = "auto"
+    #: images that the dataset's lists name but that do not exist: "error" or "skip" (left out)
+    missing: str = "error"
     #: fraction of the places held out for validation (0 = no validation)
     val_fraction: float = 0.0
     #: "tail": the last places in route / file order are held out (disjoint segments);
@@ -237,6 +239,7 @@ class TrainConfig:
         checks = [
             (0.0 <= self.data.val_fraction < 1.0, "data.val_fraction must be in [0, 1)"),
             (self.data.val_split in ("tail", "random"), "data.val_split must be 'tail' or 'random'"),
+            (self.data.missing in ("error", "skip"), "data.missing must be 'error' or 'skip'"),
             (0 <= self.model.n_specific <= 4, "model.n_specific must be 0..4"),
             (self.model.max_side >= 16, "model.max_side must be >= 16"),
             (self.test.max_side >= 16, "test.max_side must be >= 16"),

@@ -10,9 +10,8 @@ and one from the exported ONNX runtime see identical inputs.
 from __future__ import annotations
 
 import contextlib
-import sys
 from collections import OrderedDict, defaultdict
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 
 import click
@@ -22,6 +21,7 @@ import torch
 from nightloc.runtime.errors import ImageError
 from nightloc.runtime.images import read_image
 from nightloc.runtime.preprocess import power_mean, resize_max_side, scale_sides, to_input
+from nightloc.runtime.progress import progress_bar
 from nightloc.runtime.records import ImageRecord
 
 from .whitening import apply_whitening
@@ -108,19 +108,9 @@ def forward_images(
     return out
 
 
-@contextlib.contextmanager
-def progress(length: int, label: str, show: bool = True) -> Iterator:
-    """A click progress bar on stderr (a no-op updater when ``show`` is False)."""
-    if not show:
-        yield _NoBar()
-        return
-    with click.progressbar(length=length, label=label, file=sys.stderr) as bar:
-        yield bar
-
-
-class _NoBar:
-    def update(self, n: int) -> None:
-        pass
+def progress(length: int, label: str, show: bool = True) -> contextlib.AbstractContextManager:
+    """A progress bar on stderr, lines when it is not a terminal (a no-op when ``show`` is False)."""
+    return progress_bar(length, label, show)
 
 
 def extract_descriptors(

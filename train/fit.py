@@ -64,6 +64,7 @@ RESUMABLE = {
     "optim.eval_batch",
     "data.path",
     "data.cache_mib",
+    "output.dir",
     "optim.patience",
 }
 
@@ -531,7 +532,7 @@ def fit(
     if dataset is None:
         if not config.data.path:
             raise NightlocError("no dataset: set [data] path in the config or pass --data")
-        dataset = open_dataset(config.data.path, kind=config.data.kind)
+        dataset = open_dataset(config.data.path, kind=config.data.kind, missing=config.data.missing)
     tr = Trainer(config, dataset, out_dir, log, show_progress)  # bad bins, data or weights: nothing written
     out_dir.mkdir(parents=True, exist_ok=True)
     log(f"{tr.miner.summary()}; device {tr.device}; bins {', '.join(tr.bins.names)}")

@@ -145,7 +145,10 @@ def _from_csv(root: Path, path: Path, db_condition: str, bins: BinTable | None, 
             if not img.is_file():
                 if missing == "error":
                     raise FormatError(
-                        path, f"image {img} not found (pass missing='skip' to leave it out)", lineno
+                        path,
+                        f"image {img} not found ("
+                        f"nightloc-index --skip-missing or [data] missing = 'skip' leaves such images out)",
+                        lineno,
                     )
                 skipped += 1
                 continue

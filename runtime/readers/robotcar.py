@@ -301,7 +301,10 @@ class _Missing:
         more = f" ({len(self.items) - 1} more missing)" if len(self.items) > 1 else ""
         if self.mode == "error":
             raise FormatError(
-                path, f"image {name} not found under images/{more}; pass missing='skip' to leave it out", line
+                path,
+                f"image {name} not found under images/{more}; "
+                f"nightloc-index --skip-missing or [data] missing = 'skip' leaves such images out",
+                line,
             )
         log.warning("%s:%s: image %s not found under images/%s; skipped", path, line, name, more)
 
