@@ -43,7 +43,8 @@ def main(model_dir: str, index_dir: str, image: str, condition: str, precision: 
     loc.localize(image, condition)
     after = rss_bytes()
     sess = loc.describer.sessions
-    files = [sess.file_of(b) for b in sess.loaded]
+    br = loc.describer.manifest.branches
+    files = {Path(model_dir) / n for b in sess.loaded for n in br[b].files(sess.precision)}
     out = {
         "rss_baseline_bytes": base,
         "rss_after_init_bytes": loaded_init,

@@ -115,10 +115,10 @@ def with_scales(src: str | os.PathLike, dst: str | os.PathLike, scales: list[flo
 
 
 def dir_bytes(model_dir: str | os.PathLike, precision: str = "fp32") -> int:
-    """Bytes of the ONNX graphs of a model directory at one precision."""
+    """Bytes of the ONNX graphs of a model directory at one precision, with their weights files."""
     m = load_manifest(model_dir, verify=False)
-    names = [b.int8_file if precision == "int8" else b.file for b in m.branches.values()]
-    return sum((Path(model_dir) / str(n)).stat().st_size for n in set(names) if n)
+    names = {n for b in m.branches.values() for n in b.files(precision)}
+    return sum((Path(model_dir) / n).stat().st_size for n in names)
 
 
 def graph_sha(model_dir: str | os.PathLike, bin_name: str) -> str:

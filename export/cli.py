@@ -38,6 +38,11 @@ from nightloc.runtime.cli_common import friendly_errors, scales_option
     callback=scales_option,
     help="multi-scale factors such as 1,0.7071,0.5 (default: the checkpoint's test recipe)",
 )
+@click.option(
+    "--self-contained",
+    is_flag=True,
+    help="keep every graph's weights inside it (N_c full copies) instead of storing shared blocks once",
+)
 @click.option("--opset", type=click.IntRange(13, 21), default=17, show_default=True, help="ONNX opset")
 @click.option("--overwrite", is_flag=True, help="replace OUTPUT once the new one is complete")
 @friendly_errors
@@ -48,6 +53,7 @@ def main(
     calibration: Path | None,
     max_side: int | None,
     scales: list[float] | None,
+    self_contained: bool,
     opset: int,
     overwrite: bool,
 ) -> None:
@@ -67,6 +73,7 @@ def main(
         progress=lambda msg: click.echo(msg, err=True),
         max_side=max_side,
         scales=scales,
+        self_contained=self_contained,
     )
     summary = f"wrote {out_dir}: {len(m.branches)} graphs ({', '.join(m.branches)}), "
     summary += f"{m.arch} N_S={m.n_specific}, "
@@ -75,6 +82,8 @@ def main(
     if int8:
         cos = ", ".join(f"{b} {br.int8_cosine:.4f}" for b, br in m.branches.items())
         summary += f"; int8 cosine to fp32 on {m.extra['int8']['cosine_on']}: {cos}"
+    size = sum(p.stat().st_size for p in out_dir.iterdir() if p.is_file())
+    summary += f"; {size / 1e6:.1f} MB on disk"
     click.echo(summary)
 
 

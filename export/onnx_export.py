@@ -30,6 +30,8 @@ from nightloc.train.checkpoint import load_checkpoint, nightloc_version
 from nightloc.train.functional import l2n
 from nightloc.train.model import ConditionExpertNet
 
+from .external import SHARED_DATA, SHARED_INT8_DATA, share_weights
+
 DEFAULT_OPSET = 17
 WHITENING_FILE = "whitening.npz"
 INPUT_NAME = "image"
@@ -138,6 +140,30 @@ def _preprocessing(model: ConditionExpertNet) -> dict[str, Any]:
     }
 
 
+def _store_weights(
+    folder: Path, branches: dict[str, BranchFile], self_contained: bool, say: Progress
+) -> dict[str, str]:
+    """Move the graphs' weights to shared external data (unless ``self_contained``); hash every
+    file into ``branches``; return ``{data file: sha256}``."""
+    if not self_contained:
+        fp32 = share_weights(folder, [br.file for br in branches.values()], SHARED_DATA)
+        int8 = {}
+        if all(br.int8_file for br in branches.values()):
+            int8 = share_weights(folder, [str(br.int8_file) for br in branches.values()], SHARED_INT8_DATA)
+        for br in branches.values():
+            br.data = fp32[br.file]
+            br.int8_data = int8.get(str(br.int8_file), [])
+    for br in branches.values():
+        br.sha256 = sha256_file(folder / br.file)
+        if br.int8_file:
+            br.int8_sha256 = sha256_file(folder / br.int8_file)
+    names = sorted({n for br in branches.values() for n in (*br.data, *br.int8_data)})
+    if names:
+        sizes = ", ".join(f"{n} {(folder / n).stat().st_size / 1e6:.1f} MB" for n in names)
+        say(f"weights stored once: {sizes}")
+    return {n: sha256_file(folder / n) for n in names}
+
+
 def export_model(
     checkpoint: str | os.PathLike,
     out_dir: str | os.PathLike,
@@ -149,8 +175,13 @@ def export_model(
     max_calibration: int = 64,
     max_side: int | None = None,
     scales: list[float] | None = None,
+    self_contained: bool = False,
 ) -> Manifest:
     """Write ``out_dir`` (atomically): ``<bin>.onnx`` per bin, ``whitening.npz``, ``manifest.json``.
+
+    The weights of the graphs are stored once (:mod:`.external`): tensors every branch shares in
+    ``_shared.onnx.data``, each bin's own in ``<bin>.onnx.data``; ``self_contained`` keeps the
+    weights inside every graph instead (N_c full copies).
 
     With ``int8`` also ``<bin>.int8.onnx`` (static QDQ, calibrated on images of ``calibration``),
     and the manifest records each bin's mean cosine to fp32 on held-out calibration images.
@@ -177,9 +208,11 @@ def export_model(
     scales = [float(s) for s in (scales if scales is not None else cfg.get("scales", [1.0]))]
     calib = None
     if int8:
-        from .quantize import load_calibration
+        from .quantize import calibration_sets
 
-        calib = load_calibration(calibration, max_side, scales, limit=max_calibration, progress=say)
+        calib, calib_sources = calibration_sets(
+            calibration, model.bins, max_side, scales, limit=max_calibration, progress=say
+        )
 
     check_x = np.random.default_rng(0).random((2, 3, 80, 112), dtype=np.float32)
     branches: dict[str, BranchFile] = {}
@@ -196,11 +229,7 @@ def export_model(
                 say(f"exporting {fname}")
                 export_graph(graph, tmp / fname, opset)
                 first = tmp / fname
-            checks[b] = parity(graph, session(tmp / fname), check_x)
-            if checks[b]["min_cosine"] < 0.9999:
-                cos = checks[b]["min_cosine"]
-                raise NightlocError(f"{fname}: onnxruntime disagrees with torch (cosine {cos:.6f})")
-            branches[b] = BranchFile(file=fname, sha256=sha256_file(tmp / fname))
+            branches[b] = BranchFile(file=fname, sha256="")
         whitening_entry = None
         if white is not None:
             arrays = {k: white[k].astype(np.float32) for k in ("mean", "proj")}
@@ -224,29 +253,46 @@ def export_model(
         if calib is not None:
             from .quantize import QUANTIZED_OPS, quantize_branch
 
+            first_set = calib[names[0]]
             extra["int8"] = {
                 "calibration": str(calibration),
-                "calibration_inputs": len(calib.calibrate),
-                "held_out_images": len(calib.held_out),
-                "cosine_on": calib.cosine_on,
-                "skipped": calib.skipped,
+                "calibration_per_bin": {
+                    b: {
+                        "images": calib_sources[b],
+                        "calibration_inputs": len(calib[b].calibrate),
+                        "held_out_images": len(calib[b].held_out),
+                    }
+                    for b in names
+                },
+                "calibration_inputs": len(first_set.calibrate),
+                "held_out_images": len(first_set.held_out),
+                "cosine_on": first_set.cosine_on,
+                "skipped": sorted({e for c in calib.values() for e in c.skipped}),
                 "quantized_ops": list(QUANTIZED_OPS),
                 "format": "QDQ (static, per-channel weights)",
             }
-            done: dict[str, tuple[str, str, float]] = {}
+            done: dict[tuple[str, int], tuple[str, float]] = {}
             for b in names:
                 int8_name = f"{b}.int8.onnx"
-                say(f"quantising {int8_name}")
-                key = branches[b].sha256
-                if key in done:  # identical fp32 graph (N_S=0): identical int8 graph
+                say(f"quantising {int8_name} ({calib_sources[b]})")
+                key = (sha256_file(tmp / branches[b].file), id(calib[b]))
+                if key in done:  # identical fp32 graph and calibration (N_S=0, flat folder)
                     shutil.copyfile(tmp / done[key][0], tmp / int8_name)
-                    cos = done[key][2]
+                    cos = done[key][1]
                 else:
-                    cos = quantize_branch(tmp / branches[b].file, tmp / int8_name, calib)
-                    done[key] = (int8_name, "", cos)
+                    cos = quantize_branch(tmp / branches[b].file, tmp / int8_name, calib[b])
+                    done[key] = (int8_name, cos)
                 branches[b].int8_file = int8_name
-                branches[b].int8_sha256 = sha256_file(tmp / int8_name)
                 branches[b].int8_cosine = cos
+        data_files = _store_weights(tmp, branches, self_contained, say)
+        for b in names:  # the graphs as written: torch vs onnxruntime on a random batch
+            graph = DescriptorGraph(model.branch(b), white).eval()
+            checks[b] = parity(graph, session(tmp / branches[b].file), check_x)
+            if checks[b]["min_cosine"] < 0.9999:
+                cos = checks[b]["min_cosine"]
+                raise NightlocError(
+                    f"{branches[b].file}: onnxruntime disagrees with torch (cosine {cos:.6f})"
+                )
         out_dim = int(white["proj"].shape[0]) if white is not None else model.out_dim
         manifest = Manifest(
             arch=model.arch,
@@ -264,6 +310,7 @@ def export_model(
             opset=opset,
             nightloc_version=nightloc_version(),
             multiscale="runs",
+            data_files=data_files,
             extra=extra,
         )
         write_json_atomic(tmp / MANIFEST_NAME, manifest.to_dict())

@@ -17,10 +17,17 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-from onnxruntime.quantization import CalibrationDataReader, QuantFormat, QuantType, quantize_static
+from onnxruntime.quantization import (
+    CalibrationDataReader,
+    CalibrationMethod,
+    QuantFormat,
+    QuantType,
+    quantize_static,
+)
 
+from nightloc.runtime.conditions import BinTable
 from nightloc.runtime.errors import ImageError, NightlocError
-from nightloc.runtime.images import list_images, read_image
+from nightloc.runtime.images import IMAGE_SUFFIXES, list_images, read_image
 from nightloc.runtime.preprocess import resize_max_side, scale_sides, to_input
 
 HOLD_OUT_EVERY = 5
@@ -28,6 +35,52 @@ HOLD_OUT_EVERY = 5
 #: alone (pre-activation ranges) gave cosine 0.89 instead of 0.993 on EfficientNet-Lite0 (SPED, 128 px).
 #: GeM, L2 and the whitening MatMul stay in float.
 QUANTIZED_OPS = ("Conv", "Clip", "Relu")
+
+
+@dataclass(frozen=True)
+class QuantRecipe:
+    """How a graph is quantised: the activation range estimator and the Conv layers kept in fp32."""
+
+    #: ``minmax`` | ``entropy`` | ``percentile`` (onnxruntime.quantization CalibrationMethod)
+    method: str = "minmax"
+    #: the percentile of ``percentile`` calibration
+    percentile: float = 99.999
+    #: the first Conv layers (the stem) kept in float
+    fp32_first: int = 0
+    #: the last Conv layers (the head before GeM) kept in float
+    fp32_last: int = 0
+    #: depthwise Conv layers (group == channels) kept in float
+    fp32_depthwise: bool = False
+
+    def name(self) -> str:
+        parts = [self.method + (f"{self.percentile:g}" if self.method == "percentile" else "")]
+        parts += [f"fp32-first{self.fp32_first}"] if self.fp32_first else []
+        parts += [f"fp32-last{self.fp32_last}"] if self.fp32_last else []
+        parts += ["fp32-depthwise"] if self.fp32_depthwise else []
+        return "+".join(parts)
+
+    def excluded(self, graph_path: str | os.PathLike) -> list[str]:
+        """Names of the Conv nodes of ``graph_path`` this recipe keeps in float."""
+        import onnx
+
+        m = onnx.load(str(graph_path), load_external_data=False)
+        convs = [n for n in m.graph.node if n.op_type == "Conv"]
+        keep = convs[: self.fp32_first] + (convs[-self.fp32_last :] if self.fp32_last else [])
+        if self.fp32_depthwise:
+            dims = {t.name: list(t.dims) for t in m.graph.initializer}
+            for n in convs:
+                group = next((a.i for a in n.attribute if a.name == "group"), 1)
+                w = dims.get(n.input[1])
+                if group > 1 and w is not None and w[1] == 1:
+                    keep.append(n)
+        return sorted({n.name for n in keep})
+
+
+_METHODS = {
+    "minmax": CalibrationMethod.MinMax,
+    "entropy": CalibrationMethod.Entropy,
+    "percentile": CalibrationMethod.Percentile,
+}
 
 
 @dataclass
@@ -52,7 +105,17 @@ def load_calibration(
     folder = Path(folder)
     if not folder.is_dir():
         raise NightlocError(f"{folder}: calibration folder not found")
-    files = list_images(folder)[:limit]
+    return load_files(folder, list_images(folder)[:limit], max_side, scales, progress)
+
+
+def load_files(
+    where: Path,
+    files: list[Path],
+    max_side: int,
+    scales: list[float],
+    progress: Callable[[str], None] | None = None,
+) -> Calibration:
+    """Calibration inputs of ``files`` at every scale (every 5th image held out at scale 1)."""
     calib = Calibration()
     for i, f in enumerate(files):
         try:
@@ -67,11 +130,98 @@ def load_calibration(
             inputs[:1] if i % HOLD_OUT_EVERY == HOLD_OUT_EVERY - 1 else inputs
         )
     if not calib.calibrate:
-        raise NightlocError(f"{folder}: no readable calibration images (need at least 1, ideally 20+)")
+        raise NightlocError(f"{where}: no readable calibration images (need at least 1, ideally 20+)")
     if not calib.held_out:  # too few images to hold any out: check on the calibration set itself
         calib.held_out = calib.calibrate[:1]
         calib.cosine_on = "calibration images (too few images to hold one out)"
     return calib
+
+
+def calibration_sets(
+    path: str | os.PathLike,
+    bins: BinTable,
+    max_side: int,
+    scales: list[float],
+    limit: int = 64,
+    progress: Callable[[str], None] | None = None,
+) -> tuple[dict[str, Calibration], dict[str, str]]:
+    """Per-bin calibration of ``path`` and where each bin's images came from.
+
+    ``path`` is a folder of condition (or bin) subfolders (``night/``, ``overcast-reference/``),
+    a dataset the readers accept (each record's condition names its bin), or a flat folder of
+    images (every bin calibrated on all of them). Up to ``limit`` images per bin; a bin without
+    images of its own conditions is calibrated on all the images (and the source says so).
+    """
+    folder = Path(path)
+    if not folder.is_dir():
+        raise NightlocError(f"{folder}: calibration folder not found")
+    groups = _groups(folder, bins, progress)
+    if groups is None:
+        flat = load_calibration(folder, max_side, scales, limit, progress)
+        return {b: flat for b in bins.names}, {b: "all images (a flat folder)" for b in bins.names}
+    pooled = [f for fs in groups.values() for f in fs]
+    sets, sources = {}, {}
+    for b in bins.names:
+        own = groups.get(b, [])
+        files = own if own else pooled
+        sources[b] = f"{len(own[:limit])} images of its conditions" if own else "all images (none of its conditions)"
+        sets[b] = load_files(folder, _spread(files, limit), max_side, scales, progress)
+    return sets, sources
+
+
+def _spread(files: list[Path], limit: int) -> list[Path]:
+    """At most ``limit`` of ``files``, evenly spaced (not just the first ones)."""
+    if len(files) <= limit:
+        return files
+    return [files[int(i * len(files) / limit)] for i in range(limit)]
+
+
+def _groups(folder: Path, bins: BinTable, progress: Callable[[str], None] | None) -> dict[str, list[Path]] | None:
+    """Images per bin from condition subfolders or a dataset's records; None for a flat folder."""
+    from nightloc.runtime.conditions import UnknownConditionError
+    from nightloc.runtime.readers import detect_kind, open_dataset
+
+    subs = sorted(d for d in folder.iterdir() if d.is_dir() and list_images(d))
+    top = [f for f in folder.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES]
+    known = [d for d in subs if _bin_of(bins, d.name) is not None]
+    if known and not top:
+        unknown = [d for d in subs if d not in known]
+        if unknown:
+            raise NightlocError(
+                f"{unknown[0]}: not a condition or bin of the model (bins: {bins.describe()}); "
+                "name calibration subfolders by condition"
+            )
+        groups: dict[str, list[Path]] = {}
+        for d in known:
+            groups.setdefault(str(_bin_of(bins, d.name)), []).extend(list_images(d))
+        return groups
+    if not subs and not (folder / "poses.csv").is_file():
+        return None
+    try:
+        kind = detect_kind(folder)
+    except NightlocError:
+        return None
+    if kind == "folder" and not (folder / "poses.csv").is_file():
+        return None
+    groups = {}
+    unknown_conditions: set[str] = set()
+    for r in open_dataset(folder, kind).all_records():
+        try:
+            groups.setdefault(bins.bin_of(r.condition), []).append(r.path)
+        except UnknownConditionError:
+            unknown_conditions.add(r.condition)
+    if unknown_conditions and progress:
+        progress(f"calibration: conditions not in the model's bins, not used: {', '.join(sorted(unknown_conditions))}")
+    return groups or None
+
+
+def _bin_of(bins: BinTable, name: str) -> str | None:
+    from nightloc.runtime.conditions import UnknownConditionError
+
+    try:
+        return bins.bin_of(name)
+    except UnknownConditionError:
+        return None
 
 
 class _Reader(CalibrationDataReader):
@@ -82,11 +232,22 @@ class _Reader(CalibrationDataReader):
         return next(self._it, None)
 
 
-def quantize_branch(fp32: str | os.PathLike, out: str | os.PathLike, calib: Calibration) -> float:
+def quantize_branch(
+    fp32: str | os.PathLike, out: str | os.PathLike, calib: Calibration, recipe: QuantRecipe | None = None
+) -> float:
     """Write the static QDQ int8 twin of ``fp32`` at ``out``; return the held-out mean cosine."""
     from .onnx_export import INPUT_NAME, cosine, session
 
     fp32, out = Path(fp32), Path(out)
+    recipe = recipe or QuantRecipe()
+    if recipe.method not in _METHODS:
+        raise NightlocError(
+            f"unknown calibration method {recipe.method!r}; choose one of {', '.join(_METHODS)}"
+        )
+    # not CalibMaxIntermediateOutputs: onnxruntime 1.32 clears the collected outputs every N
+    # inputs without computing their ranges (calibrate.py MinMaxCalibrater.collect_data), so it
+    # silently calibrates on the last inputs only
+    extra: dict = {"CalibPercentile": recipe.percentile} if recipe.method == "percentile" else {}
     with tempfile.TemporaryDirectory(prefix="nightloc-quant-") as td:
         pre = Path(td) / "pre.onnx"
         try:
@@ -106,6 +267,9 @@ def quantize_branch(fp32: str | os.PathLike, out: str | os.PathLike, calib: Cali
                 weight_type=QuantType.QInt8,
                 per_channel=True,
                 op_types_to_quantize=list(QUANTIZED_OPS),
+                nodes_to_exclude=recipe.excluded(pre),
+                calibrate_method=_METHODS[recipe.method],
+                extra_options=extra,
             )
     ref, q = session(fp32), session(out)
     cos = [

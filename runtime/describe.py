@@ -47,11 +47,13 @@ class Describer:
         precision: str = "fp32",
         threads: int | None = None,
         verify: bool = True,
+        share_weights: bool | None = None,
     ) -> None:
+        """``share_weights``: see :class:`BranchSessions` (None = when the model allows it)."""
         self.model_dir = Path(model_dir)
         self.manifest: Manifest = load_manifest(self.model_dir, verify=verify)
         self.manifest_hash: str = manifest_sha256(self.model_dir)
-        self.sessions = BranchSessions(self.model_dir, self.manifest, precision, threads)
+        self.sessions = BranchSessions(self.model_dir, self.manifest, precision, threads, share_weights)
         m = self.manifest
         self.sides: list[int] = scale_sides(m.max_side, list(m.scales))
         self.whitening: dict[str, np.ndarray] | None = None

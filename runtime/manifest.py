@@ -16,8 +16,15 @@ from .errors import FormatError, MismatchError
 from .io_utils import read_json, sha256_file
 
 MANIFEST_NAME = "manifest.json"
+#: the external-data file of the tensors every branch graph shares (a bin name cannot start with
+#: "_", so it never collides with a bin's own ``<bin>.onnx.data``)
+SHARED_DATA = "_shared.onnx.data"
+#: the same for the int8 graphs (their shared weights are quantised per channel, bin-independent)
+SHARED_INT8_DATA = "_shared.int8.onnx.data"
 FORMAT = "nightloc-model"
-FORMAT_VERSION = 1
+#: 2 added external-data weights (``data_files``, ``BranchFile.data``); version 1 still loads
+FORMAT_VERSION = 2
+READABLE_VERSIONS = (1, 2)
 
 
 @dataclass
@@ -30,6 +37,16 @@ class BranchFile:
     int8_sha256: str | None = None
     #: mean cosine of int8 to fp32 descriptors on held-out images, when quantised
     int8_cosine: float | None = None
+    #: ONNX external-data files the fp32 graph reads (shared blocks first); empty = self-contained
+    data: list[str] = field(default_factory=list)
+    #: the same for the int8 graph
+    int8_data: list[str] = field(default_factory=list)
+
+    def files(self, precision: str = "fp32") -> list[str]:
+        """Every file the graph of ``precision`` needs: the graph and its external data."""
+        if precision == "int8":
+            return [str(self.int8_file), *self.int8_data] if self.int8_file else []
+        return [self.file, *self.data]
 
 
 @dataclass
@@ -70,6 +87,8 @@ class Manifest:
     opset: int = 17
     nightloc_version: str = "0.1.0"
     multiscale: str = "runs"
+    #: ``{external-data file: sha256}``: the weights the branch graphs share or own
+    data_files: dict[str, str] = field(default_factory=dict)
     format: str = FORMAT
     format_version: int = FORMAT_VERSION
     extra: dict[str, Any] = field(default_factory=dict)
@@ -106,7 +125,7 @@ def load_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
     raw = read_json(path, "no manifest.json: is this a nightloc-export output?")
     if raw.get("format") != FORMAT:
         raise FormatError(path, f"not a nightloc model manifest (format={raw.get('format')!r})")
-    if raw.get("format_version") != FORMAT_VERSION:
+    if raw.get("format_version") not in READABLE_VERSIONS:
         raise FormatError(path, f"unsupported format_version {raw.get('format_version')!r}")
     try:
         m = Manifest.from_dict(raw)
@@ -119,6 +138,12 @@ def load_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
                 _check_hash(model_dir, br.int8_file, br.int8_sha256 or "", f"bin {b!r} int8")
         if m.whitening:
             _check_hash(model_dir, m.whitening["file"], m.whitening["sha256"], "whitening")
+        for name, sha in m.data_files.items():
+            _check_hash(model_dir, name, sha, "weights")
+    for b, br in m.branches.items():
+        unknown = [n for n in (*br.data, *br.int8_data) if n not in m.data_files]
+        if unknown:
+            raise FormatError(path, f"bin {b!r} reads {', '.join(unknown)}, which data_files does not hash")
     return m
 
 

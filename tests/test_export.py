@@ -17,7 +17,7 @@ from nightloc.export.onnx_export import DescriptorGraph, cosine, export_graph, e
 from nightloc.export.quantize import load_calibration
 from nightloc.runtime.conditions import BinTable
 from nightloc.runtime.describe import Describer
-from nightloc.runtime.errors import MismatchError, NightlocError
+from nightloc.runtime.errors import FormatError, MismatchError, NightlocError
 from nightloc.runtime.images import read_image
 from nightloc.runtime.index import cli as index_cli
 from nightloc.runtime.index import load_index
@@ -109,7 +109,17 @@ def test_export_writes_one_verified_graph_per_bin(tmp_path) -> None:
     out = tmp_path / "model"
     m = export_model(ckpt, out)
     names = sorted(p.name for p in out.iterdir())
-    assert names == ["day.onnx", "manifest.json", "night.onnx", "whitening.npz"]
+    assert names == [
+        "_shared.onnx.data",
+        "day.onnx",
+        "day.onnx.data",
+        "manifest.json",
+        "night.onnx",
+        "night.onnx.data",
+        "whitening.npz",
+    ]
+    assert m.branches["night"].data == ["_shared.onnx.data", "night.onnx.data"]
+    assert set(m.data_files) == {"_shared.onnx.data", "day.onnx.data", "night.onnx.data"}
     loaded = load_manifest(out, verify=True)
     assert loaded == m
     assert m.bins == BINS.to_dict() and m.bin_for("night-rain") == "night" and m.multiscale == "runs"
@@ -134,11 +144,59 @@ def test_export_writes_one_verified_graph_per_bin(tmp_path) -> None:
         got = l2n((power_mean(pooled, m.gem_p) - npz["mean"]) @ npz["proj"].T)
         expected = l2n((power_mean(ref, 2.7) - white["mean"]) @ white["proj"].T)
         assert cosine(got, expected).min() >= 0.99999
-    # a tampered graph is caught by the manifest hashes
+    # a tampered graph or weights file is caught by the manifest hashes, a missing one named
+    with open(out / "_shared.onnx.data", "r+b") as f:
+        f.seek(4096)
+        f.write(b"\1\2\3\4")
+    with pytest.raises(MismatchError, match=r"_shared\.onnx\.data: weights: sha256"):
+        load_manifest(out)
+    (out / "_shared.onnx.data").unlink()
+    with pytest.raises(
+        FormatError, match=r"_shared\.onnx\.data: weights: file named in manifest.json is missing"
+    ):
+        load_manifest(out)
     with open(out / "night.onnx", "ab") as f:
         f.write(b"\0")
     with pytest.raises(MismatchError, match="night.onnx"):
         load_manifest(out)
+
+
+def _tree_bytes(folder) -> dict[str, int]:
+    return {p.name: p.stat().st_size for p in folder.iterdir()}
+
+
+def test_shared_blocks_are_stored_once(tmp_path) -> None:
+    """N_S=1 with distinct specific blocks: one copy of the shared blocks plus each bin's own
+    blocks; N_S=0: the network once whatever N_c; --self-contained: one full network per graph."""
+    ckpt, _, _ = _checkpoint(tmp_path, n_specific=1)
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(tmp_path / "full"), "--self-contained"])
+    assert res.exit_code == 0, res.output
+    export_model(ckpt, tmp_path / "shared")
+    full_b, shared_b = _tree_bytes(tmp_path / "full"), _tree_bytes(tmp_path / "shared")
+    assert sorted(full_b) == ["day.onnx", "manifest.json", "night.onnx", "whitening.npz"]
+    network = full_b["night.onnx"]
+    # own blocks of N_S=1 (the stem + first block) are under 2 % of the network
+    assert 0 < shared_b["night.onnx.data"] < 0.02 * network
+    assert shared_b["_shared.onnx.data"] < network
+    graphs = shared_b["day.onnx"] + shared_b["night.onnx"]
+    assert sum(shared_b.values()) - shared_b["whitening.npz"] < 1.05 * network + graphs
+    assert sum(full_b.values()) > 1.9 * network
+    # both layouts give the same descriptors
+    x = np.random.default_rng(0).random((1, 3, 64, 80), dtype=np.float32)
+    for b in BINS.names:
+        a, c = (
+            session(tmp_path / d / f"{b}.onnx").run(["descriptor"], {"image": x})[0]
+            for d in ("full", "shared")
+        )
+        np.testing.assert_array_equal(a, c)
+    # N_S=0: every graph reads the one shared file
+    (tmp_path / "ns0").mkdir()
+    ckpt0, _, _ = _checkpoint(tmp_path / "ns0", n_specific=0)
+    m0 = export_model(ckpt0, tmp_path / "ns0" / "model")
+    assert [br.data for br in m0.branches.values()] == [["_shared.onnx.data"]] * 2
+    assert list(m0.data_files) == ["_shared.onnx.data"]
+    ns0 = _tree_bytes(tmp_path / "ns0" / "model")
+    assert ns0["_shared.onnx.data"] + ns0["day.onnx"] < 1.02 * network
 
 
 def _calibration_folder(folder, seeds, broken: bool = False):
@@ -350,3 +408,63 @@ def test_deployed_recipe_is_the_checkpoints_unless_overridden(tmp_path) -> None:
     assert m.extra["checkpoint_recipe"] == {"max_side": 160, "scales": [1.0, 0.7071]}
     res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(tmp_path / "bad"), "--scales", "1,x"])
     assert res.exit_code == 2 and "'--scales'" in res.output and not (tmp_path / "bad").exists()
+
+
+def _dark(img: np.ndarray) -> np.ndarray:
+    return (img * 0.15).astype(np.uint8)
+
+
+def test_calibration_sets_by_condition_subfolder_dataset_or_flat(tmp_path) -> None:
+    """Each bin is calibrated on images of its own conditions: condition subfolders, a dataset's
+    records, or (flat folder) all images; a bin with none of its own falls back to all."""
+    from nightloc.export.quantize import calibration_sets
+
+    sub = tmp_path / "sub"
+    for i in range(5):
+        write_rgb(sub / "night" / f"n{i}.png", _dark(_street_like(i)))
+        write_rgb(sub / "sun" / f"s{i}.png", _street_like(10 + i))
+        write_rgb(sub / "overcast-reference" / f"o{i}.png", _street_like(20 + i))
+    sets, sources = calibration_sets(sub, BINS, 64, [1.0, 0.5])
+    assert sources == {"day": "10 images of its conditions", "night": "5 images of its conditions"}
+    assert len(sets["night"].calibrate) == 4 * 2 and len(sets["night"].held_out) == 1
+    assert len(sets["day"].calibrate) == 8 * 2 and len(sets["day"].held_out) == 2
+    bright = {b: float(np.mean([x.mean() for x in c.calibrate])) for b, c in sets.items()}
+    assert bright["night"] < 0.3 * bright["day"]  # the night bin saw the night images only
+    # a subfolder that names no condition or bin is an error naming it
+    write_rgb(sub / "fog" / "f0.png", _street_like(30))
+    with pytest.raises(NightlocError, match=r"sub/fog: not a condition or bin of the model"):
+        calibration_sets(sub, BINS, 64, [1.0])
+    # a dataset (poses.csv with conditions): bins by record condition; day has none -> all images
+    ds = tmp_path / "ds"
+    rows = ["name,condition,qw,qx,qy,qz,tx,ty,tz"]
+    for i in range(4):
+        write_rgb(ds / f"q{i}.png", _dark(_street_like(40 + i)))
+        rows.append(f"q{i}.png,night-rain,1,0,0,0,{i},0,0")
+    (ds / "poses.csv").write_text("\n".join(rows) + "\n")
+    sets, sources = calibration_sets(ds, BINS, 64, [1.0])
+    assert sources["night"] == "4 images of its conditions"
+    assert sources["day"] == "all images (none of its conditions)"
+    # a flat folder: one set, every bin
+    flat = _calibration_folder(tmp_path / "flat", range(6))
+    sets, sources = calibration_sets(flat, BINS, 64, [1.0])
+    assert sets["day"] is sets["night"] and sources["night"] == "all images (a flat folder)"
+
+
+def test_int8_export_calibrates_each_bin_on_its_conditions(tmp_path) -> None:
+    """N_S=0 with per-condition calibration: the night graph's int8 ranges come from night images,
+    so the two bins' int8 graphs differ though their fp32 graphs are one network."""
+    ckpt, _, _ = _checkpoint(tmp_path, n_specific=0, white=False, max_side=64)
+    calib = tmp_path / "calib"
+    for i in range(5):
+        write_rgb(calib / "night" / f"n{i}.png", _dark(_street_like(i)))
+        write_rgb(calib / "overcast-reference" / f"o{i}.png", _street_like(20 + i))
+    out = tmp_path / "model"
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--int8", "--calibration", str(calib)])
+    assert res.exit_code == 0, res.output
+    m = load_manifest(out)
+    per_bin = m.extra["int8"]["calibration_per_bin"]
+    assert per_bin["night"]["images"] == per_bin["day"]["images"] == "5 images of its conditions"
+    assert m.branches["night"].data == m.branches["day"].data == ["_shared.onnx.data"]
+    assert m.branches["night"].int8_sha256 != m.branches["day"].int8_sha256
+    for b in BINS.names:
+        assert m.branches[b].int8_cosine > 0.9

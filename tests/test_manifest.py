@@ -72,3 +72,32 @@ def test_missing_file_and_foreign_manifest(tmp_path):
         load_manifest(d)
     with pytest.raises(FormatError, match="model directory not found"):
         load_manifest(tmp_path / "nowhere")
+
+
+def test_version_1_manifest_without_data_files_still_loads(tmp_path):
+    """Model dirs written before external-data weights (format_version 1) keep working."""
+    d, m = _model_dir(tmp_path)
+    raw = json.loads((d / MANIFEST_NAME).read_text())
+    raw["format_version"] = 1
+    del raw["data_files"]
+    for br in raw["branches"].values():
+        del br["data"], br["int8_data"]
+    (d / MANIFEST_NAME).write_text(json.dumps(raw))
+    got = load_manifest(d)
+    assert got.data_files == {} and got.branches["night"].files() == ["night.onnx"]
+    raw["format_version"] = 3
+    (d / MANIFEST_NAME).write_text(json.dumps(raw))
+    with pytest.raises(FormatError, match="unsupported format_version 3"):
+        load_manifest(d)
+
+
+def test_weights_a_branch_reads_must_be_hashed(tmp_path):
+    """A branch naming an external-data file that data_files does not hash is refused."""
+    d, _ = _model_dir(tmp_path)
+    raw = json.loads((d / MANIFEST_NAME).read_text())
+    raw["branches"]["night"]["data"] = ["_shared.onnx.data"]
+    (d / MANIFEST_NAME).write_text(json.dumps(raw))
+    with pytest.raises(
+        FormatError, match="bin 'night' reads _shared.onnx.data, which data_files does not hash"
+    ):
+        load_manifest(d)

@@ -73,3 +73,82 @@ def test_garbage_onnx_is_a_clear_error(tmp_path):
         open_session(bad, 1)
     with pytest.raises(FormatError, match="not found"):
         open_session(tmp_path / "missing.onnx")
+
+
+@pytest.fixture(scope="module")
+def exported(tmp_path_factory):
+    """An exported EfficientNet-Lite0 N_S=1 model of 2 bins whose night blocks differ from day's."""
+    import torch
+
+    from nightloc.export.onnx_export import export_model
+    from nightloc.runtime.conditions import BinTable
+    from nightloc.train.checkpoint import save_checkpoint
+    from nightloc.train.model import build_model
+
+    tmp = tmp_path_factory.mktemp("exp")
+    bins = BinTable.from_mapping({"day": ["overcast-reference"], "night": ["night"]})
+    model = build_model("efficientnet_lite0", 1, bins).eval()
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in model.specific[1].parameters():
+            p.mul_(1 + 0.1 * torch.randn(p.shape, generator=g))
+    save_checkpoint(tmp / "model.pt", model, {"max_side": 64, "scales": [1.0]})
+    export_model(tmp / "model.pt", tmp / "model")
+    return tmp / "model"
+
+
+def test_second_branch_shares_the_first_ones_weights(exported):
+    """From the second loaded branch on, sessions take their weights from one pool: the shared
+    blocks' tensors exist once, and the descriptors are those of unshared sessions."""
+    m = load_manifest(exported)
+    shared, plain = (
+        BranchSessions(exported, m, threads=1),
+        BranchSessions(exported, m, threads=1, share_weights=False),
+    )
+    assert shared.share_weights and not plain.share_weights
+    x = np.random.default_rng(2).random((2, 3, 64, 80), dtype=np.float32)
+    day = shared.run("day", x, ["descriptor", "pooled"])
+    assert shared.pool is None  # one branch: a plain session
+    night = shared.run("night", x, ["descriptor", "pooled"])
+    pool = shared.pool
+    assert pool is not None and shared.loaded == ("day", "night")
+    # every pooled tensor of the night graph but its own blocks' was already there from day
+    assert 0 < pool.requests - len(pool) < pool.requests / 2
+    assert len(pool) > pool.requests / 2 and pool.nbytes > 1e6
+    for got, ref in (
+        (day, plain.run("day", x, ["descriptor", "pooled"])),
+        (night, plain.run("night", x, ["descriptor", "pooled"])),
+    ):
+        for a, b in zip(got, ref, strict=True):
+            np.testing.assert_allclose(a, b, atol=1e-6)
+    assert shared.run("day", x, ["descriptor"])[0] == pytest.approx(day[0], abs=1e-6)  # reopened day
+    assert not np.allclose(day[0], night[0], atol=1e-3)  # the branches do differ
+
+
+def test_weight_sharing_needs_shared_files_and_onnx(exported, model, monkeypatch):
+    """Self-contained graphs (and a runtime without the onnx package) load plain sessions."""
+    from nightloc.runtime import shared_weights
+
+    assert not BranchSessions(model, load_manifest(model)).share_weights
+    monkeypatch.setattr(shared_weights, "available", lambda: False)
+    assert not BranchSessions(exported, load_manifest(exported)).share_weights
+
+
+@pytest.mark.parametrize("mode", ["auto", "shared", "session", "none"])
+def test_arena_modes_give_the_same_descriptors(model, monkeypatch, mode):
+    """$NIGHTLOC_ORT_ARENA changes where activations live, not what the graph computes."""
+    x = np.random.default_rng(3).uniform(0, 1, (1, 3, 40, 48)).astype(np.float32)
+    ref = BranchSessions(model, load_manifest(model), threads=1).run("night", x, ["descriptor"])[0]
+    monkeypatch.setenv("NIGHTLOC_ORT_ARENA", mode)
+    s = BranchSessions(model, load_manifest(model), threads=1)
+    np.testing.assert_allclose(s.run("night", x, ["descriptor"])[0], ref, atol=1e-6)
+    opts = s.get("night").get_session_options()
+    assert opts.enable_mem_pattern == (mode != "shared") and opts.enable_cpu_mem_arena == (mode != "none")
+    if mode == "shared":
+        assert opts.get_session_config_entry("session.use_env_allocators") == "1"
+
+
+def test_bad_arena_mode_is_named(model, monkeypatch):
+    monkeypatch.setenv("NIGHTLOC_ORT_ARENA", "huge")
+    with pytest.raises(NightlocError, match="NIGHTLOC_ORT_ARENA='huge': choose one of auto, shared, session, none"):
+        BranchSessions(model, load_manifest(model)).get("night")

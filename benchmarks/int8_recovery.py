@@ -1,0 +1,243 @@
+"""int8 on real night images: what each quantisation recipe costs in Recall@1, and its speed.
+
+Gardens Point day/night (``../shared/data/gardens-point-100-199``): int8 graphs are calibrated
+on training places 100..169 and tested on places 170..199 (never calibrated on): night_right
+queries against day_left and day_right databases, Recall@1 within +-2 frames, next to the
+fp32 graphs of the same model. Per recipe: calibration set (``mixed`` = every condition in turn
+for every bin, as ``nightloc-export --calibration FOLDER`` does with a flat folder; ``per-bin`` =
+each bin's graph on images of its own conditions), range estimator, layers kept in float.
+Reported: R@1 (whitened when the model has whitening, else raw), cosine of int8 to fp32
+descriptors on the night queries, p50 of one night-graph run at ``--side`` px.
+
+    python benchmarks/int8_recovery.py --json benchmarks/results/int8_recovery.json
+    python benchmarks/int8_recovery.py --model runs/gardens_point/N_S_1/seed0/onnx   # a trained model
+"""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+
+if __package__ in (None, ""):
+    sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.common import limit_cores_from_argv  # noqa: E402
+
+limit_cores_from_argv()
+
+import shutil  # noqa: E402
+import tempfile  # noqa: E402
+import time  # noqa: E402
+from typing import Any  # noqa: E402
+
+import click  # noqa: E402
+import numpy as np  # noqa: E402
+
+from benchmarks import models as bm  # noqa: E402
+from benchmarks.common import (  # noqa: E402  # noqa: E402
+    DATA,
+    cores,
+    log,
+    machine_info,
+    machine_line,
+    portable,
+    result_doc,
+    summarize,
+    write_result,
+)
+from nightloc.export.quantize import Calibration, QuantRecipe, quantize_branch  # noqa: E402
+from nightloc.runtime.images import read_image  # noqa: E402
+from nightloc.runtime.io_utils import sha256_file, write_json_atomic  # noqa: E402
+from nightloc.runtime.manifest import MANIFEST_NAME, load_manifest  # noqa: E402
+from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input  # noqa: E402
+from nightloc.runtime.session import BranchSessions  # noqa: E402
+
+GP = DATA / "gardens-point-100-199"
+CONDITIONS = {"day_left": "day", "day_right": "day", "night_right": "night"}
+TOLERANCE = 2
+RECIPES: list[tuple[str, QuantRecipe]] = [
+    ("mixed", QuantRecipe()),
+    ("per-bin", QuantRecipe()),
+    ("per-bin", QuantRecipe(method="percentile", percentile=99.999)),
+    ("per-bin", QuantRecipe(method="entropy")),
+    ("per-bin", QuantRecipe(fp32_last=1)),
+    ("per-bin", QuantRecipe(fp32_first=1)),
+    ("per-bin", QuantRecipe(fp32_depthwise=True)),
+    ("per-bin", QuantRecipe(fp32_first=1, fp32_last=1)),
+]
+
+
+def places(lo: int, hi: int, every: int = 1) -> list[int]:
+    return list(range(lo, hi, every))
+
+
+def images(cond: str, place_ids: list[int]) -> list[Path]:
+    return [GP / cond / f"Image{p:03d}.jpg" for p in place_ids]
+
+
+def calibration(paths: list[Path], sides: list[int]) -> Calibration:
+    """Every image at every side for calibration; the cosine is measured by this benchmark."""
+    c = Calibration()
+    for p in paths:
+        img = read_image(p)
+        c.calibrate.extend(to_input(resize_max_side(img, s)) for s in sides)
+    c.held_out = c.calibrate[:1]
+    return c
+
+
+def off_the_shelf(work: Path, side: int) -> Path:
+    """EfficientNet-Lite0 (ImageNet) N_S=0 with bins day | night, exported fp32, unwhitened."""
+    from nightloc.runtime.conditions import BinTable
+
+    bins = BinTable.from_mapping({"day": ["overcast-reference"], "night": ["night"]})
+    ck = bm.offtheshelf_checkpoint(work / "model.pt", "efficientnet_lite0", 0, bins, side)
+    return bm.export_dir(ck, work / "fp32")
+
+
+def with_int8(fp32_dir: Path, out: Path, calib: dict[str, Calibration], recipe: QuantRecipe) -> Path:
+    """A copy of ``fp32_dir`` whose bins have int8 graphs made with ``recipe`` on ``calib[bin]``."""
+    if out.exists():
+        shutil.rmtree(out)
+    shutil.copytree(fp32_dir, out)
+    m = load_manifest(out)
+    raw = m.to_dict()
+    for b, br in m.branches.items():
+        name = f"{b}.int8.onnx"
+        cos = quantize_branch(out / br.file, out / name, calib[b], recipe)
+        raw["branches"][b].update(int8_file=name, int8_sha256=sha256_file(out / name), int8_cosine=cos)
+    write_json_atomic(out / MANIFEST_NAME, raw)
+    return out
+
+
+def describe(model_dir: Path, paths: list[Path], bin_name: str, precision: str) -> np.ndarray:
+    m = load_manifest(model_dir)
+    sess = BranchSessions(model_dir, m, precision, threads=cores())
+    sides = scale_sides(m.max_side, m.scales)
+    out = []
+    for p in paths:
+        img = read_image(p)
+        pooled = [sess.run(bin_name, to_input(resize_max_side(img, s)), ["pooled"])[0][0] for s in sides]
+        d = power_mean(pooled, float(m.gem_p)) if len(pooled) > 1 else l2n(pooled[0])
+        out.append(d)
+    d = np.asarray(out, np.float32)
+    if m.whitening:
+        with np.load(model_dir / m.whitening["file"]) as z:
+            d = l2n((d - z["mean"]) @ z["proj"].T)
+    return d
+
+
+def recall1(q: np.ndarray, d: np.ndarray) -> float:
+    top = np.argmax(q @ d.T, axis=1)
+    return float(np.mean(np.abs(top - np.arange(len(q))) <= TOLERANCE))
+
+
+def evaluate(model_dir: Path, precision: str, test: list[int]) -> dict[str, Any]:
+    q = describe(model_dir, images("night_right", test), "night", precision)
+    out: dict[str, Any] = {"night_desc": q}
+    for db in ("day_left", "day_right"):
+        out[f"night->{db}"] = recall1(q, describe(model_dir, images(db, test), "day", precision))
+    return out
+
+
+def graph_p50(model_dir: Path, precision: str, side: int, reps: int) -> float:
+    m = load_manifest(model_dir)
+    sess = BranchSessions(model_dir, m, precision, threads=cores())
+    x = to_input(resize_max_side(read_image(images("night_right", [170])[0]), side))
+    sess.run("night", x, ["descriptor"])
+    ts = []
+    for _ in range(reps):
+        t = time.perf_counter()
+        sess.run("night", x, ["descriptor"])
+        ts.append(time.perf_counter() - t)
+    return summarize(ts)["p50_ms"]
+
+
+@click.command(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option(
+    "--model",
+    "model_dir",
+    type=click.Path(file_okay=False, path_type=Path),
+    default=None,
+    help="an exported fp32 model dir with bins day and night [default: off-the-shelf EfficientNet-Lite0]",
+)
+@click.option(
+    "--side",
+    default=640,
+    show_default=True,
+    help="max side of the off-the-shelf model (scales 1, 0.7071, 0.5)",
+)
+@click.option("--per-condition", default=8, show_default=True, help="calibration images per GP condition")
+@click.option("--only", default=None, help="comma-separated recipe indices to run (0-based)")
+@click.option("--reps", default=15, show_default=True, help="timed runs of the night graph per precision")
+@click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None)
+@click.option("--cores", default=2, show_default=True)
+def main(model_dir: Path | None, side: int, per_condition: int, only: str | None, reps: int,
+         json_path: str | None, cores: int) -> None:  # fmt: skip
+    """int8 recipes vs fp32 on Gardens Point night queries (see the module doc)."""
+    started = time.time()
+    print(f"machine: {machine_line()}", flush=True)
+    test = places(170, 200)
+    calib_places = places(100, 170, max(1, 70 // per_condition))[:per_condition]
+    with tempfile.TemporaryDirectory(prefix="nightloc-int8-") as td:
+        work = Path(td)
+        fp32 = model_dir if model_dir is not None else off_the_shelf(work, side)
+        m = load_manifest(fp32)
+        sides = scale_sides(m.max_side, m.scales)
+        per_bin = {
+            b: [p for c, bb in CONDITIONS.items() if bb == b for p in images(c, calib_places)]
+            for b in ("day", "night")
+        }
+        mixed = [p for c in CONDITIONS for p in images(c, calib_places)]
+        calib = {
+            "mixed": {b: calibration(mixed, sides) for b in ("day", "night")},
+            "per-bin": {b: calibration(per_bin[b], sides) for b in ("day", "night")},
+        }
+        ref = evaluate(fp32, "fp32", test)
+        ref_p50 = graph_p50(fp32, "fp32", m.max_side, reps)
+        rows = [{"recipe": "fp32", **{k: v for k, v in ref.items() if k != "night_desc"}, "p50_ms": ref_p50}]
+        log(f"fp32: {rows[0]}")
+        chosen = [int(i) for i in only.split(",")] if only else range(len(RECIPES))
+        for i in chosen:
+            cal, recipe = RECIPES[i]
+            t0 = time.perf_counter()
+            d = with_int8(fp32, work / f"int8-{i}", calib[cal], recipe)
+            t_q = time.perf_counter() - t0
+            res = evaluate(d, "int8", test)
+            cos = np.sum(res.pop("night_desc") * ref["night_desc"], axis=1)
+            row = {
+                "recipe": f"{cal} {recipe.name()}",
+                "calibration": cal,
+                **res,
+                "delta_night->day_left": round(res["night->day_left"] - ref["night->day_left"], 4),
+                "delta_night->day_right": round(res["night->day_right"] - ref["night->day_right"], 4),
+                "night_cosine_mean": round(float(cos.mean()), 4),
+                "night_cosine_min": round(float(cos.min()), 4),
+                "p50_ms": graph_p50(d, "int8", m.max_side, reps),
+                "quantise_s": round(t_q, 1),
+                "excluded_nodes": len(recipe.excluded(d / "night.onnx")),
+            }
+            rows.append(row)
+            log(
+                f"{row['recipe']}: night->day_left {row['night->day_left']:.3f} "
+                f"({row['delta_night->day_left']:+.3f}), "
+                f"night->day_right {row['night->day_right']:.3f} ({row['delta_night->day_right']:+.3f}), "
+                f"cosine {row['night_cosine_mean']:.4f}, p50 {row['p50_ms']:.1f} ms (fp32 {ref_p50:.1f})"
+            )  # fmt: skip
+    params = {
+        "model": portable(str(model_dir))
+        if model_dir
+        else f"off-the-shelf efficientnet_lite0 N_S=0 {side} px",
+        "sides": sides,
+        "whitened": bool(m.whitening),
+        "test_places": [test[0], test[-1]],
+        "calibration_places": calib_places,
+        "per_condition": per_condition,
+        "n_queries": len(test),
+    }
+    if json_path:
+        write_result(json_path, result_doc("int8_recovery", params, rows, started, machine_info()))
+        print(f"wrote {json_path}")
+
+
+if __name__ == "__main__":
+    main()
