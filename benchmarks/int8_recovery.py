@@ -7,7 +7,8 @@ fp32 graphs of the same model. Per recipe: calibration set (``mixed`` = every co
 for every bin, as ``nightloc-export --calibration FOLDER`` does with a flat folder; ``per-bin`` =
 each bin's graph on images of its own conditions), range estimator, layers kept in float.
 Reported: R@1 (whitened when the model has whitening, else raw), cosine of int8 to fp32
-descriptors on the night queries, p50 of one night-graph run at ``--side`` px.
+descriptors on the night queries, p50 of one night-graph run at ``--side`` px (every variant
+timed round-robin at the end, side by side).
 
     python benchmarks/int8_recovery.py --json benchmarks/results/int8_recovery.json
     python benchmarks/int8_recovery.py --model runs/gardens_point/N_S_1/seed0/onnx   # a trained model
@@ -139,17 +140,21 @@ def evaluate(model_dir: Path, precision: str, test: list[int]) -> dict[str, Any]
     return out
 
 
-def graph_p50(model_dir: Path, precision: str, side: int, reps: int) -> float:
-    m = load_manifest(model_dir)
-    sess = BranchSessions(model_dir, m, precision, threads=cores())
+def graph_p50s(variants: dict[str, tuple[Path, str]], side: int, reps: int) -> dict[str, float]:
+    """p50 of one night-graph run at ``side`` px per variant (model dir, precision), measured
+    round-robin so machine noise hits every variant alike."""
     x = to_input(resize_max_side(read_image(images("night_right", [170])[0]), side))
-    sess.run("night", x, ["descriptor"])
-    ts = []
+    sessions = {}
+    for name, (model_dir, precision) in variants.items():
+        sessions[name] = BranchSessions(model_dir, load_manifest(model_dir), precision, threads=cores())
+        sessions[name].run("night", x, ["descriptor"])
+    times: dict[str, list[float]] = {name: [] for name in variants}
     for _ in range(reps):
-        t = time.perf_counter()
-        sess.run("night", x, ["descriptor"])
-        ts.append(time.perf_counter() - t)
-    return summarize(ts)["p50_ms"]
+        for name, sess in sessions.items():
+            t = time.perf_counter()
+            sess.run("night", x, ["descriptor"])
+            times[name].append(time.perf_counter() - t)
+    return {name: summarize(ts)["p50_ms"] for name, ts in times.items()}
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
@@ -193,8 +198,8 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
             "per-bin": {b: calibration(per_bin[b], sides) for b in ("day", "night")},
         }
         ref = evaluate(fp32, "fp32", test)
-        ref_p50 = graph_p50(fp32, "fp32", m.max_side, reps)
-        rows = [{"recipe": "fp32", **{k: v for k, v in ref.items() if k != "night_desc"}, "p50_ms": ref_p50}]
+        rows = [{"recipe": "fp32", **{k: v for k, v in ref.items() if k != "night_desc"}}]
+        variants = {"fp32": (fp32, "fp32")}
         log(f"fp32: {rows[0]}")
         chosen = [int(i) for i in only.split(",")] if only else range(len(RECIPES))
         for i in chosen:
@@ -212,17 +217,22 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
                 "delta_night->day_right": round(res["night->day_right"] - ref["night->day_right"], 4),
                 "night_cosine_mean": round(float(cos.mean()), 4),
                 "night_cosine_min": round(float(cos.min()), 4),
-                "p50_ms": graph_p50(d, "int8", m.max_side, reps),
                 "quantise_s": round(t_q, 1),
                 "excluded_nodes": len(recipe.excluded(d / "night.onnx")),
             }
             rows.append(row)
+            variants[row["recipe"]] = (d, "int8")
             log(
                 f"{row['recipe']}: night->day_left {row['night->day_left']:.3f} "
                 f"({row['delta_night->day_left']:+.3f}), "
                 f"night->day_right {row['night->day_right']:.3f} ({row['delta_night->day_right']:+.3f}), "
-                f"cosine {row['night_cosine_mean']:.4f}, p50 {row['p50_ms']:.1f} ms (fp32 {ref_p50:.1f})"
+                f"cosine {row['night_cosine_mean']:.4f}"
             )  # fmt: skip
+        p50 = graph_p50s(variants, m.max_side, reps)
+        for row in rows:
+            row["p50_ms"] = p50[row["recipe"]]
+            row["speedup_vs_fp32"] = round(p50["fp32"] / p50[row["recipe"]], 3)
+        log("p50 of the night graph: " + ", ".join(f"{k} {v:.1f} ms" for k, v in p50.items()))
     params = {
         "model": portable(str(model_dir))
         if model_dir

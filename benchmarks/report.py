@@ -26,6 +26,8 @@ FILES = {
     "constant_cost": "constant_cost.json",
     "index_throughput": "index_throughput.json",
     "accuracy": "accuracy.json",
+    "footprint": "footprint.json",
+    "int8_recovery": "int8_recovery.json",
 }
 TITLES = {
     "latency": "1. Per-query latency: ONNX Runtime vs torch eager",
@@ -33,8 +35,18 @@ TITLES = {
     "index_scale": "3. Index scale: HNSW vs exact search",
     "index_throughput": "4. Index build throughput (nightloc-index)",
     "accuracy": "5. Accuracy on the shared real images",
+    "footprint": "6. Deployment footprint: disk, memory with k branches loaded, arenas, GFLOP/s",
+    "int8_recovery": "7. int8 recipes on real night images (Gardens Point)",
 }
-ORDER = ["latency", "constant_cost", "index_scale", "index_throughput", "accuracy"]
+ORDER = [
+    "latency",
+    "constant_cost",
+    "index_scale",
+    "index_throughput",
+    "accuracy",
+    "footprint",
+    "int8_recovery",
+]
 
 
 # ----------------------------------------------------------------------------- formatting
@@ -360,7 +372,148 @@ def section_accuracy(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def section_footprint(doc: dict[str, Any]) -> str:
+    res = doc["results"]
+    lines = ["Model directories of 6 bins (each bin's specific blocks distinct), bytes on disk:", ""]
+    rows = [
+        [
+            r["arch"],
+            r["n_specific"],
+            f"{r['network_bytes'] / 1e6:.1f} MB",
+            f"{r['specific_bytes_per_bin'] / 1e6:.2f} MB",
+            f"{r['self_contained_bytes'] / 1e6:.1f} MB",
+            f"{r['shared_bytes'] / 1e6:.1f} MB",
+            f"{r['ratio_self_contained']:.2f} -> {r['ratio_shared']:.2f}",
+            fmt(r["goal_ratio"], 2),
+        ]
+        for r in res["disk"]
+    ]
+    lines.append(
+        table(
+            [
+                "backbone",
+                "N_S",
+                "one network",
+                "own blocks per bin",
+                "self-contained",
+                "shared",
+                "x one network",
+                "goal 1 + N_c x own",
+            ],
+            rows,
+        )  # fmt: skip
+    )
+    lines += ["", "RSS of a runtime process with k branches loaded (RobotCar query, 1024 px, 3 scales):", ""]
+    rows = [
+        [
+            r["arch"],
+            r["n_specific"],
+            r["config"],
+            r["k"],
+            mib(r["rss_bytes"]),
+            mib(r["peak_rss_bytes"]),
+            fmt(r.get("rss_ratio_to_k1"), 2),
+            r["pooled_tensors"],
+            fmt(r["first_describes_s"], 1),
+        ]
+        for r in res["memory"]
+    ]
+    lines.append(
+        table(
+            [
+                "backbone",
+                "N_S",
+                "config",
+                "k",
+                "RSS MiB",
+                "peak RSS MiB",
+                "RSS / k=1",
+                "pooled tensors",
+                "first k describes s",
+            ],
+            rows,
+        )  # fmt: skip
+    )
+    sp = res["speed"]
+    lines += [
+        "",
+        f"Activation memory modes (`NIGHTLOC_ORT_ARENA`), one branch, side by side; numpy float32 GEMM "
+        f"{fmt(sp['gemm_gflops'], 1)} GFLOP/s on these cores (the bound for fp32 convolutions):",
+        "",
+    ]
+    rows = []
+    for arch, m in sp["models"].items():
+        for mode, lat in m["latency_multiscale_1024"].items():
+            rows.append(
+                [
+                    arch,
+                    mode,
+                    fmt(lat["p50_ms"], 0),
+                    fmt(m["p50_vs_session"][mode], 3),
+                    mib(m["nightloc_run_peak_rss_bytes"][mode]),
+                ]  # fmt: skip
+            )
+    lines.append(
+        table(["backbone", "arena", "p50 ms (3 scales)", "p50 / session", "nightloc-run peak RSS MiB"], rows)
+    )
+    lines += ["", "One fp32 graph run at 1024x1024 against the GEMM bound:", ""]
+    rows = [
+        [
+            arch,
+            fmt(m["single_scale_1024"]["gmac"], 2),
+            fmt(m["single_scale_1024"]["seconds"] * 1000, 0),
+            fmt(m["single_scale_1024"]["bound_s"] * 1000, 0),
+            fmt(m["single_scale_1024"]["gflops"], 1),
+            f"{m['single_scale_1024']['fraction_of_gemm']:.0%}",
+        ]  # fmt: skip
+        for arch, m in sp["models"].items()
+    ]
+    lines.append(table(["backbone", "GMAC", "ms", "bound ms", "GFLOP/s", "of GEMM"], rows))
+    return "\n".join(lines)
+
+
+def section_int8_recovery(doc: dict[str, Any]) -> str:
+    p = doc["params"]
+    lines = [
+        f"Model: {p.get('model')}; sides {p.get('sides')}; whitened {p.get('whitened')}; "
+        f"{p.get('n_queries')} night queries of places {p.get('test_places')}; calibration places "
+        f"{p.get('calibration_places')} ({p.get('per_condition')} per condition).",
+        "",
+    ]
+    rows = [
+        [
+            r["recipe"],
+            fmt(r["night->day_left"], 3),
+            fmt(r.get("delta_night->day_left"), 3),
+            fmt(r["night->day_right"], 3),
+            fmt(r.get("delta_night->day_right"), 3),
+            fmt(r.get("night_cosine_mean"), 4),
+            fmt(r["p50_ms"], 1),
+            fmt(r.get("speedup_vs_fp32"), 2),
+        ]
+        for r in doc["results"]
+    ]
+    lines.append(
+        table(
+            [
+                "recipe",
+                "night->day_left R@1",
+                "vs fp32",
+                "night->day_right R@1",
+                "vs fp32",
+                "cosine to fp32",
+                "night graph p50 ms",
+                "speed-up",
+            ],
+            rows,
+        )  # fmt: skip
+    )
+    return "\n".join(lines)
+
+
 SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
+    "footprint": section_footprint,
+    "int8_recovery": section_int8_recovery,
     "index_scale": section_index_scale,
     "latency": section_latency,
     "constant_cost": section_constant_cost,

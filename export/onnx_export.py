@@ -31,6 +31,7 @@ from nightloc.train.functional import l2n
 from nightloc.train.model import ConditionExpertNet
 
 from .external import SHARED_DATA, SHARED_INT8_DATA, share_weights
+from .same_padding import fold_same_padding
 
 DEFAULT_OPSET = 17
 WHITENING_FILE = "whitening.npz"
@@ -91,6 +92,9 @@ def export_graph(graph: nn.Module, path: str | os.PathLike, opset: int = DEFAULT
             dynamic_axes=dyn,
             do_constant_folding=True,
         )
+    model = onnx.load(str(path))
+    if fold_same_padding(model):  # EfficientNet's TF-"same" Pad nodes -> Conv auto_pad
+        onnx.save_model(model, str(path))
     onnx.checker.check_model(str(path), full_check=True)
     return path
 
@@ -215,6 +219,7 @@ def export_model(
         )
 
     check_x = np.random.default_rng(0).random((2, 3, 80, 112), dtype=np.float32)
+    check_odd = np.random.default_rng(1).random((1, 3, 77, 101), dtype=np.float32)  # odd sizes pad 1 + 1
     branches: dict[str, BranchFile] = {}
     checks: dict[str, dict[str, float]] = {}
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
@@ -244,7 +249,7 @@ def export_model(
         extra: dict[str, Any] = {
             "multiscale_note": MULTISCALE_NOTE,
             "exporter": f"torch.onnx legacy exporter; torch {torch.__version__}, onnx {onnx.__version__}",
-            "export_check": {"input": list(check_x.shape), **{b: c for b, c in checks.items()}},
+            "export_check": {"inputs": [list(check_x.shape), list(check_odd.shape)], **checks},
             "train": cfg.get("train"),
             "train_max_side": cfg.get("train_max_side"),
             "checkpoint_recipe": {"max_side": cfg.get("max_side"), "scales": cfg.get("scales")},
@@ -287,7 +292,12 @@ def export_model(
         data_files = _store_weights(tmp, branches, self_contained, say)
         for b in names:  # the graphs as written: torch vs onnxruntime on a random batch
             graph = DescriptorGraph(model.branch(b), white).eval()
-            checks[b] = parity(graph, session(tmp / branches[b].file), check_x)
+            sess = session(tmp / branches[b].file)
+            checks[b] = parity(graph, sess, check_x)
+            odd = parity(graph, sess, check_odd)
+            checks[b] = {
+                k: min(checks[b][k], odd[k]) if k == "min_cosine" else max(checks[b][k], odd[k]) for k in odd
+            }
             if checks[b]["min_cosine"] < 0.9999:
                 cos = checks[b]["min_cosine"]
                 raise NightlocError(

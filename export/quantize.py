@@ -12,6 +12,7 @@ import contextlib
 import logging
 import os
 import tempfile
+from collections import Counter
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -41,7 +42,9 @@ QUANTIZED_OPS = ("Conv", "Clip", "Relu")
 class QuantRecipe:
     """How a graph is quantised: the activation range estimator and the Conv layers kept in fp32."""
 
-    #: ``minmax`` | ``entropy`` | ``percentile`` (onnxruntime.quantization CalibrationMethod)
+    #: ``minmax`` | ``entropy`` | ``percentile`` (onnxruntime.quantization CalibrationMethod); the
+    #: histogram methods see only the calibration inputs of the most common shape (onnxruntime
+    #: 1.32 stacks the activations of all inputs and fails on mixed shapes)
     method: str = "minmax"
     #: the percentile of ``percentile`` calibration
     percentile: float = 99.999
@@ -164,7 +167,9 @@ def calibration_sets(
     for b in bins.names:
         own = groups.get(b, [])
         files = own if own else pooled
-        sources[b] = f"{len(own[:limit])} images of its conditions" if own else "all images (none of its conditions)"
+        sources[b] = (
+            f"{len(own[:limit])} images of its conditions" if own else "all images (none of its conditions)"
+        )
         sets[b] = load_files(folder, _spread(files, limit), max_side, scales, progress)
     return sets, sources
 
@@ -176,7 +181,9 @@ def _spread(files: list[Path], limit: int) -> list[Path]:
     return [files[int(i * len(files) / limit)] for i in range(limit)]
 
 
-def _groups(folder: Path, bins: BinTable, progress: Callable[[str], None] | None) -> dict[str, list[Path]] | None:
+def _groups(
+    folder: Path, bins: BinTable, progress: Callable[[str], None] | None
+) -> dict[str, list[Path]] | None:
     """Images per bin from condition subfolders or a dataset's records; None for a flat folder."""
     from nightloc.runtime.conditions import UnknownConditionError
     from nightloc.runtime.readers import detect_kind, open_dataset
@@ -211,7 +218,10 @@ def _groups(folder: Path, bins: BinTable, progress: Callable[[str], None] | None
         except UnknownConditionError:
             unknown_conditions.add(r.condition)
     if unknown_conditions and progress:
-        progress(f"calibration: conditions not in the model's bins, not used: {', '.join(sorted(unknown_conditions))}")
+        progress(
+            "calibration: conditions not in the model's bins, not used: "
+            + ", ".join(sorted(unknown_conditions))
+        )
     return groups or None
 
 
@@ -248,6 +258,10 @@ def quantize_branch(
     # inputs without computing their ranges (calibrate.py MinMaxCalibrater.collect_data), so it
     # silently calibrates on the last inputs only
     extra: dict = {"CalibPercentile": recipe.percentile} if recipe.method == "percentile" else {}
+    inputs = calib.calibrate
+    if recipe.method != "minmax":  # onnxruntime's histograms stack every input: one shape only
+        common = Counter(x.shape for x in inputs).most_common(1)[0][0]
+        inputs = [x for x in inputs if x.shape == common]
     with tempfile.TemporaryDirectory(prefix="nightloc-quant-") as td:
         pre = Path(td) / "pre.onnx"
         try:
@@ -261,7 +275,7 @@ def quantize_branch(
             quantize_static(
                 str(pre),
                 str(out),
-                _Reader(calib.calibrate, INPUT_NAME),
+                _Reader(inputs, INPUT_NAME),
                 quant_format=QuantFormat.QDQ,
                 activation_type=QuantType.QUInt8,
                 weight_type=QuantType.QInt8,

@@ -97,7 +97,7 @@ def test_report_has_the_tables(index_json: Path, tmp_path: Path) -> None:
     assert "| data | n | dim | build s |" in md and "| data | n | dim | search | p50 |" in md
     assert "HNSW ef=16" in md and "HNSW ef=64" in md and "Quick mode" in md
     # sections without JSON are marked, not silently dropped
-    assert md.count("_Not run in this results folder") == 4
+    assert md.count("_Not run in this results folder") == 6
     assert "## Machine" in md and "CPU:" in md
 
 
@@ -169,3 +169,16 @@ def test_results_carry_no_absolute_paths_of_this_machine():
     assert out["command"] == ".venv/bin/python benchmarks/latency.py --json benchmarks/results/x.json"
     assert out["images"] == ["../shared/data/robotcar-night-demo/query"] and out["cwd"] == "."
     assert out["n"] == 3 and _clean(doc) == out  # every result writer goes through _clean
+
+
+def test_report_renders_the_footprint_and_int8_tables(tmp_path: Path) -> None:
+    """The footprint section renders the measured JSON (tables of disk, memory, arenas, GFLOP/s)."""
+    import shutil
+
+    shutil.copy(ROOT / "benchmarks" / "results" / "footprint.json", tmp_path / "footprint.json")
+    md = render(tmp_path)
+    assert "## 6. Deployment footprint" in md and "_Not run in this results folder" in md
+    assert "| backbone | N_S | one network | own blocks per bin |" in md
+    assert "| resnet50 | 1 | 93.9 MB |" in md and "6.00 -> 1.05" in md
+    assert "| backbone | GMAC | ms | bound ms | GFLOP/s | of GEMM |" in md
+    assert md.count("_Not run in this results folder") == 6

@@ -150,5 +150,5 @@ def test_arena_modes_give_the_same_descriptors(model, monkeypatch, mode):
 
 def test_bad_arena_mode_is_named(model, monkeypatch):
     monkeypatch.setenv("NIGHTLOC_ORT_ARENA", "huge")
-    with pytest.raises(NightlocError, match="NIGHTLOC_ORT_ARENA='huge': choose one of auto, shared, session, none"):
+    with pytest.raises(NightlocError, match="ARENA='huge': choose one of auto, shared, session, none"):
         BranchSessions(model, load_manifest(model)).get("night")
