@@ -53,7 +53,7 @@ from benchmarks.common import (  # noqa: E402
 MEMORY_CONFIGS = {  # name -> (NIGHTLOC_ORT_ARENA, share_weights)
     "before": ("session", False),
     "arena": ("shared", False),
-    "shared": ("auto", True),
+    "shared": ("shared", True),
 }
 
 
@@ -189,8 +189,9 @@ def run_memory(dirs: dict, archs_ns: list[tuple[str, int]], ks: list[int], reps:
     return rows
 
 
-def gemm_gflops(n: int = 2048, reps: int = 5) -> float:
-    """This machine's float32 GEMM rate (numpy, the cores this process may use)."""
+def gemm_gflops(n: int = 2048, reps: int = 10) -> float:
+    """This machine's float32 GEMM rate (numpy, the cores this process may use): the best of
+    ``reps`` products (the bound is the best the machine does, not its average)."""
     a = np.random.default_rng(0).random((n, n), dtype=np.float32)
     a @ a
     best = min(_timed(lambda: a @ a) for _ in range(reps))
@@ -238,7 +239,7 @@ def run_speed(models: dict[str, Path], checkpoints: dict[str, Path], reps: int, 
     from nightloc.runtime.images import read_image
     from nightloc.runtime.session import ARENA_ENV
 
-    modes = ("session", "shared", "none")  # auto = session with one branch loaded
+    modes = ("session", "shared", "none")
 
     d = bm.demo()
     imgs = [read_image(p) for p in d.queries]
@@ -263,6 +264,7 @@ def run_speed(models: dict[str, Path], checkpoints: dict[str, Path], reps: int, 
         gflops = 2 * macs / t / 1e9
         del describers
         peaks = {m: _run_peak(mdir, d, work, m) for m in modes}
+        out["gemm_gflops"] = max(out["gemm_gflops"], round(gemm_gflops(), 1))  # again, after the runs
         out["models"][arch] = {
             "latency_multiscale_1024": lat,
             "p50_vs_session": {m: round(lat[m]["p50_ms"] / lat["session"]["p50_ms"], 3) for m in modes},
@@ -319,6 +321,24 @@ def _run_peak(model_dir: Path, d: bm.Demo, work: Path, mode: str) -> int:
     return int(out.stdout.strip().splitlines()[-1]) * 1024
 
 
+def run_peak_only(json_path: str | None) -> None:
+    """nightloc-run's peak RSS per arena mode for ResNet-50 and EfficientNet-Lite0 at N_S=1."""
+    started = time.time()
+    print(f"machine: {machine_line()}", flush=True)
+    archs = ("resnet50", "efficientnet_lite0")
+    with tempfile.TemporaryDirectory(prefix="nightloc-footprint-") as td:
+        work = Path(td)
+        _, dirs = run_disk(list(archs), [1], work)
+        modes = ("session", "shared", "none")
+        peaks = {a: {m: _run_peak(dirs[(a, 1)], bm.demo(), work, m) for m in modes} for a in archs}
+    for a, v in peaks.items():
+        log(f"{a}: nightloc-run peak " + ", ".join(f"{m} {b / 2**20:.0f} MiB" for m, b in v.items()))
+    if json_path:
+        doc = result_doc("footprint_peak", {"n_specific": 1, "bins": 6}, peaks, started, machine_info())
+        write_result(json_path, doc)
+        print(f"wrote {json_path}")
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.option("--quick", is_flag=True, help="EfficientNet-Lite0 only, N_S 0 and 1, k 1 and 6, one round.")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None, help="write results here")
@@ -327,13 +347,22 @@ def _run_peak(model_dir: Path, d: bm.Demo, work: Path, mode: str) -> int:
 )
 @click.option("--reps", default=None, type=int, help="timed rounds [3; quick 1]")
 @click.option("--probe", "probe_args", nargs=5, default=None, hidden=True)
+@click.option("--peak-only", is_flag=True, help="only nightloc-run's peak RSS per arena mode (N_S=1 models)")
 def main(
-    quick: bool, json_path: str | None, n_cores: int, reps: int | None, probe_args: tuple | None
+    quick: bool,
+    json_path: str | None,
+    n_cores: int,
+    reps: int | None,
+    probe_args: tuple | None,
+    peak_only: bool,
 ) -> None:
     """Model-directory size, memory with k branches loaded, arena modes and GFLOP/s (see module doc)."""
     if probe_args:
         m, k, share, image, r = probe_args
         print(json.dumps(probe(m, int(k), share == "1", image, int(r))))
+        return
+    if peak_only:
+        run_peak_only(json_path)
         return
     started = time.time()
     reps = reps or (1 if quick else 3)

@@ -45,28 +45,26 @@ ARENA_SAME_AS_REQUESTED = 1
 
 #: environment variable choosing the activation memory of sessions (see :func:`session_options`)
 ARENA_ENV = "NIGHTLOC_ORT_ARENA"
-ARENAS = ("auto", "shared", "session", "none")
+ARENAS = ("shared", "session", "none")
 
 
 def arena_mode() -> str:
-    """``$NIGHTLOC_ORT_ARENA``: ``auto`` (default), ``shared``, ``session`` or ``none``."""
-    mode = os.environ.get(ARENA_ENV, "auto").strip().lower() or "auto"
+    """``$NIGHTLOC_ORT_ARENA``: ``shared`` (default), ``session`` or ``none``."""
+    mode = os.environ.get(ARENA_ENV, "shared").strip().lower() or "shared"
     if mode not in ARENAS:
         raise NightlocError(f"{ARENA_ENV}={mode!r}: choose one of {', '.join(ARENAS)}")
     return mode
 
 
-def session_options(threads: int | None = None, pooled: bool = False) -> ort.SessionOptions:
+def session_options(threads: int | None = None) -> ort.SessionOptions:
     """CPU options: ``threads`` intra-op threads (default: all cores), sequential execution, and
-    activation memory by :func:`arena_mode`: ``session`` = onnxruntime's default (an arena per
-    session, memory patterns); ``shared`` = the process's one arena (:func:`shared_arena`)
-    without memory patterns (a pattern allocates one block per session and input size, which
-    fragments a shared arena); ``none`` = plain malloc; ``auto`` = ``shared`` for ``pooled``
-    sessions (several branches loaded), else ``session`` (one branch: the fastest, measured in
-    benchmarks/footprint.py)."""
+    activation memory by :func:`arena_mode`: ``shared`` = the process's one arena
+    (:func:`shared_arena`) without memory patterns (a pattern allocates one block per session and
+    input size, which fragments a shared arena); ``session`` = onnxruntime's default (an arena
+    per session, memory patterns); ``none`` = plain malloc. benchmarks/footprint.py measured
+    ``shared`` at -30 % (ResNet-50) and -33 % (EfficientNet-Lite0) peak RSS of nightloc-run
+    against ``session``, at equal p50 within 5 %."""
     mode = arena_mode()
-    if mode == "auto":
-        mode = "shared" if pooled else "session"
     so = ort.SessionOptions()
     so.intra_op_num_threads = int(threads) if threads else (os.cpu_count() or 1)
     so.inter_op_num_threads = 1
@@ -95,7 +93,7 @@ def open_session(
     arena_mode()  # a bad $NIGHTLOC_ORT_ARENA is named as such, not as a bad graph
     try:
         if pool is not None:
-            return shared_weights.open_pooled(path, lambda: session_options(threads, pooled=True), pool)
+            return shared_weights.open_pooled(path, lambda: session_options(threads), pool)
         return ort.InferenceSession(
             str(path), sess_options=session_options(threads), providers=["CPUExecutionProvider"]
         )

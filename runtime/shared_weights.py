@@ -27,12 +27,11 @@ POOL_FROM_BYTES = 1024
 
 
 def available() -> bool:
-    """Whether the ``onnx`` package that reads the optimised graphs is installed."""
-    try:
-        import onnx  # noqa: F401
-    except ImportError:
-        return False
-    return True
+    """Whether the ``onnx`` package that reads the optimised graphs is installed (not imported
+    here: importing it costs 17 MiB, which a one-branch process never needs)."""
+    import importlib.util
+
+    return importlib.util.find_spec("onnx") is not None
 
 
 class WeightPool:
