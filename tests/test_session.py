@@ -134,7 +134,7 @@ def test_weight_sharing_needs_shared_files_and_onnx(exported, model, monkeypatch
     assert not BranchSessions(exported, load_manifest(exported)).share_weights
 
 
-@pytest.mark.parametrize("mode", ["auto", "shared", "session", "none"])
+@pytest.mark.parametrize("mode", ["shared", "session", "none"])
 def test_arena_modes_give_the_same_descriptors(model, monkeypatch, mode):
     """$NIGHTLOC_ORT_ARENA changes where activations live, not what the graph computes."""
     x = np.random.default_rng(3).uniform(0, 1, (1, 3, 40, 48)).astype(np.float32)
@@ -150,5 +150,5 @@ def test_arena_modes_give_the_same_descriptors(model, monkeypatch, mode):
 
 def test_bad_arena_mode_is_named(model, monkeypatch):
     monkeypatch.setenv("NIGHTLOC_ORT_ARENA", "huge")
-    with pytest.raises(NightlocError, match="ARENA='huge': choose one of auto, shared, session, none"):
+    with pytest.raises(NightlocError, match="ARENA='huge': choose one of shared, session, none"):
         BranchSessions(model, load_manifest(model)).get("night")
