@@ -298,13 +298,9 @@ def _graph_seconds(sess: Any, img: np.ndarray, reps: int) -> float:
 
 def _run_peak(model_dir: Path, d: bm.Demo, work: Path, mode: str) -> int:
     """Peak RSS of ``nightloc-run`` on the demo's night queries (its own process, by wait4)."""
-    from nightloc.runtime.index import build_index
-    from nightloc.runtime.records import ImageRecord
-
     index = work / f"{model_dir.name}.index"
     if not index.exists():
-        recs = [ImageRecord(name=f"db/{p.name}", path=p, condition="overcast-reference") for p in d.db]
-        build_index(model_dir, recs, index, threads=cores())
+        bm.build_demo_index(model_dir, d.db, index)
     args = [*map(str, d.queries), "--condition", "night", "--model", str(model_dir),
             "--index", str(index), "-o", str(work / f"r-{mode}.txt"), "--threads", str(cores()),
             "--overwrite", "--quiet"]  # fmt: skip

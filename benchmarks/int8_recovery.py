@@ -47,10 +47,11 @@ from benchmarks.common import (  # noqa: E402  # noqa: E402
     write_result,
 )
 from nightloc.export.quantize import Calibration, QuantRecipe, quantize_branch  # noqa: E402
+from nightloc.runtime.describe import Describer  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
 from nightloc.runtime.io_utils import sha256_file, write_json_atomic  # noqa: E402
 from nightloc.runtime.manifest import MANIFEST_NAME, load_manifest  # noqa: E402
-from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input  # noqa: E402
+from nightloc.runtime.preprocess import resize_max_side, scale_sides, to_input  # noqa: E402
 from nightloc.runtime.session import BranchSessions  # noqa: E402
 
 GP = DATA / "gardens-point-100-199"
@@ -111,20 +112,9 @@ def with_int8(fp32_dir: Path, out: Path, calib: dict[str, Calibration], recipe: 
 
 
 def describe(model_dir: Path, paths: list[Path], bin_name: str, precision: str) -> np.ndarray:
-    m = load_manifest(model_dir)
-    sess = BranchSessions(model_dir, m, precision, threads=cores())
-    sides = scale_sides(m.max_side, m.scales)
-    out = []
-    for p in paths:
-        img = read_image(p)
-        pooled = [sess.run(bin_name, to_input(resize_max_side(img, s)), ["pooled"])[0][0] for s in sides]
-        d = power_mean(pooled, float(m.gem_p)) if len(pooled) > 1 else l2n(pooled[0])
-        out.append(d)
-    d = np.asarray(out, np.float32)
-    if m.whitening:
-        with np.load(model_dir / m.whitening["file"]) as z:
-            d = l2n((d - z["mean"]) @ z["proj"].T)
-    return d
+    """The deployed descriptors (the runtime's Describer: multi-scale, whitening) of ``paths``."""
+    d = Describer(model_dir, precision=precision, threads=cores())
+    return np.asarray([d.describe_bin(read_image(p), bin_name) for p in paths], np.float32)
 
 
 def recall1(q: np.ndarray, d: np.ndarray) -> float:

@@ -58,16 +58,6 @@ from benchmarks.common import (  # noqa: E402
 ARCHS = ("efficientnet_lite0", "resnet50")
 STAGES = ("decode", "describe", "search", "pose")
 QUERY_CONDITION = "night"
-DB_CONDITION = "overcast-reference"
-
-
-def _build_index(model_dir: Path, db: list[Path], out: Path, precision: str) -> Path:
-    from nightloc.runtime.index import build_index
-    from nightloc.runtime.records import ImageRecord
-
-    recs = [ImageRecord(name=f"db/{p.name}", path=p, condition=DB_CONDITION) for p in db]
-    build_index(model_dir, recs, out, precision=precision, threads=cores(), overwrite=True)
-    return out
 
 
 class TorchPipeline:
@@ -143,7 +133,7 @@ def run_latency(
         tdesc_full = bm.TorchDescriber.from_checkpoint(ck)
         arch = tdesc_full.model.arch
         bin_name = tdesc_full.model.bins.bin_of(QUERY_CONDITION)
-        db_bin = tdesc_full.model.bins.bin_of(DB_CONDITION)
+        db_bin = tdesc_full.model.bins.bin_of(bm.DB_CONDITION)
         for scales_name, mdir, scales in (
             ("single", single_dir, [1.0]),
             ("multi", multi_dir, bm.MULTI_SCALES),
@@ -153,7 +143,9 @@ def run_latency(
             locs = {}
             for prec in precisions:
                 with Timer() as t:
-                    idx = _build_index(mdir, d.db, work / f"{ck.stem}_{scales_name}_{prec}.index", prec)
+                    idx = bm.build_demo_index(
+                        mdir, d.db, work / f"{ck.stem}_{scales_name}_{prec}.index", prec
+                    )
                 setup[f"index {label} {scales_name} {prec}"] = t.s
                 locs[prec] = Localizer(mdir, idx, precision=prec, threads=cores())
             torch_name = f"{label}|{scales_name}|torch"
@@ -264,7 +256,7 @@ def run_constant_cost(
         )
         with Timer() as t:
             mdir = bm.export_dir(ck, work / f"nc{n}_model")
-            idx = _build_index(mdir, d.db, work / f"nc{n}.index", "fp32")
+            idx = bm.build_demo_index(mdir, d.db, work / f"nc{n}.index", "fp32")
         log(f"N_c={n}: exported and indexed in {t.s:.0f} s")
         dirs[n] = (mdir, idx)
         runners[f"nc{n}"] = _onnx_runner(Localizer(mdir, idx, threads=cores()))

@@ -185,6 +185,20 @@ def demo() -> Demo:
     return Demo(sorted((DEMO / "db").glob("*.jpg")), sorted((DEMO / "query").glob("*.jpg")), pairs)
 
 
+#: the capture condition of the demo's database images
+DB_CONDITION = "overcast-reference"
+
+
+def build_demo_index(model_dir: Path, db: list[Path], out: Path, precision: str = "fp32") -> Path:
+    """An index of the demo's database images (``db/<name>``, condition overcast-reference)."""
+    from nightloc.runtime.index import build_index
+    from nightloc.runtime.records import ImageRecord
+
+    recs = [ImageRecord(name=f"db/{p.name}", path=p, condition=DB_CONDITION) for p in db]
+    build_index(model_dir, recs, out, precision=precision, threads=cores(), overwrite=True)
+    return out
+
+
 def decode_all(paths: list[Path]) -> list[np.ndarray]:
     return [read_image(p) for p in paths]
 

@@ -80,11 +80,11 @@ def share_weights(folder: str | os.PathLike, graph_files: Sequence[str], shared:
     """
     folder = Path(folder)
     files = list(dict.fromkeys(graph_files))
-    keys: list[set[str]] = []
+    keys: dict[str, dict[str, str]] = {}  # graph -> {initializer name: content hash}
     for g in files:
         model = onnx.load(str(folder / g))
-        keys.append({_key(t) for t in model.graph.initializer if _large(t)})
-    common = set.intersection(*keys) if keys else set()
+        keys[g] = {t.name: _key(t) for t in model.graph.initializer if _large(t)}
+    common = set.intersection(*(set(k.values()) for k in keys.values())) if keys else set()
     shared_file = DataFile(shared)
     uses: dict[str, list[str]] = {}
     for g in files:
@@ -92,9 +92,9 @@ def share_weights(folder: str | os.PathLike, graph_files: Sequence[str], shared:
         own = DataFile(data_name(g))
         used: set[str] = set()
         for t in model.graph.initializer:
-            if not _large(t):
+            key = keys[g].get(t.name)
+            if key is None:
                 continue
-            key = _key(t)
             target = shared_file if key in common else own
             offset, length = target.add(key, t.raw_data)
             used.add(target.name)

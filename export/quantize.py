@@ -185,22 +185,22 @@ def _groups(
     folder: Path, bins: BinTable, progress: Callable[[str], None] | None
 ) -> dict[str, list[Path]] | None:
     """Images per bin from condition subfolders or a dataset's records; None for a flat folder."""
-    from nightloc.runtime.conditions import UnknownConditionError
     from nightloc.runtime.readers import detect_kind, open_dataset
 
-    subs = sorted(d for d in folder.iterdir() if d.is_dir() and list_images(d))
+    subs = {d: list_images(d) for d in sorted(folder.iterdir()) if d.is_dir()}
+    subs = {d: fs for d, fs in subs.items() if fs}
     top = [f for f in folder.iterdir() if f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES]
-    known = [d for d in subs if _bin_of(bins, d.name) is not None]
-    if known and not top:
-        unknown = [d for d in subs if d not in known]
+    bin_of_sub = {d: _bin_of(bins, d.name) for d in subs}
+    if any(bin_of_sub.values()) and not top:
+        unknown = [d for d, b in bin_of_sub.items() if b is None]
         if unknown:
             raise NightlocError(
                 f"{unknown[0]}: not a condition or bin of the model (bins: {bins.describe()}); "
                 "name calibration subfolders by condition"
             )
         groups: dict[str, list[Path]] = {}
-        for d in known:
-            groups.setdefault(str(_bin_of(bins, d.name)), []).extend(list_images(d))
+        for d, fs in subs.items():
+            groups.setdefault(str(bin_of_sub[d]), []).extend(fs)
         return groups
     if not subs and not (folder / "poses.csv").is_file():
         return None
@@ -213,10 +213,11 @@ def _groups(
     groups = {}
     unknown_conditions: set[str] = set()
     for r in open_dataset(folder, kind).all_records():
-        try:
-            groups.setdefault(bins.bin_of(r.condition), []).append(r.path)
-        except UnknownConditionError:
+        b = _bin_of(bins, r.condition)
+        if b is None:
             unknown_conditions.add(r.condition)
+        else:
+            groups.setdefault(b, []).append(r.path)
     if unknown_conditions and progress:
         progress(
             "calibration: conditions not in the model's bins, not used: "

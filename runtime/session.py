@@ -21,6 +21,8 @@ from .errors import FormatError, NightlocError
 from .manifest import Manifest
 
 PRECISIONS = ("fp32", "int8")
+#: OrtArenaCfg arena_extend_strategy kSameAsRequested
+ARENA_SAME_AS_REQUESTED = 1
 _ARENA_LOCK = threading.Lock()
 _arena_registered = False
 
@@ -37,10 +39,6 @@ def shared_arena() -> None:
             )
             ort.create_and_register_allocator(info, ort.OrtArenaCfg(0, ARENA_SAME_AS_REQUESTED, -1, -1))
             _arena_registered = True
-
-
-#: OrtArenaCfg arena_extend_strategy kSameAsRequested
-ARENA_SAME_AS_REQUESTED = 1
 
 
 #: environment variable choosing the activation memory of sessions (see :func:`session_options`)
@@ -90,13 +88,14 @@ def open_session(
     path = Path(path)
     if not path.is_file():
         raise FormatError(path, "ONNX file not found")
-    arena_mode()  # a bad $NIGHTLOC_ORT_ARENA is named as such, not as a bad graph
     try:
         if pool is not None:
             return shared_weights.open_pooled(path, lambda: session_options(threads), pool)
         return ort.InferenceSession(
             str(path), sess_options=session_options(threads), providers=["CPUExecutionProvider"]
         )
+    except NightlocError:  # ours (a bad $NIGHTLOC_ORT_ARENA): already names the problem
+        raise
     except Exception as e:  # onnxruntime raises its own Fail/InvalidGraph/... types
         msg = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise FormatError(path, f"onnxruntime cannot load this graph ({msg})") from None
