@@ -60,7 +60,7 @@ def session_options(threads: int | None = None) -> ort.SessionOptions:
     (:func:`shared_arena`) without memory patterns (a pattern allocates one block per session and
     input size, which fragments a shared arena); ``session`` = onnxruntime's default (an arena
     per session, memory patterns); ``none`` = plain malloc. benchmarks/footprint.py measured
-    ``shared`` at -30 % (ResNet-50) and -33 % (EfficientNet-Lite0) peak RSS of nightloc-run
+    ``shared`` at -28 % (ResNet-50) and -33 % (EfficientNet-Lite0) peak RSS of nightloc-run
     against ``session``, at equal p50 within 5 %."""
     mode = arena_mode()
     so = ort.SessionOptions()
