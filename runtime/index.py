@@ -1,12 +1,18 @@
-"""nightloc-index: describe a database with its conditions' branches into an HNSW index.
+"""nightloc-index: describe a database with its conditions' branches into a search index.
 
 Layout of ``INDEX_DIR`` (written whole, by renaming a finished temporary directory)::
 
-    index.json      metadata: format, model manifest sha256, descriptor dim, count,
-                    HNSW settings (space 'ip', M, ef_construction, ef), hnsw.bin size,
-                    header and sha256, records.jsonl sha256, dataset, precision, skipped images
-    hnsw.bin        hnswlib index over L2-normalised descriptors (ids = record positions)
+    index.json      metadata: format, backend, model manifest sha256, descriptor dim, count,
+                    the backend's settings, files, sizes and sha256, records.jsonl sha256,
+                    dataset, precision, skipped images
+    hnsw.bin        backend ``hnsw`` (default, runtime/index_hnsw.py): hnswlib over
+                    L2-normalised descriptors (ids = record positions)
     records.jsonl   one database image per line: name, path, condition, camera, pose, place
+
+Backends live in their own modules behind :class:`AnnIndex` (``search``, ``vectors``) and a
+``build`` / ``load`` pair, chosen by ``--backend`` and recorded as index.json's ``backend``.
+Describing the shards is the engine's job (``--engine local`` here, ``ray`` in
+runtime/extract_ray.py); every engine writes the same shard files.
 
 While it runs, descriptor shards go to ``INDEX_DIR.work/`` (``plan.json`` + one
 ``shard_NNNNN.npz`` per ``shard_size`` images, each written atomically); an interrupted
@@ -19,19 +25,18 @@ from __future__ import annotations
 
 import dataclasses
 import hashlib
+import importlib
 import json
 import os
 import shutil
-import struct
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Protocol
 
 import click
-import hnswlib
 import numpy as np
 
 from .cli_common import friendly_errors
@@ -39,6 +44,7 @@ from .conditions import REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
 from .describe import Describer
 from .errors import FormatError, ImageError, MismatchError, NightlocError, UnknownConditionError
 from .images import list_images
+from .index_hnsw import default_ef_text as _default_ef_text
 from .io_utils import atomic_dir, atomic_open, read_json, sha256_file, write_json_atomic
 from .manifest import Manifest, load_manifest, manifest_sha256
 from .outputs import Input, Output, check_outputs
@@ -50,35 +56,40 @@ from .records import Dataset, ImageRecord
 INDEX_FORMAT = "nightloc-index"
 INDEX_VERSION = 1
 META_NAME = "index.json"
-HNSW_NAME = "hnsw.bin"
 RECORDS_NAME = "records.jsonl"
-#: hnswlib's saveIndex header: offsetLevel0, max_elements, cur_element_count,
-#: size_data_per_element, label_offset, offsetData (size_t), maxlevel (int),
-#: enterpoint_node (uint32), maxM, maxM0, M (size_t), mult (double), ef_construction (size_t)
-_HNSW_HEADER = struct.Struct("<6QiI3QdQ")
+#: backend name -> module (``build``, ``load``, ``REQUIRED_META``); extra backends import lazily
+BACKENDS = {"hnsw": "nightloc.runtime.index_hnsw", "faiss": "nightloc.runtime.index_faiss"}
+#: engine name -> module with ``describe_shards`` (local is :func:`describe_shards_local`)
+ENGINES = {"local": None, "ray": "nightloc.runtime.extract_ray"}
+
+
+class AnnIndex(Protocol):
+    """What a backend's ``load`` returns: search by inner product over record positions."""
+
+    search_param: str
+
+    def search(self, q: np.ndarray, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """(ids int64, inner-product scores float32), best first, of float32 rows ``q``."""
+        ...
+
+    def vectors(self, ids: Sequence[int]) -> np.ndarray:
+        """The stored (possibly approximate) descriptors of ``ids``."""
+        ...
+
+
+def ix_backend(meta: dict[str, Any]) -> str:
+    """The backend an index.json names (indexes written before backends existed are hnsw)."""
+    return str(meta.get("backend", "hnsw"))
+
+
+def backend_module(name: str) -> Any:
+    """The module of backend ``name`` (a missing optional engine is a one-line error)."""
+    if name not in BACKENDS:
+        raise NightlocError(f"unknown index backend {name!r} (known: {', '.join(BACKENDS)})")
+    return importlib.import_module(BACKENDS[name])
 
 
 # -- datasets --------------------------------------------------------------------------
-#: (largest database size, search ef) chosen from benchmarks/index_scale.py (M=16, efC=200):
-#: recall@1 against exact search stays >= ~0.975 at 2048-D and >= ~0.98 at whitened 512-D.
-EF_BY_SIZE: tuple[tuple[int, int], ...] = ((50_000, 64), (500_000, 128))
-EF_LARGE = 256
-
-
-def default_ef(n: int) -> int:
-    """Search ef for a database of ``n`` descriptors when the user gives none."""
-    for limit, ef in EF_BY_SIZE:
-        if n <= limit:
-            return ef
-    return EF_LARGE
-
-
-def _default_ef_text() -> str:
-    """The size rule of :func:`default_ef` in words, for the CLI help."""
-    steps = ", ".join(f"{ef} up to {limit:,} images" for limit, ef in EF_BY_SIZE)
-    return f"{steps}, {EF_LARGE} beyond"
-
-
 def folder_dataset(root: str | os.PathLike, condition: str) -> Dataset:
     """A plain folder of images (recursive) as a database of one condition, without poses."""
     root = Path(root)
@@ -262,6 +273,74 @@ def _read_shard(path: Path, dim: int) -> dict[str, np.ndarray] | None:
     return s
 
 
+@dataclass(frozen=True)
+class ShardJob:
+    """One resumable shard: records ``lo:hi`` described into ``path``."""
+
+    number: int
+    lo: int
+    hi: int
+    path: Path
+
+
+@dataclass(frozen=True)
+class DescribeSpec:
+    """What an engine's worker needs to describe shards: the model and how to run it."""
+
+    model_dir: str
+    precision: str
+    threads: int | None
+    strict: bool
+
+
+def describe_shard(
+    describer: Describer, recs: Sequence[ImageRecord], bins: Sequence[str], lo: int, hi: int, strict: bool
+) -> dict[str, np.ndarray]:
+    """Descriptors of records ``lo:hi`` (each with its bin), and which images failed why."""
+    descs, ok, err_idx, err_msg = [], [], [], []
+    for d in prefetch_images(range(lo, hi), lambda i: recs[i].path):
+        if d.error is not None:
+            if strict:
+                raise d.error
+            err_idx.append(d.item)
+            err_msg.append(str(d.error))
+            continue
+        descs.append(describer.describe_bin(d.image, bins[d.item]))
+        ok.append(d.item)
+    return {
+        "desc": np.stack(descs).astype(np.float32) if descs else np.zeros((0, describer.dim), np.float32),
+        "ok": np.asarray(ok, dtype=np.int64),
+        "err_idx": np.asarray(err_idx, dtype=np.int64),
+        "err_msg": np.asarray(err_msg, dtype=str),
+    }
+
+
+def write_shard(job: ShardJob, shard: dict[str, np.ndarray]) -> None:
+    """Save a finished shard atomically (a crash leaves no half-written shard)."""
+    with atomic_open(job.path, "wb") as f:
+        np.savez(f, **shard)
+
+
+def describe_shards_local(
+    describer: Describer,
+    recs: Sequence[ImageRecord],
+    bins: Sequence[str],
+    jobs: Sequence[ShardJob],
+    strict: bool,
+    done: Callable[[ShardJob], None],
+) -> None:
+    """The local engine: describe the shards one after another in this process."""
+    for job in jobs:
+        write_shard(job, describe_shard(describer, recs, bins, job.lo, job.hi, strict))
+        done(job)
+
+
+def _engine(name: str) -> Any:
+    if name not in ENGINES:
+        raise NightlocError(f"unknown engine {name!r} (known: {', '.join(ENGINES)})")
+    return importlib.import_module(ENGINES[name]) if ENGINES[name] else None
+
+
 def build_index(
     model_dir: str | os.PathLike,
     dataset: str | os.PathLike | Dataset | Sequence[ImageRecord],
@@ -281,10 +360,17 @@ def build_index(
     seed: int = 0,
     describer: Describer | None = None,
     missing: str = "error",
+    backend: str = "hnsw",
+    backend_options: dict[str, Any] | None = None,
+    engine: str = "local",
+    engine_options: dict[str, Any] | None = None,
 ) -> BuildSummary:
     """Describe every database image with its condition's bin and write ``out_dir``.
 
     ``shard_size`` images per resumable shard (None: :func:`default_shard_size`).
+    ``backend`` picks the index (``hnsw``: ``M``, ``ef_construction``, ``ef``; others take
+    ``backend_options``); ``engine`` picks who describes the shards (``local`` or ``ray``
+    with ``engine_options`` such as ``address`` and ``actors``).
     """
     t0 = time.perf_counter()
     out_dir = Path(out_dir)
@@ -300,6 +386,10 @@ def build_index(
         or (ef is not None and ef < 1)
     ):
         raise ValueError("shard_size, ef_construction and ef must be >= 1 and M >= 2")
+    back = backend_module(backend)  # an unknown backend or a missing extra: before any work
+    eng = _engine(engine)
+    if eng is not None:
+        eng.check_available()
     describer = describer or Describer(model_dir, precision=precision, threads=threads)
     label, recs = load_database(dataset, condition, missing)
     shard_size = shard_size or default_shard_size(len(recs))
@@ -316,28 +406,30 @@ def build_index(
     _prepare_work(work, _plan(describer, recs, shard_size), restart)
 
     n_shards = (len(recs) + shard_size - 1) // shard_size
-    shards: list[dict[str, np.ndarray]] = []
-    resumed = 0
+    jobs = [
+        ShardJob(s, s * shard_size, min(len(recs), (s + 1) * shard_size), work / f"shard_{s:05d}.npz")
+        for s in range(n_shards)
+    ]
+    finished = {j.number: _finished_shard(j, dim) for j in jobs}
+    todo = [j for j in jobs if finished[j.number] is None]
+    resumed = n_shards - len(todo)
     with progress_bar(len(recs), "describing database", progress) as bar:
-        for s in range(n_shards):
-            path = work / f"shard_{s:05d}.npz"
-            lo, hi = s * shard_size, min(len(recs), (s + 1) * shard_size)
-            done = _read_shard(path, dim) if path.is_file() else None
-            if done is None or (len(done["ok"]) + len(done["err_idx"])) != hi - lo:
-                done = _describe_shard(describer, recs, bins, lo, hi, strict)
-                with atomic_open(path, "wb") as f:
-                    np.savez(f, **done)
-            else:
-                resumed += 1
-            shards.append(
-                {
-                    "desc": done["desc"],
-                    "ok": done["ok"],
-                    "err_idx": done["err_idx"],
-                    "err_msg": done["err_msg"],
-                }
-            )
-            bar.update(hi - lo)
+        bar.update(sum(j.hi - j.lo for j in jobs if finished[j.number] is not None))
+
+        def done(job: ShardJob) -> None:
+            bar.update(job.hi - job.lo)
+
+        if eng is None:
+            describe_shards_local(describer, recs, bins, todo, strict, done)
+        elif todo:
+            spec = DescribeSpec(str(describer.model_dir), describer.precision, threads, strict)
+            eng.describe_shards(spec, recs, bins, todo, done, **(engine_options or {}))
+    shards = []
+    for j in jobs:
+        s = finished[j.number] or _finished_shard(j, dim)
+        if s is None:
+            raise NightlocError(f"{j.path}: shard {j.number} was not written by engine {engine!r}")
+        shards.append(s)
 
     skipped = [
         (str(recs[int(i)].path), str(m))
@@ -348,54 +440,38 @@ def build_index(
     if not ok:
         shutil.rmtree(work, ignore_errors=True)  # nothing worth resuming
         raise NightlocError(f"{label}: no database image could be described ({len(skipped)} failed)")
-    ef = ef or default_ef(len(ok))
     say = (lambda msg: click.echo(msg, err=True)) if progress else (lambda msg: None)
-    t_hnsw = time.perf_counter()
-    say(
-        f"building the HNSW index: {len(ok)} descriptors of dim {dim}, M={M}, "
-        f"ef_construction={ef_construction}"
-    )
+    opts = {"M": M, "ef_construction": ef_construction, "ef": ef} if backend == "hnsw" else {}
+    opts.update(backend_options or {})
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
-        index = hnswlib.Index(space="ip", dim=dim)
-        index.init_index(max_elements=len(ok), ef_construction=ef_construction, M=M, random_seed=seed)
-        index.set_num_threads(describer.sessions.threads)
-        pos = 0
-        for s in shards:
-            n = len(s["ok"])
-            if n:
-                index.add_items(s["desc"].astype(np.float32), np.arange(pos, pos + n))
-            pos += n
-        index.save_index(str(tmp / HNSW_NAME))
-        say(f"HNSW index built in {time.perf_counter() - t_hnsw:.1f} s")
-        with atomic_open(tmp / RECORDS_NAME, "w", encoding="utf-8") as f:
+        t_build = time.perf_counter()
+        backend_meta = back.build(
+            tmp,
+            [s["desc"] for s in shards],
+            len(ok),
+            dim,
+            threads=describer.sessions.threads,
+            seed=seed,
+            say=say,
+            **opts,
+        )
+        say(f"{back.LABEL} index built in {time.perf_counter() - t_build:.1f} s")
+        rfile = tmp / RECORDS_NAME
+        with atomic_open(rfile, "w", encoding="utf-8") as f:
             for i in ok:
                 f.write(json.dumps(record_to_json(recs[i])) + "\n")
-        rfile = tmp / RECORDS_NAME
-        hfile = tmp / HNSW_NAME
-        header = _read_header(hfile)
         m = describer.manifest
         meta = {
             "format": INDEX_FORMAT,
             "format_version": INDEX_VERSION,
+            "backend": backend,
             "model_manifest_sha256": describer.manifest_hash,
             "model_arch": m.arch,
             "bins": m.bins,
             "precision": describer.precision,
             "descriptor_dim": dim,
             "count": len(ok),
-            "space": "ip",
-            "M": M,
-            "ef_construction": ef_construction,
-            "ef": ef,
-            "hnsw_file": HNSW_NAME,
-            "hnsw_size": hfile.stat().st_size,
-            "hnsw_sha256": sha256_file(hfile),
-            "hnsw_header": {
-                "count": header[2],
-                "size_data_per_element": header[3],
-                "M": header[10],
-                "ef_construction": header[12],
-            },
+            **backend_meta,
             "records_file": RECORDS_NAME,
             "records_sha256": sha256_file(rfile),
             "dataset": label,
@@ -407,72 +483,27 @@ def build_index(
     return BuildSummary(out_dir, len(ok), skipped, resumed, time.perf_counter() - t0)
 
 
-def _describe_shard(
-    describer: Describer, recs: list[ImageRecord], bins: list[str], lo: int, hi: int, strict: bool
-) -> dict[str, np.ndarray]:
-    descs, ok, err_idx, err_msg = [], [], [], []
-    for d in prefetch_images(range(lo, hi), lambda i: recs[i].path):
-        if d.error is not None:
-            if strict:
-                raise d.error
-            err_idx.append(d.item)
-            err_msg.append(str(d.error))
-            continue
-        descs.append(describer.describe_bin(d.image, bins[d.item]))
-        ok.append(d.item)
-    return {
-        "desc": np.stack(descs).astype(np.float32) if descs else np.zeros((0, describer.dim), np.float32),
-        "ok": np.asarray(ok, dtype=np.int64),
-        "err_idx": np.asarray(err_idx, dtype=np.int64),
-        "err_msg": np.asarray(err_msg, dtype=str),
-    }
+def _finished_shard(job: ShardJob, dim: int) -> dict[str, np.ndarray] | None:
+    """A shard file that is complete for its job, else None."""
+    s = _read_shard(job.path, dim) if job.path.is_file() else None
+    if s is None or len(s["ok"]) + len(s["err_idx"]) != job.hi - job.lo:
+        return None
+    return s
 
 
 # -- loading -----------------------------------------------------------------------------
-def _read_header(path: Path) -> tuple:
-    with open(path, "rb") as f:
-        head = f.read(_HNSW_HEADER.size)
-    if len(head) < _HNSW_HEADER.size:
-        raise FormatError(path, f"truncated HNSW index ({len(head)} bytes, header needs {_HNSW_HEADER.size})")
-    return _HNSW_HEADER.unpack(head)
-
-
-def _check_hnsw(path: Path, meta: dict[str, Any], verify: bool) -> None:
-    """Size, header and hash of hnsw.bin against index.json, before hnswlib touches it."""
-    if not path.is_file():
-        raise FormatError(path, "HNSW index file missing")
-    size = path.stat().st_size
-    if size != meta["hnsw_size"]:
-        raise FormatError(
-            path, f"corrupt or truncated HNSW index: {size} bytes, index.json says {meta['hnsw_size']}"
-        )
-    h = _read_header(path)
-    count, per_elem, M, efc, max_m0 = h[2], h[3], h[10], h[12], h[9]
-    expect = max_m0 * 4 + 4 + meta["descriptor_dim"] * 4 + 8
-    if (
-        count != meta["count"]
-        or M != meta["M"]
-        or efc != meta["ef_construction"]
-        or per_elem != expect
-        or h[0] != 0
-        or h[1] < count
-        or size < _HNSW_HEADER.size + count * (per_elem + 4)
-    ):
-        raise FormatError(path, "corrupt HNSW index: its header does not match index.json")
-    if verify and sha256_file(path) != meta["hnsw_sha256"]:
-        raise FormatError(path, "corrupt HNSW index: sha256 does not match index.json")
-
-
 @dataclass
 class ImageIndex:
-    """A loaded index: HNSW over descriptors plus the database records."""
+    """A loaded index: a backend's search structure plus the database records."""
 
     path: Path
     meta: dict[str, Any]
     records: list[ImageRecord]
-    hnsw: hnswlib.Index
-    #: search ef overriding index.json's (set by ``load_index(ef=...)``)
-    ef_override: int | None = None
+    ann: AnnIndex
+
+    @property
+    def backend(self) -> str:
+        return str(self.meta.get("backend", "hnsw"))
 
     @property
     def dim(self) -> int:
@@ -480,7 +511,18 @@ class ImageIndex:
 
     @property
     def ef(self) -> int:
-        return int(self.ef_override or self.meta["ef"])
+        """HNSW search ef in use (hnsw backend only)."""
+        return int(self._hnsw_searcher().ef)
+
+    @property
+    def hnsw(self) -> Any:
+        """The hnswlib index (hnsw backend only)."""
+        return self._hnsw_searcher().hnsw
+
+    def _hnsw_searcher(self) -> Any:
+        if self.backend != "hnsw":
+            raise NightlocError(f"{self.path}: a {self.backend} index has no HNSW settings")
+        return self.ann
 
     def __len__(self) -> int:
         return len(self.records)
@@ -491,9 +533,11 @@ class ImageIndex:
         if q.shape[1] != self.dim:
             raise MismatchError(f"query descriptor dim {q.shape[1]} != index dim {self.dim} ({self.path})")
         k = max(1, min(int(k), len(self)))
-        self.hnsw.set_ef(max(self.ef, k))
-        ids, dist = self.hnsw.knn_query(q, k=k)
-        return ids.astype(np.int64), (1.0 - dist).astype(np.float32)
+        return self.ann.search(np.ascontiguousarray(q), k)
+
+    def vectors(self, ids: Sequence[int] | None = None) -> np.ndarray:
+        """Stored descriptors of ``ids`` (all records when None)."""
+        return self.ann.vectors(range(len(self)) if ids is None else ids)
 
 
 def _read_meta(index_dir: Path) -> dict[str, Any]:
@@ -505,16 +549,10 @@ def _read_meta(index_dir: Path) -> dict[str, Any]:
         raise FormatError(mpath, "not a nightloc index")
     if meta.get("format_version") != INDEX_VERSION:
         raise FormatError(mpath, f"unsupported format_version {meta.get('format_version')!r}")
-    need = (
-        "model_manifest_sha256",
-        "descriptor_dim",
-        "count",
-        "M",
-        "ef_construction",
-        "ef",
-        "hnsw_size",
-        "hnsw_sha256",
-    )
+    backend = meta.get("backend", "hnsw")
+    if backend not in BACKENDS:
+        raise FormatError(mpath, f"unknown index backend {backend!r} (known: {', '.join(BACKENDS)})")
+    need = ("model_manifest_sha256", "descriptor_dim", "count", *backend_module(backend).REQUIRED_META)
     missing = [k for k in need if k not in meta]
     if missing:
         raise FormatError(mpath, f"missing keys {missing}")
@@ -575,15 +613,18 @@ def load_index(
     verify: bool = True,
     ef: int | None = None,
     precision: str | None = None,
+    nprobe: int | None = None,
 ) -> ImageIndex:
     """Load ``INDEX_DIR``; with ``manifest`` (a Manifest or a model dir) check it belongs to that model.
 
     Every check (model match, ``precision`` match, records sha256 and count, hnsw.bin size,
     header, sha256) runs before hnswlib reads the file; ``verify=False`` skips the two
-    hashes. ``ef`` overrides the search ef stored in index.json.
+    hashes. ``ef`` (hnsw) and ``nprobe`` (faiss IVF) override the search setting stored in
+    index.json.
     """
-    if ef is not None and ef < 1:
-        raise ValueError(f"ef must be >= 1, got {ef}")
+    for name, v in (("ef", ef), ("nprobe", nprobe)):
+        if v is not None and v < 1:
+            raise ValueError(f"{name} must be >= 1, got {v}")
     index_dir = Path(index_dir)
     meta = _read_meta(index_dir)
     if isinstance(manifest, (str, os.PathLike)):
@@ -600,16 +641,10 @@ def load_index(
             raise FormatError(rpath, f"bad record ({e})", i) from None
     if len(records) != meta["count"]:
         raise FormatError(rpath, f"{len(records)} records, index.json says {meta['count']}")
-    hpath = index_dir / meta.get("hnsw_file", HNSW_NAME)
-    _check_hnsw(hpath, meta, verify)
-    hnsw = hnswlib.Index(space=meta.get("space", "ip"), dim=int(meta["descriptor_dim"]))
-    try:
-        hnsw.load_index(str(hpath), max_elements=int(meta["count"]))
-    except RuntimeError as e:
-        raise FormatError(hpath, f"hnswlib cannot load the index ({e})") from None
-    ix = ImageIndex(index_dir, meta, records, hnsw, ef_override=ef)
-    hnsw.set_ef(ix.ef)
-    hnsw.set_num_threads(int(threads) if threads else 1)
+    ann = backend_module(ix_backend(meta)).load(
+        index_dir, meta, verify=verify, threads=int(threads) if threads else 1, ef=ef, nprobe=nprobe
+    )
+    ix = ImageIndex(index_dir, meta, records, ann)
     return ix
 
 
@@ -673,6 +708,33 @@ def load_index(
     default=None,
     help="also write hloc's global-descriptor file of the database (needs nightloc[hloc])",
 )
+@click.option(
+    "--backend",
+    type=click.Choice(list(BACKENDS)),
+    default="hnsw",
+    show_default=True,
+    help="search index: hnsw (hnswlib) or faiss (needs nightloc[faiss])",
+)
+@click.option(
+    "--factory",
+    default=None,
+    help="faiss index factory string, e.g. 'IVF4096,PQ64np' [default: chosen by database size]",
+)
+@click.option("--nprobe", type=click.IntRange(1, None), default=None, help="faiss IVF lists searched, stored")
+@click.option(
+    "--refine/--no-refine",
+    default=None,
+    help="faiss: re-rank the candidates with the raw descriptors (kept beside the codes)",
+)
+@click.option(
+    "--engine",
+    type=click.Choice(list(ENGINES)),
+    default="local",
+    show_default=True,
+    help="who describes the shards: this process, or Ray tasks (needs nightloc[ray])",
+)
+@click.option("--address", default=None, help="ray: cluster address ('auto': a running cluster)")
+@click.option("--actors", type=click.IntRange(1, None), default=None, help="ray: describing actors")
 @click.option("-q", "--quiet", is_flag=True, help="no progress bar")
 @friendly_errors
 def cli(
@@ -691,9 +753,16 @@ def cli(
     restart: bool,
     skip_missing: bool,
     h5: Path | None,
+    backend: str,
+    factory: str | None,
+    nprobe: int | None,
+    refine: bool | None,
+    engine: str,
+    address: str | None,
+    actors: int | None,
     quiet: bool,
 ) -> None:
-    """Describe the database of DATASET with MODEL and write an HNSW index to INDEX_DIR.
+    """Describe the database of DATASET with MODEL and write a search index to INDEX_DIR.
 
     A plain folder of images (no poses.csv) without --condition is taken as the reference
     condition (overcast-reference), without poses.
@@ -724,6 +793,10 @@ def cli(
             restart=restart,
             progress=not quiet,
             missing="skip" if skip_missing else "error",
+            backend=backend,
+            backend_options=_given(factory=factory, nprobe=nprobe, refine=refine),
+            engine=engine,
+            engine_options=_given(address=address, actors=actors),
         )
     except ImageError as e:
         raise ImageError(f"{e} (--strict; finished shards are kept in {work_dir_of(out_dir)})") from None
@@ -744,12 +817,17 @@ def cli(
         click.echo(f"wrote the hloc descriptors of {n} database images to {h5}")
 
 
+def _given(**options: Any) -> dict[str, Any]:
+    """The options the user gave (None: left to the backend or engine)."""
+    return {k: v for k, v in options.items() if v is not None}
+
+
 def write_index_descriptors(index_dir: str | os.PathLike, h5: str | os.PathLike) -> int:
     """hloc's global-descriptor file of an index's database (the vectors HNSW holds)."""
     from .hloc import write_global_descriptors
 
     ix = load_index(index_dir)
-    vecs = np.asarray(ix.hnsw.get_items(list(range(len(ix)))), dtype=np.float32)
+    vecs = ix.vectors()
     return write_global_descriptors(h5, zip((r.name for r in ix.records), vecs, strict=True))
 
 

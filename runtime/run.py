@@ -277,6 +277,7 @@ class Localizer:
         fuse_topk: int = 1,
         verify: bool = True,
         ef: int | None = None,
+        nprobe: int | None = None,
     ) -> None:
         self.describer = Describer(model_dir, precision=precision, threads=threads, verify=verify)
         self.index: ImageIndex = load_index(
@@ -286,6 +287,7 @@ class Localizer:
             threads=1,
             verify=verify,
             ef=ef,
+            nprobe=nprobe,
             precision=self.describer.precision,
         )
         if k < 1 or fuse_topk < 1:
@@ -684,6 +686,9 @@ def _record(summary: RunSummary, fj: Any, it: QueryItem, loc: Localization, pose
 )
 @click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
 @click.option("--ef", type=int, default=None, help="HNSW search ef [default: the index's, see index.json]")
+@click.option(
+    "--nprobe", type=int, default=None, help="faiss IVF lists searched [default: the index's, see index.json]"
+)
 @click.option("--queue", "queue_size", type=int, default=8, show_default=True, help="images decoded ahead")
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
 @click.option("--overwrite", is_flag=True, help="replace existing OUT and JSONL files")
@@ -707,6 +712,7 @@ def cli(
     precision: str,
     threads: int | None,
     ef: int | None,
+    nprobe: int | None,
     queue_size: int,
     strict: bool,
     overwrite: bool,
@@ -728,7 +734,14 @@ def cli(
 
         _h5py()  # a missing h5py is an error before any work
     loc = Localizer(
-        model_dir, index_dir, precision=precision, threads=threads, k=k, fuse_topk=fuse_topk, ef=ef
+        model_dir,
+        index_dir,
+        precision=precision,
+        threads=threads,
+        k=k,
+        fuse_topk=fuse_topk,
+        ef=ef,
+        nprobe=nprobe,
     )
     items, conds = _conditions(items, condition, condition_from_path, loc.describer.manifest.bin_table)
     items, notes = name_items(items, dataset, condition_from_path)

@@ -11,6 +11,7 @@ import pytest
 from click.testing import CliRunner
 
 from nightloc.runtime import index as index_mod
+from nightloc.runtime import index_hnsw
 from nightloc.runtime.describe import Describer
 from nightloc.runtime.errors import (
     FormatError,
@@ -197,19 +198,19 @@ def test_cli(world, tmp_path):
 
 def test_header_layout_matches_hnswlib(world):
     """The struct we parse is hnswlib's: count and M read back as written."""
-    h = index_mod._read_header(world["idx"] / "hnsw.bin")
+    h = index_hnsw.read_header(world["idx"] / "hnsw.bin")
     assert (h[2], h[10], h[12]) == (N, 16, 200)
 
 
 def test_default_ef_steps_at_every_ef_by_size_boundary():
     """Up to and including each limit the step's ef, one image more the next step's (or EF_LARGE)."""
-    steps = index_mod.EF_BY_SIZE
-    efs = [ef for _, ef in steps] + [index_mod.EF_LARGE]
+    steps = index_hnsw.EF_BY_SIZE
+    efs = [ef for _, ef in steps] + [index_hnsw.EF_LARGE]
     assert efs == sorted(set(efs)) and [lim for lim, _ in steps] == sorted({lim for lim, _ in steps})
-    assert index_mod.default_ef(1) == efs[0]
+    assert index_hnsw.default_ef(1) == efs[0]
     for j, (limit, ef) in enumerate(steps):
-        assert index_mod.default_ef(limit) == ef
-        assert index_mod.default_ef(limit + 1) == efs[j + 1]
+        assert index_hnsw.default_ef(limit) == ef
+        assert index_hnsw.default_ef(limit + 1) == efs[j + 1]
 
 
 @pytest.mark.parametrize(
@@ -221,23 +222,23 @@ def test_default_ef_steps_at_every_ef_by_size_boundary():
     ],
 )
 def test_build_stores_the_ef_of_its_size_step(world, tmp_path, monkeypatch, table, expect):
-    monkeypatch.setattr(index_mod, "EF_BY_SIZE", table)
+    monkeypatch.setattr(index_hnsw, "EF_BY_SIZE", table)
     build_index(world["model"], world["db"], tmp_path / "i", threads=1)
     stored = json.loads((tmp_path / "i" / "index.json").read_text())["ef"]
-    assert stored == (index_mod.EF_LARGE if expect is None else expect)
+    assert stored == (index_hnsw.EF_LARGE if expect is None else expect)
     assert load_index(tmp_path / "i", world["model"]).hnsw.ef == stored
 
 
 def test_build_picks_ef_from_size_and_run_can_override(world, tmp_path, monkeypatch):
-    monkeypatch.setattr(index_mod, "EF_BY_SIZE", ((10, 16), (20, 32)))  # N=24 images -> the large ef
+    monkeypatch.setattr(index_hnsw, "EF_BY_SIZE", ((10, 16), (20, 32)))  # N=24 images -> the large ef
     build_index(world["model"], world["db"], tmp_path / "i", threads=1)
-    assert json.loads((tmp_path / "i" / "index.json").read_text())["ef"] == index_mod.EF_LARGE
+    assert json.loads((tmp_path / "i" / "index.json").read_text())["ef"] == index_hnsw.EF_LARGE
     ix = load_index(tmp_path / "i", world["model"], ef=7)
     assert ix.ef == 7 and ix.hnsw.ef == 7
     d = Describer(world["model"], threads=1)
     ids, _ = ix.search(d.describe(noisy(world["images"][2], seed=5), "night"), k=3)
     assert ix.hnsw.ef == 7 and ix.records[ids[0, 0]].name == "db/002.png"  # k=3 < ef: ef kept
-    assert load_index(tmp_path / "i", world["model"]).ef == index_mod.EF_LARGE
+    assert load_index(tmp_path / "i", world["model"]).ef == index_hnsw.EF_LARGE
     with pytest.raises(ValueError, match="ef must be >= 1"):
         load_index(tmp_path / "i", world["model"], ef=0)
 
