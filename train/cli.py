@@ -107,9 +107,9 @@ def init(
     )
 
 
-if __name__ == "__main__":  # pragma: no cover
-    main()
-
 from .fit import fit_command  # noqa: E402
 
 main.add_command(fit_command)
+
+if __name__ == "__main__":  # pragma: no cover  (python -m nightloc.train.cli, e.g. under torchrun)
+    main()

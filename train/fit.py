@@ -19,6 +19,13 @@ drawn from ``(seed, epoch)``, so a resumed run continues exactly as an uninterru
 After the last epoch learned whitening is fitted on multi-scale descriptors of positive
 pairs (balanced across conditions, from held-out places where the data allows) at the test
 recipe and stored in the final checkpoint, with the test recipe as its descriptor config.
+
+Under ``torchrun`` (train/distributed.py) every process draws the same tuples; each embeds its
+share of the images to mine, validate and whiten, and the descriptors are all-gathered, so
+every rank mines the same negatives and fits the same whitening. Each optimiser step's
+``batch_tuples`` tuples are split across the ranks and the model is wrapped in
+DistributedDataParallel; the loss is scaled by the world size so that the averaged gradient
+is the 1-process gradient of the same global batch. Rank 0 alone logs and writes files.
 """
 
 from __future__ import annotations
@@ -26,15 +33,19 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import time
 from collections import Counter
 from collections.abc import Callable, Sequence
+from contextlib import nullcontext
 from pathlib import Path
 from typing import Any
 
 import click
 import numpy as np
 import torch
+from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 
 from nightloc.runtime.cli_common import friendly_errors
 from nightloc.runtime.conditions import DAY, REFERENCE_CONDITION, ROBOTCAR_CONDITIONS, BinTable
@@ -45,7 +56,8 @@ from nightloc.runtime.records import Dataset, ImageRecord
 from .augment import SYNTHETIC_NIGHT, AugmentingLoader, find_night_bin, night_twins
 from .checkpoint import load_checkpoint, load_tensors, save_checkpoint
 from .config import TrainConfig, load_config
-from .extract import ImageLoader, extract_descriptors, forward_images, progress
+from .distributed import Dist, from_env, shutdown
+from .extract import Extracted, ImageLoader, extract_descriptors, forward_images, progress
 from .loss import contrastive_loss, pair_distances
 from .model import ConditionExpertNet, build_model, freeze_batchnorm
 from .tuples import TrainTuple, TupleMiner, recall_at_k, retrieval_ground_truth, split_dataset
@@ -164,6 +176,25 @@ def tuple_loss(
     return loss, dp, dn
 
 
+class TupleLoss(nn.Module):
+    """:func:`tuple_loss` as one module call: what DistributedDataParallel wraps (one forward
+    per tuple, however many image sizes the tuple has)."""
+
+    def __init__(self, model: ConditionExpertNet) -> None:
+        super().__init__()
+        self.model = model
+
+    def forward(
+        self,
+        images: Sequence[np.ndarray],
+        bin_idx: Sequence[int],
+        n_pos: int,
+        margin: float,
+        device: torch.device,
+    ) -> tuple[torch.Tensor, float, float]:
+        return tuple_loss(self.model, images, bin_idx, n_pos, margin, device)
+
+
 class Trainer:
     """State of one training run (built by :func:`fit`)."""
 
@@ -174,10 +205,16 @@ class Trainer:
         out_dir: Path,
         log: Callable[[str], None],
         show_progress: bool,
+        dist: Dist | None = None,
     ) -> None:
-        self.cfg, self.out_dir, self.log, self.show = cfg, out_dir, log, show_progress
+        self.dist = dist or Dist()
+        self.cfg, self.out_dir = cfg, out_dir
+        self.log = log if self.dist.is_main else (lambda s: None)
+        self.show = show_progress and self.dist.is_main
         self.device = resolve_device(cfg.optim.device)
-        torch.set_num_threads(cfg.optim.threads)
+        if self.dist.enabled and self.device.type == "cuda":
+            self.device = torch.device("cuda", self.dist.local_rank)
+        torch.set_num_threads(self.dist.threads() if self.dist.enabled else cfg.optim.threads)
         # denormal activations slow CPU training >10x once Adam has moved the weights
         torch.set_flush_denormal(True)
         if self.device.type == "cuda":
@@ -197,6 +234,24 @@ class Trainer:
         self.model = build_model(cfg.model.arch, cfg.model.n_specific, self.bins, cfg.backbone_weights)
         freeze_batchnorm(self.model, train_specific_affine=cfg.optim.train_bn_affine)
         self.model.to(self.device)
+        self.step_module: nn.Module = TupleLoss(self.model)
+        if self.dist.enabled:
+            # branches a tuple does not use get no gradient: find_unused_parameters
+            self.step_module = DistributedDataParallel(
+                self.step_module,
+                device_ids=[self.device.index] if self.device.type == "cuda" else None,
+                find_unused_parameters=True,
+                forward_sync_buffers=False,  # BatchNorm statistics are frozen (synced once, at init)
+            )
+            self.log(
+                f"distributed: {self.dist.world} processes ({self.dist.backend}), "
+                f"{torch.get_num_threads()} threads each"
+            )
+            if cfg.optim.batch_tuples < self.dist.world:
+                self.log(
+                    f"note: optim.batch_tuples {cfg.optim.batch_tuples} < {self.dist.world} processes: "
+                    "the ranks without a tuple in a step compute a zero-weight stand-in"
+                )
         gem = [self.model.gem.p]
         rest = [p for p in self.model.parameters() if p.requires_grad and p is not self.model.gem.p]
         self.opt = torch.optim.Adam(
@@ -300,8 +355,8 @@ class Trainer:
             loader=self.loader,
             show_progress=self.show,
         )
-        q = extract_descriptors(self.model, queries, label="validation queries", **kw)
-        d = extract_descriptors(self.model, db, label="validation database", **kw)
+        q = self.extract(queries, label="validation queries", **kw)
+        d = self.extract(db, label="validation database", **kw)
         if not len(q.index) or not len(d.index):
             return None
         white = self.fit_whitening(side, quiet=True)
@@ -322,6 +377,19 @@ class Trainer:
     def best_epoch(self) -> tuple[int, dict[str, float]] | None:
         return best_epoch(self.history)
 
+    def extract(self, records: Sequence[ImageRecord], *args: Any, **kw: Any) -> Extracted:
+        """:func:`extract_descriptors` of ``records``; under torchrun each rank describes its share
+        and every rank gets all of them (all-gathered, in record order)."""
+        if not self.dist.enabled:
+            return extract_descriptors(self.model, records, *args, **kw)
+        mine = self.dist.part(range(len(records)))
+        ex = extract_descriptors(self.model, [records[i] for i in mine], *args, **kw)
+        parts = self.dist.all_gather((np.asarray(mine, np.int64)[ex.index], ex.descriptors, ex.failed))
+        index = np.concatenate([p[0] for p in parts])
+        order = np.argsort(index, kind="stable")
+        desc = np.concatenate([p[1] for p in parts], 0)[order]
+        return Extracted(desc, index[order], [f for p in parts for f in p[2]])
+
     # -- one epoch ----------------------------------------------------------------------------
     def mine(self, rng: np.random.Generator) -> list[TrainTuple]:
         """This epoch's tuples with hard negatives from a pool embedded by the current model."""
@@ -330,8 +398,7 @@ class Trainer:
         positives = [m.sample_positives(a, rng) for a in anchors]
         pool = m.sample_pool(rng)
         need = sorted(set(anchors) | set(pool.tolist()))
-        ex = extract_descriptors(
-            self.model,
+        ex = self.extract(
             [m.records[i] for i in need],
             self.cfg.model.max_side,
             [1.0],
@@ -356,51 +423,75 @@ class Trainer:
             rng,
         )
 
+    def _load(self, t: TrainTuple) -> tuple[list[np.ndarray], list[int]] | None:
+        """The images and branches of a tuple, or None (with a warning) when one cannot be read."""
+        recs = [self.miner.records[i] for i in t.indices]
+        try:
+            images = [self.loader.load(r, self.cfg.model.max_side) for r in recs]
+        except ImageError as e:
+            click.echo(f"Warning: tuple skipped: {e}", err=True)
+            return None
+        return images, [self.bin_of(r) for r in recs]
+
+    def train_step(self, batch: Sequence[TrainTuple], stats: dict[str, list[float]]) -> int:
+        """One optimiser step on ``batch`` (this rank's share of it); the number of tuples skipped.
+
+        Gradients of a rank's tuples accumulate locally (``no_sync``) and are all-reduced with
+        the last one. A rank whose share is empty or unreadable runs a readable tuple of the
+        step with weight 0, so that every rank joins the all-reduce and no parameter gets a
+        gradient that the 1-process step would not give it.
+        """
+        cfg, world = self.cfg, self.dist.world
+        share = self.dist.part(batch)
+        work = [(t, x) for t in share if (x := self._load(t)) is not None]
+        skipped = len(share) - len(work)
+        weight = 1.0
+        if not work and self.dist.enabled:
+            stand_in = next(((t, x) for t in batch if (x := self._load(t)) is not None), None)
+            work, weight = ([stand_in], 0.0) if stand_in is not None else ([], 0.0)
+        if not work:  # no tuple of the step is readable, on any rank
+            return skipped
+        for j, (t, (images, bidx)) in enumerate(work):
+            sync = j == len(work) - 1 or not self.dist.enabled
+            with nullcontext() if sync else self.step_module.no_sync():
+                loss, dp, dn = self.step_module(images, bidx, len(t.positives), cfg.optim.margin, self.device)
+                (loss * (weight * world)).backward()
+            if weight:
+                stats["loss"].append(float(loss.detach()))
+                stats["d_pos"].append(dp)
+                stats["d_neg"].append(dn)
+        self.opt.step()
+        self.opt.zero_grad(set_to_none=True)
+        return skipped
+
     def train_epoch(self, tuples: list[TrainTuple]) -> dict[str, float]:
+        """One pass over the tuples, ``batch_tuples`` per optimiser step (split across ranks)."""
         cfg = self.cfg
         self.model.train()
         self.opt.zero_grad(set_to_none=True)
-        losses, dps, dns = [], [], []
-        skipped = in_batch = 0
+        stats: dict[str, list[float]] = {"loss": [], "d_pos": [], "d_neg": []}
+        skipped, step = 0, cfg.optim.batch_tuples
         with progress(len(tuples), f"epoch {self.epoch + 1}/{cfg.optim.epochs}", self.show) as bar:
-            for t in tuples:
-                recs = [self.miner.records[i] for i in t.indices]
-                try:
-                    images = [self.loader.load(r, cfg.model.max_side) for r in recs]
-                except ImageError as e:
-                    skipped += 1
-                    click.echo(f"Warning: tuple skipped: {e}", err=True)
-                    bar.update(1)
-                    continue
-                bidx = [self.bin_of(r) for r in recs]
-                loss, dp, dn = tuple_loss(
-                    self.model, images, bidx, len(t.positives), cfg.optim.margin, self.device
-                )
-                loss.backward()
-                losses.append(float(loss.detach()))
-                dps.append(dp)
-                dns.append(dn)
-                in_batch += 1
-                if in_batch == cfg.optim.batch_tuples:
-                    self.opt.step()
-                    self.opt.zero_grad(set_to_none=True)
-                    in_batch = 0
-                bar.update(1)
-            if in_batch:
-                self.opt.step()
-                self.opt.zero_grad(set_to_none=True)
+            for start in range(0, len(tuples), step):
+                batch = tuples[start : start + step]
+                skipped += self.train_step(batch, stats)
+                bar.update(len(batch))
         self.sched.step()
+        if self.dist.enabled:
+            parts = self.dist.all_gather((stats, skipped))
+            stats = {k: [v for p in parts for v in p[0][k]] for k in stats}
+            skipped = sum(p[1] for p in parts)
         return {
-            "loss": float(np.mean(losses)) if losses else float("nan"),
-            "d_pos": float(np.mean(dps)) if dps else float("nan"),
-            "d_neg": float(np.mean(dns)) if dns else float("nan"),
-            "tuples": len(losses),
+            **{k: float(np.mean(v)) if v else float("nan") for k, v in stats.items()},
+            "tuples": len(stats["loss"]),
             "skipped": skipped,
         }
 
     # -- state ------------------------------------------------------------------------------------
     def save(self, best: bool = False) -> None:
-        """``last.pt``, ``best.pt`` when ``best``, and the resumable ``train_state.pt``."""
+        """``last.pt``, ``best.pt`` when ``best``, and the resumable ``train_state.pt`` (rank 0)."""
+        if not self.dist.is_main:
+            return
         cfg = self.cfg
         ck_cfg = {**_checkpoint_config(cfg), "epoch": self.epoch}
         save_checkpoint(self.out_dir / LAST_NAME, self.model, ck_cfg, None)
@@ -421,6 +512,27 @@ class Trainer:
         write_json_atomic(self.out_dir / LOG_NAME, {"config": cfg.to_dict(), "history": self.history})
 
     def restore(self) -> None:
+        """Continue from ``train_state.pt`` (read by rank 0, sent to the other ranks)."""
+        if not self.dist.enabled:
+            st = self._read_state()
+        else:
+            got: tuple[dict | None, str | None] = (None, None)
+            if self.dist.is_main:
+                try:
+                    got = (self._read_state(), None)
+                except NightlocError as e:
+                    got = (None, str(e))
+            st, err = self.dist.broadcast(got)
+            if err is not None:
+                raise NightlocError(err)  # on every rank, not only on rank 0
+        self.model.load_state_dict(st["model"])
+        self.model.to(self.device)
+        self.opt.load_state_dict(st["optimizer"])
+        self.sched.load_state_dict(st["scheduler"])
+        self.epoch = int(st["epoch"])
+        self.history = json.loads(st["history"])
+
+    def _read_state(self) -> dict:
         path = self.out_dir / STATE_NAME
         if not path.is_file():
             raise FormatError(path, "nothing to resume: no training state in this output folder")
@@ -435,12 +547,7 @@ class Trainer:
             raise FormatError(
                 path, f"config differs from the run being resumed: {k} = {old.get(k)!r} there, {new[k]!r} now"
             )
-        self.model.load_state_dict(st["model"])
-        self.model.to(self.device)
-        self.opt.load_state_dict(st["optimizer"])
-        self.sched.load_state_dict(st["scheduler"])
-        self.epoch = int(st["epoch"])
-        self.history = json.loads(st["history"])
+        return st
 
     # -- whitening ------------------------------------------------------------------------------
     def fit_whitening(self, max_side: int | None = None, quiet: bool = False) -> dict | None:
@@ -453,8 +560,7 @@ class Trainer:
         miner = self.white_miner or self.miner
         pairs = miner.pairs(rng, wc.n_pairs, exclude_conditions=[SYNTHETIC_NIGHT])
         images = sorted({i for p in pairs for i in p})
-        ex = extract_descriptors(
-            self.model,
+        ex = self.extract(
             [miner.records[i] for i in images],
             max_side or tc.max_side,
             tc.scales,
@@ -471,7 +577,10 @@ class Trainer:
             return None
         q = np.array([row[a] for a, _ in pairs])
         p = np.array([row[b] for _, b in pairs])
-        white = learn_whitening(ex.descriptors, q, p, wc.dim, wc.shrinkage)
+        # fitted once, on rank 0, from the descriptors every rank described a share of
+        white = self.dist.broadcast(
+            learn_whitening(ex.descriptors, q, p, wc.dim, wc.shrinkage) if self.dist.is_main else None
+        )
         if not quiet:
             kinds = Counter(
                 "-".join(sorted((miner.records[a].condition, miner.records[b].condition))) for a, b in pairs
@@ -523,10 +632,31 @@ def fit(
 
     ``dataset`` replaces reading ``config.data.path`` (e.g. a Nordland place range).
     ``resume`` continues the run in ``output.dir``; without it an existing run there is
-    refused unless ``overwrite``.
+    refused unless ``overwrite``. Under ``torchrun`` this process joins the others (gloo on
+    CPU, nccl on CUDA) and rank 0 writes the files.
     """
+    config.validate()
+    d = from_env(resolve_device(config.optim.device).type)
+    try:
+        tr = train_run(config, resume, dataset, overwrite, log, show_progress, d)
+        return tr.out_dir / config.output.name
+    finally:
+        shutdown(d)
+
+
+def train_run(
+    config: TrainConfig,
+    resume: bool = False,
+    dataset: Dataset | None = None,
+    overwrite: bool = False,
+    log: Callable[[str], None] | None = None,
+    show_progress: bool = True,
+    dist: Dist | None = None,
+) -> Trainer:
+    """:func:`fit` in a process group that the caller manages; the finished :class:`Trainer`."""
     from nightloc.runtime.readers import open_dataset
 
+    dist = dist or Dist()
     log = log or (lambda s: click.echo(s, err=True))
     config.validate()
     out_dir = Path(config.output.dir)
@@ -538,8 +668,11 @@ def fit(
         if not config.data.path:
             raise NightlocError("no dataset: set [data] path in the config or pass --data")
         dataset = open_dataset(config.data.path, kind=config.data.kind, missing=config.data.missing)
-    tr = Trainer(config, dataset, out_dir, log, show_progress)  # bad bins, data or weights: nothing written
-    out_dir.mkdir(parents=True, exist_ok=True)
+    # bad bins, data or weights: nothing written
+    tr = Trainer(config, dataset, out_dir, log, show_progress, dist)
+    log = tr.log
+    if dist.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
     log(f"{tr.miner.summary()}; device {tr.device}; bins {', '.join(tr.bins.names)}")
     if resume:
         tr.restore()
@@ -561,23 +694,26 @@ def fit(
         tuples = tr.mine(rng)
         stats = tr.train_epoch(tuples)
         tr.epoch += 1
+        dist.check_same(tr.model, f"epoch {tr.epoch}")
         rec = {"epoch": tr.epoch, **stats, "lr": lr, "val": tr.validate(), "seconds": time.time() - t0}
         tr.history.append(rec)
         tr.save(best=tr.best_epoch() is not None and tr.best_epoch()[0] == tr.epoch)
         log(_fmt(rec))
     best = tr.best_epoch()
     if config.optim.keep == "best" and best is not None and best[0] != tr.epoch:
-        model, _, _ = load_checkpoint(out_dir / BEST_NAME)
-        tr.model.load_state_dict(model.state_dict())
+        kept = load_checkpoint(out_dir / BEST_NAME)[0].state_dict() if dist.is_main else None
+        tr.model.load_state_dict(dist.broadcast(kept))
         log(f"keeping epoch {best[0]} (best validation R@1 {best[1]['R@1']:.3f}; last epoch {tr.epoch})")
     white = tr.fit_whitening()
     final = out_dir / config.output.name
     ck = _checkpoint_config(config)
     ck["epoch"] = best[0] if config.optim.keep == "best" and best is not None else tr.epoch
-    save_checkpoint(final, tr.model, ck, white)
-    write_json_atomic(out_dir / LOG_NAME, {"config": config.to_dict(), "history": tr.history})
+    if dist.is_main:
+        save_checkpoint(final, tr.model, ck, white)
+        write_json_atomic(out_dir / LOG_NAME, {"config": config.to_dict(), "history": tr.history})
+    dist.barrier()  # every rank returns once the checkpoint exists
     log(f"wrote {final} (epoch {ck['epoch']} of {tr.epoch})")
-    return final
+    return tr
 
 
 @click.command("fit", context_settings={"help_option_names": ["-h", "--help"]})
@@ -616,4 +752,5 @@ def fit_command(
         }
     )
     path = fit(cfg, resume=resume, overwrite=overwrite, show_progress=not quiet)
-    click.echo(str(path))
+    if os.environ.get("RANK", "0") == "0":  # under torchrun, one line, from rank 0
+        click.echo(str(path))
