@@ -35,8 +35,10 @@ from benchmarks.common import limit_cores_from_argv  # noqa: E402
 CORE_INFO = limit_cores_from_argv()
 
 import gc  # noqa: E402
+import importlib.util  # noqa: E402
 import math  # noqa: E402
 import os  # noqa: E402
+import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
@@ -462,6 +464,337 @@ def _print_row(r: dict[str, Any]) -> None:
         )
 
 
+# ----------------------------------------------------------------------------- faiss rows
+FAISS_FULL_SIZES = (50_000, 1_000_000, 10_000_000)
+#: above this size a faiss row draws from a generator at the index dimension (a stream, see
+#: :func:`faiss_data`): rendering 10M descriptors at 2048-d costs ~30 min on 2 cores
+FAISS_STREAM_FROM = 2_000_000
+#: the largest raw-vector file a benchmark row writes for refinement (10M x 512-d: 20 GB)
+FAISS_RAW_MAX_BYTES = 32 * 2**30
+
+
+@dataclass(frozen=True)
+class FaissConfig:
+    """One faiss index of a row: its factory and whether the raw vectors are kept (refinement)."""
+
+    factory: str
+    refine: bool = False
+
+    @classmethod
+    def parse(cls, text: str) -> FaissConfig:
+        text = text.strip()
+        return cls(text.removesuffix("+refine"), text.endswith("+refine"))
+
+    @property
+    def label(self) -> str:
+        return self.factory + ("+refine" if self.refine else "")
+
+
+def faiss_configs(n: int, dim: int) -> list[FaissConfig]:
+    """The indexes measured at size ``n``: the automatic choice around its steps, PQ with refinement."""
+    from nightloc.runtime import index_faiss as F
+
+    nlist = F.default_nlist(n)
+    m = F.pq_m(dim)
+    bits = "" if n >= F.MIN_PER_CENTROID * 256 else "x4"  # 8-bit PQ needs 9,984 training vectors
+    raw = n * dim * 4
+    room = shutil.disk_usage(tempfile.gettempdir()).free > 1.2 * raw
+    if raw <= FAISS_RAW_MAX_BYTES and not room:
+        log(
+            f"  no refinement at n={n:,}: {raw / 2**30:.1f} GiB of raw vectors do not fit in "
+            f"{tempfile.gettempdir()}"
+        )
+    pq = FaissConfig(f"IVF{nlist},PQ{m}{bits}np", refine=raw <= FAISS_RAW_MAX_BYTES and room)
+    if n <= F.flat_max(dim):
+        return [FaissConfig("Flat"), FaissConfig(f"IVF{nlist},Flat"), pq]
+    if n <= F.ivf_flat_max(dim):
+        return [FaissConfig(f"IVF{nlist},Flat"), pq]
+    return [pq]
+
+
+def faiss_data(model: DescriptorModel, n: int, dim: int, n_queries: int, seed: int, quick: bool) -> tuple:
+    """(data set, whitening, generator note) of a faiss row of ``n`` descriptors at ``dim``."""
+    if n < FAISS_STREAM_FROM or model.dim == dim:
+        return StructuredSet(model, n, n_queries, seed=seed), None, None
+    small = DescriptorModel.synthetic(dim=dim, seed=seed)
+    data = StructuredSet(small, n, n_queries, seed=seed)
+    w = Whitening.fit(data.fit_sample(max(4 * dim, 4000 if quick else 20000)), dim)
+    return (
+        data,
+        w,
+        f"{dim}-d GeM-like generator whitened {dim}->{dim} (a stream; 2048-d is too slow at this size)",
+    )
+
+
+def _merge_candidates(best_s, best_i, s, i, k):
+    """Merge a chunk's top-k (scores ``s``, ids ``i``) into the running top-k."""
+    alls, alli = np.concatenate([best_s, s], 1), np.concatenate([best_i, i], 1)
+    top = np.argsort(-alls, axis=1, kind="stable")[:, :k]
+    return np.take_along_axis(alls, top, 1), np.take_along_axis(alli, top, 1)
+
+
+def _id_recall(found: np.ndarray, truth: np.ndarray, k: int) -> float:
+    """Fraction of the exact top-k ids among the returned top-k."""
+    hits = [len(set(f[:k].tolist()) & set(t[:k].tolist())) for f, t in zip(found, truth, strict=True)]
+    return float(np.mean(hits) / k)
+
+
+def _sample_train(data: Any, whiten: Whitening | None, size: int, piece: int, seed: int) -> np.ndarray:
+    """``size`` held-out training descriptors: fresh views (own noise) of places all along the route."""
+    if size <= 0:
+        return np.zeros((0, 1), np.float32)
+    piece = min(piece, data.n)
+    pieces = -(-size // piece)
+    rng = np.random.default_rng([seed, 43, data.n])
+    starts = np.sort(rng.choice(max(1, data.n - piece + 1), size=pieces, replace=pieces > data.n - piece + 1))
+    out = []
+    for lo in starts:
+        x = data.chunk(int(lo), int(min(data.n, lo + piece)))
+        out.append(whiten(x) if whiten is not None else x)
+    return np.ascontiguousarray(np.concatenate(out)[:size])
+
+
+def run_faiss_row(
+    data: Any,
+    dim: int,
+    whiten: Whitening | None,
+    configs: list[FaissConfig],
+    nprobes: list[int],
+    n_latency: int,
+    chunk: int,
+    exact_resident_bytes: int,
+    seed: int,
+    note: str | None,
+    refine_factors: list[int],
+) -> dict[str, Any]:
+    """Build every faiss index of ``configs`` from one pass over ``data`` (train, then add) and
+    measure memory, recall@1/@10 against exact search and single-query latency (1 thread)."""
+    import faiss
+
+    from nightloc.runtime import index_faiss as F
+
+    n = data.n
+    load_start = list(os.getloadavg())
+    log(f"[faiss n={n:,} d={dim}] {', '.join(c.label for c in configs)}; load {load_start}")
+    q = data.queries()
+    if whiten is not None:
+        q = whiten(q)
+    q = np.ascontiguousarray(q, dtype=np.float32)
+    nq = len(q)
+    plans = {c: F.plan_factory(n, dim, c.factory) for c in configs}
+    n_train = max(p.train_size(n) for p in plans.values())
+    gc.collect()
+    rss0 = rss_bytes()  # before the training sample (freed during the row) and every index
+    with Timer() as t:
+        train = _sample_train(data, whiten, n_train, 4096, seed)
+    log(f"  {n_train:,} training descriptors generated in {t.s:.1f} s")
+    resident_rows = n if n * dim * 4 <= exact_resident_bytes else max(1, exact_resident_bytes // (dim * 4))
+    resident = np.empty((min(n, resident_rows), dim), np.float32)
+    tmp = tempfile.TemporaryDirectory(prefix="faiss_scale_")
+    built: dict[FaissConfig, dict[str, Any]] = {}
+    fillers = {}
+    for c, plan in plans.items():
+        with Timer() as t:
+            index = F.train_index(plan, dim, train[: plan.train_size(n)], threads=cores(), seed=seed)
+        folder = Path(tmp.name) / c.label.replace(",", "_").replace("+", "_")
+        folder.mkdir()
+        fillers[c] = F.Filler(index, cores(), folder / F.RAW_NAME if c.refine else None)
+        built[c] = {"folder": folder, "train_s": t.s, "add_s": 0.0}
+        log(f"  {c.label}: trained on {plan.train_size(n):,} in {t.s:.1f} s")
+    del train
+    rss_trained = rss_bytes()
+    best_s = np.full((nq, 0), -np.inf, np.float32)
+    best_i = np.zeros((nq, 0), np.int64)
+    gen_s = gt_s = 0.0
+    t_start = time.perf_counter()
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        with Timer() as t:
+            x = data.chunk(lo, hi)
+            if whiten is not None:
+                x = whiten(x)
+            x = np.ascontiguousarray(x, dtype=np.float32)
+        gen_s += t.s
+        with Timer() as t:
+            faiss.omp_set_num_threads(cores())
+            s, i = faiss.knn(q, x, min(TOPK, hi - lo), metric=faiss.METRIC_INNER_PRODUCT)
+            best_s, best_i = _merge_candidates(best_s, best_i, s, i + lo, TOPK)
+        gt_s += t.s
+        if lo < len(resident):
+            resident[lo : min(hi, len(resident))] = x[: min(hi, len(resident)) - lo]
+        for c, f in fillers.items():
+            with Timer() as t:
+                for b in F.batches([x], dim):
+                    f.add(b)
+                f.drain()
+            built[c]["add_s"] += t.s
+        del x
+        if (lo // chunk) % 8 == 7:
+            el = time.perf_counter() - t_start
+            log(f"  {hi:,}/{n:,} added, {el:.0f} s elapsed, ~{el / (hi / n) - el:.0f} s left")
+    for c, f in fillers.items():
+        with Timer() as t:
+            index = f.finish()
+        built[c]["add_s"] += t.s
+        b = built[c]
+        b["meta"] = F.write(
+            b["folder"],
+            index,
+            plans[c],
+            nprobe=None,
+            raw=c.refine,
+            train_size=plans[c].train_size(n),
+            seed=seed,
+        )
+        b["meta"].update(descriptor_dim=dim, count=n)
+        b["memory"] = _faiss_memory(index, dim)
+    fillers = index = None
+    gc.collect()
+    rss_delta = rss_bytes() - rss0 - resident.nbytes
+
+    # ---- searchers as the runtime loads them (a file read back, 1 OpenMP thread), per nprobe
+    searchers: dict[str, Any] = {}
+    variants: dict[str, dict[str, Any]] = {}
+    for c in configs:
+        meta = built[c]["meta"]
+        base = F.load(built[c]["folder"], meta, verify=False, threads=1)
+        lists = [p for p in nprobes if p <= (meta["nlist"] or 0)] or [None]
+        if meta["nlist"] and meta["nlist"] not in lists and max(nprobes) >= meta["nlist"]:
+            lists.append(meta["nlist"])
+        for p in lists:
+            for factor in (refine_factors if base.raw is not None else []) + [None]:
+                s = F.FaissSearcher(base.faiss, p, base.raw if factor else None, factor or base.refine_factor)
+                name = f"{c.factory}|{s.search_param}"
+                searchers[name] = s
+                variants[name] = {
+                    "factory": c.factory,
+                    "nprobe": p,
+                    "refine": bool(factor),
+                    "refine_factor": factor,
+                    "search": s.search_param,
+                }
+    extrapolated = len(resident) < n
+    scale = n / len(resident)
+    lat_q = q[: min(nq, n_latency)]
+
+    def run_exact(i: int) -> None:
+        exact_single(resident, lat_q[i])
+
+    runners: dict[str, Any] = {"exact": run_exact}
+    for name, s in searchers.items():
+        runners[name] = lambda i, s=s: s.search(lat_q[i : i + 1], TOPK)
+    faiss.omp_set_num_threads(1)
+    items = list(range(len(lat_q)))
+    times = round_robin(runners, items, rounds=1, warmup=min(3, len(items)))
+    exact_lat = summarize(times["exact"])
+    if extrapolated:
+        exact_lat = {k: (v * scale if k.endswith("_ms") else v) for k, v in exact_lat.items()}
+    place_true = np.asarray(data.query_places)
+    faiss.omp_set_num_threads(cores())
+    k = min(TOPK, n)
+    results = []
+    for name, s in searchers.items():
+        ids, _ = s.search(q, k)
+        results.append(
+            {
+                **variants[name],
+                "latency": summarize(times[name]),
+                "recall@1": _id_recall(ids, best_i, 1),
+                f"recall@{TOPK}": _id_recall(ids, best_i, k) if k == TOPK else None,
+                "place_recall@1": _place_recall(data, ids[:, 0], place_true),
+            }
+        )
+    indexes = []
+    for c in configs:
+        b, meta = built[c], built[c]["meta"]
+        indexes.append(
+            {
+                "factory": c.factory,
+                "refine_file": c.refine,
+                "nlist": meta["nlist"],
+                "train_size": meta["train_size"],
+                "train_s": b["train_s"],
+                "add_s": b["add_s"],
+                "build_s": b["train_s"] + b["add_s"],
+                "add_rate_per_s": n / b["add_s"] if b["add_s"] else None,
+                "file_bytes": meta["faiss_size"],
+                "raw_file_bytes": meta.get("raw_size"),
+                "imbalance": meta.get("imbalance"),
+                **b["memory"],
+            }
+        )
+    row = {
+        "backend": "faiss",
+        "data": "structured",
+        "generator": note or "2048-d GeM-like generator, PCA-whitened (as the hnsw rows)",
+        "n": n,
+        "dim": dim,
+        "n_queries": nq,
+        "n_latency_queries": len(lat_q),
+        "training": "held-out views of places all along the route (not database rows)",
+        "generate_s": gen_s,
+        "ground_truth_s": gt_s,
+        "rss_trained_delta_bytes": rss_trained - rss0,
+        "rss_delta_bytes": rss_delta,
+        "exact_matrix_bytes": n * dim * 4,
+        "exact": {
+            "latency": exact_lat,
+            "extrapolated_from_rows": len(resident) if extrapolated else None,
+            "place_recall@1": _place_recall(data, best_i[:, 0], place_true),
+        },
+        "indexes": indexes,
+        "search": results,
+        "loadavg_start": load_start,
+        "loadavg_end": list(os.getloadavg()),
+    }
+    searchers = runners = resident = None
+    tmp.cleanup()
+    gc.collect()
+    _print_faiss_row(row)
+    return row
+
+
+def _faiss_memory(index: Any, dim: int) -> dict[str, int]:
+    """Bytes the index holds: codes, ids and the coarse quantizer (what search needs in RAM)."""
+    import faiss
+
+    from nightloc.runtime import index_faiss as F
+
+    ivf = faiss.try_extract_index_ivf(index)
+    n = int(index.ntotal)
+    codes = n * (F.code_bytes(index) or 0)
+    ids = 8 * n if ivf is not None else 0
+    quant = int(ivf.nlist) * dim * 4 if ivf is not None else 0
+    return {
+        "codes_bytes": codes,
+        "ids_bytes": ids,
+        "quantizer_bytes": quant,
+        "memory_bytes": codes + ids + quant,
+    }
+
+
+def _print_faiss_row(r: dict[str, Any]) -> None:
+    ex = r["exact"]["latency"]
+    print(
+        f"faiss      n={r['n']:>10,} d={r['dim']:>4}  exact p50 {ex['p50_ms']:.2f} ms  rss +"
+        f"{r['rss_delta_bytes'] / 2**20:.0f} MiB  load {r['loadavg_start']} -> {r['loadavg_end']}",
+        flush=True,
+    )
+    for ix in r["indexes"]:
+        print(
+            f"    {ix['factory']:<22} train {ix['train_s']:7.1f} s  add {ix['add_s']:7.1f} s  "
+            f"memory {ix['memory_bytes'] / 2**20:9.1f} MiB  file {ix['file_bytes'] / 2**20:9.1f} MiB",
+            flush=True,
+        )
+    for s in r["search"]:
+        lat = s["latency"]
+        print(
+            f"    {s['factory']:<22} {s['search']:<22} p50 {lat['p50_ms']:.3f} p95 {lat['p95_ms']:.3f} ms  "
+            f"recall@1 {s['recall@1']:.4f} recall@10 {s['recall@10']}  place@1 {s['place_recall@1']}",
+            flush=True,
+        )
+
+
 def _ints(s: str) -> list[int]:
     return [int(float(v)) for v in s.split(",") if v.strip()]
 
@@ -489,6 +822,40 @@ def _ints(s: str) -> list[int]:
 @click.option("--seed", default=0, show_default=True)
 @click.option("--cores", default=2, show_default=True, help="CPU cores used (affinity + threads).")
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None, help="Write results here.")
+@click.option("--hnsw/--no-hnsw", default=True, show_default=True, help="The hnswlib vs exact rows.")
+@click.option(
+    "--faiss/--no-faiss",
+    "with_faiss",
+    default=None,
+    help="The faiss backend rows [default: when faiss-cpu is installed].",
+)
+@click.option(
+    "--faiss-sizes",
+    default=None,
+    help=f"Sizes of the faiss rows [default {FAISS_FULL_SIZES}; quick: the --sizes].",
+)
+@click.option("--faiss-dims", default=None, help="Dims of the faiss rows [default: the whitened --dims].")
+@click.option(
+    "--faiss-factories",
+    default=None,
+    help="';'-separated factories for every faiss row, '+refine' keeps the raw vectors "
+    "[default: by size, see faiss_configs].",
+)
+@click.option(
+    "--nprobe", "nprobes", default="8,16,32,64,128,256", show_default=True, help="faiss nprobe values."
+)
+@click.option(
+    "--refine-factors",
+    default="8,16",
+    show_default=True,
+    help="faiss refinement: candidates re-ranked = factor x k (nightloc-index uses 16).",
+)
+@click.option(
+    "--faiss-json",
+    type=click.Path(dir_okay=False),
+    default=None,
+    help="Write the faiss rows here [default: beside --json, as <name>_faiss.json].",
+)
 def main(
     quick,
     sizes,
@@ -507,8 +874,16 @@ def main(
     seed,
     cores,
     json_out,
+    hnsw,
+    with_faiss,
+    faiss_sizes,
+    faiss_dims,
+    faiss_factories,
+    nprobes,
+    refine_factors,
+    faiss_json,
 ) -> None:
-    """HNSW vs exact search at RobotCar scale and beyond (see module docstring)."""
+    """HNSW (and the faiss backend) vs exact search at RobotCar scale and beyond (see module docstring)."""
     started = time.time()
     machine = machine_info()
     print(machine_line(machine), flush=True)
@@ -539,53 +914,54 @@ def main(
 
     whitenings: dict[int, Whitening] = {}
     results = []
-    for n in size_list:
-        data = StructuredSet(model, n, n_queries, seed=seed)
-        for d in dim_list:
-            w = None
-            if d < base_dim:
-                if d not in whitenings:
-                    with Timer() as t:
-                        whitenings[d] = Whitening.fit(
-                            data.fit_sample(max(4 * d, 4000 if quick else 20000)), d
-                        )
-                    log(f"whitening {base_dim}->{d} learned in {t.s:.1f} s")
-                w = whitenings[d]
-            results.append(
-                run_one(
-                    data,
-                    "structured",
-                    d,
-                    w,
-                    m,
-                    ef_construction,
-                    ef_list,
-                    latency_queries,
-                    chunk,
-                    int(exact_resident_gb * 2**30),
-                    512 * 2**20,
+    if hnsw:
+        for n in size_list:
+            data = StructuredSet(model, n, n_queries, seed=seed)
+            for d in dim_list:
+                w = None
+                if d < base_dim:
+                    if d not in whitenings:
+                        with Timer() as t:
+                            whitenings[d] = Whitening.fit(
+                                data.fit_sample(max(4 * d, 4000 if quick else 20000)), d
+                            )
+                        log(f"whitening {base_dim}->{d} learned in {t.s:.1f} s")
+                    w = whitenings[d]
+                results.append(
+                    run_one(
+                        data,
+                        "structured",
+                        d,
+                        w,
+                        m,
+                        ef_construction,
+                        ef_list,
+                        latency_queries,
+                        chunk,
+                        int(exact_resident_gb * 2**30),
+                        512 * 2**20,
+                    )
                 )
-            )
-        del data
-        gc.collect()
-    if uniform:
-        un = uniform_size or min(size_list)
-        for d in dim_list:
-            results.append(
-                run_one(
-                    UniformSet(d, un, n_queries, seed=seed),
-                    "uniform",
-                    d,
-                    None,
-                    m,
-                    ef_construction,
-                    ef_list,
-                    latency_queries,
-                    chunk,
-                    int(exact_resident_gb * 2**30),
-                    512 * 2**20,
+            del data
+            gc.collect()
+        if uniform:
+            un = uniform_size or min(size_list)
+            for d in dim_list:
+                results.append(
+                    run_one(
+                        UniformSet(d, un, n_queries, seed=seed),
+                        "uniform",
+                        d,
+                        None,
+                        m,
+                        ef_construction,
+                        ef_list,
+                        latency_queries,
+                        chunk,
+                        int(exact_resident_gb * 2**30),
+                        512 * 2**20,
+                    )
                 )
-            )
     params = {
         "quick": quick,
         "sizes": size_list,
@@ -604,10 +980,73 @@ def main(
         "whitening": "PCA-whitening with shrinkage 0.1, learned on an independent route",
         "tie_tolerance": TIE_TOL,
     }
-    if json_out:
+    if json_out and hnsw:
         write_result(json_out, result_doc("index_scale", params, results, started, machine))
         log(f"wrote {json_out}")
-    print(f"index_scale: {len(results)} configurations in {time.time() - started:.1f} s")
+    faiss_rows = []
+    if with_faiss is None:
+        with_faiss = importlib.util.find_spec("faiss") is not None
+        if not with_faiss:
+            log("faiss-cpu is not installed: no faiss rows (pip install 'nightloc[faiss]')")
+    if with_faiss:
+        fsizes = _ints(faiss_sizes) if faiss_sizes else (size_list if quick else list(FAISS_FULL_SIZES))
+        fdims = _ints(faiss_dims) if faiss_dims else ([d for d in dim_list if d < base_dim] or dim_list)
+        out = faiss_json or (
+            str(Path(json_out).with_name(Path(json_out).stem + "_faiss.json")) if json_out else None
+        )
+        fparams = {
+            **params,
+            "sizes": fsizes,
+            "dims": fdims,
+            "nprobe": _ints(nprobes),
+            "refine_factors": _ints(refine_factors),
+            "factories": faiss_factories,
+            "stream_from": FAISS_STREAM_FROM,
+            "recall": "id-based: share of the exact top-k ids among the returned top-k",
+            "latency": "one query at a time through the runtime's FaissSearcher, 1 OpenMP thread; "
+            "exact = numpy on the resident matrix (BLAS on --cores)",
+            "build_threads": cores,
+        }
+        for k in ("M", "ef_construction", "ef"):
+            fparams.pop(k, None)
+        for n in fsizes:
+            for d in fdims:
+                data, w, note = faiss_data(model, n, d, n_queries, seed, quick)
+                if w is None and d < base_dim:
+                    if d not in whitenings:
+                        whitenings[d] = Whitening.fit(
+                            data.fit_sample(max(4 * d, 4000 if quick else 20000)), d
+                        )
+                    w = whitenings[d]
+                configs = (
+                    [FaissConfig.parse(f) for f in faiss_factories.split(";") if f.strip()]
+                    if faiss_factories
+                    else faiss_configs(n, d)
+                )
+                faiss_rows.append(
+                    run_faiss_row(
+                        data,
+                        d,
+                        w,
+                        configs,
+                        _ints(nprobes),
+                        latency_queries,
+                        chunk if quick else max(chunk, 65536),
+                        int(exact_resident_gb * 2**30),
+                        seed,
+                        note,
+                        _ints(refine_factors) or [8],
+                    )
+                )
+                del data
+                gc.collect()
+                if out:  # after every row: a long run keeps what it measured
+                    write_result(out, result_doc("index_scale_faiss", fparams, faiss_rows, started, machine))
+                    log(f"wrote {out}")
+    print(
+        f"index_scale: {len(results)} hnsw and {len(faiss_rows)} faiss configurations in "
+        f"{time.time() - started:.1f} s"
+    )
 
 
 if __name__ == "__main__":

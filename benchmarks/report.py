@@ -182,6 +182,106 @@ def section_index_scale(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+#: the faiss rows of index_scale.py (their own file, rendered inside section 3 when present)
+FAISS_FILE = "index_scale_faiss.json"
+FAISS_TITLE = "3b. Index scale: the faiss backend (nightloc-index --backend faiss)"
+
+
+def _load(v: Any) -> str:
+    return "–" if not v else "/".join(f"{x:.1f}" for x in v[:3])
+
+
+def section_index_scale_faiss(doc: dict[str, Any]) -> str:
+    p = doc["params"]
+    res = doc["results"]
+    gens = "; ".join(f"n={r['n']:,}: {r.get('generator')}" for r in res)
+    lines = [
+        f"Descriptors as in section 3 ({gens}). Each index "
+        "is trained once on held-out views of places along the route, then filled chunk by chunk "
+        f"in parallel shards merged in order ({p.get('build_threads')} cores); recall is "
+        f"{p.get('recall')}; latency is {p.get('latency')}. The 1-minute load average at the start "
+        "and end of each row shows whether the shared machine was busy (2 cores: > 2 is contention).",
+        "",
+        "Build and memory (memory = codes + ids + coarse quantizer, what search holds in RAM; the raw "
+        "file is memory-mapped for refinement only):",
+        "",
+    ]
+    rows = []
+    for r in res:
+        for ix in r["indexes"]:
+            rows.append(
+                [
+                    r["n"],
+                    str(r["dim"]),
+                    ix["factory"],
+                    ix.get("train_size"),
+                    fmt(ix.get("train_s"), 1),
+                    fmt(ix.get("add_s"), 1),
+                    fmt(ix.get("add_rate_per_s"), 0),
+                    mib(ix.get("memory_bytes")),
+                    mib(ix.get("file_bytes")),
+                    mib(ix.get("raw_file_bytes")),
+                    mib(r.get("rss_delta_bytes")),
+                    f"{_load(r.get('loadavg_start'))} -> {_load(r.get('loadavg_end'))}",
+                ]
+            )
+    lines.append(
+        table(
+            [
+                "n",
+                "dim",
+                "factory",
+                "train vectors",
+                "train s",
+                "add s",
+                "adds/s",
+                "memory MiB",
+                "file MiB",
+                "raw file MiB",
+                "row RSS growth MiB",
+                "load start -> end",
+            ],
+            rows,
+        )
+    )
+    lines += ["", "Single-query latency (ms, 1 thread) and recall against exact search:", ""]
+    rows = []
+    for r in res:
+        ex = r["exact"]
+        note = " (extrap.)" if ex.get("extrapolated_from_rows") else ""
+        rows.append(
+            [
+                r["n"],
+                str(r["dim"]),
+                "exact" + note,
+                "",
+                fmt(get(ex, "latency", "p50_ms"), 3),
+                fmt(get(ex, "latency", "p95_ms"), 3),
+                "1.0",
+                "1.0",
+                fmt(ex.get("place_recall@1"), 3),
+            ]
+        )
+        for s in r["search"]:
+            rows.append(
+                [
+                    r["n"],
+                    str(r["dim"]),
+                    s["factory"],
+                    s["search"],
+                    fmt(get(s, "latency", "p50_ms"), 3),
+                    fmt(get(s, "latency", "p95_ms"), 3),
+                    fmt(s.get("recall@1"), 4),
+                    fmt(s.get("recall@10"), 4),
+                    fmt(s.get("place_recall@1"), 3),
+                ]
+            )
+    lines.append(
+        table(["n", "dim", "factory", "search", "p50", "p95", "recall@1", "recall@10", "place@1"], rows)
+    )
+    return "\n".join(lines)
+
+
 def section_latency(doc: dict[str, Any]) -> str:
     res = doc["results"]
     p = doc["params"]
@@ -539,6 +639,21 @@ def machine_block(m: dict[str, Any]) -> str:
     )
 
 
+def _faiss_block(results_dir: Path) -> list[str]:
+    """Section 3b from index_scale_faiss.json, or a line saying it is absent."""
+    p = results_dir / FAISS_FILE
+    out = [f"## {FAISS_TITLE}", ""]
+    if not p.is_file():
+        return [*out, f"_No faiss rows ({FAISS_FILE}) in this results folder._", ""]
+    doc = json.loads(p.read_text(encoding="utf-8"))
+    out += [f"Command: `{doc.get('command')}` ({fmt(doc.get('duration_s'), 0)} s)", ""]
+    try:
+        out += [section_index_scale_faiss(doc), ""]
+    except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
+        out += [f"_Could not render {FAISS_FILE}: {type(e).__name__}: {e}_", ""]
+    return out
+
+
 def render(results_dir: str | Path, run_info: dict[str, Any] | None = None) -> str:
     """The whole RESULTS.md text from the JSON files in ``results_dir``."""
     results_dir = Path(results_dir)
@@ -600,6 +715,8 @@ def render(results_dir: str | Path, run_info: dict[str, Any] | None = None) -> s
             out += [SECTIONS[name](doc), ""]
         except (KeyError, TypeError, ValueError, ZeroDivisionError) as e:
             out += [f"_Could not render {FILES[name]}: {type(e).__name__}: {e}_", ""]
+        if name == "index_scale":
+            out += _faiss_block(results_dir)
     return portable("\n".join(out).rstrip() + "\n")
 
 

@@ -402,6 +402,8 @@ def build_index(
             hint = " (pass --condition for a plain folder)" if not r.condition else ""
             raise UnknownConditionError(f"{r.path}: condition {r.condition!r}: {e}{hint}") from None
     dim = describer.dim
+    if hasattr(back, "check_options"):  # e.g. a faiss factory too big for the database: before any work
+        back.check_options(len(recs), dim, **(backend_options or {}))
     work = work_dir_of(out_dir)
     _prepare_work(work, _plan(describer, recs, shard_size), restart)
 
