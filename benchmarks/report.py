@@ -279,6 +279,13 @@ def section_index_scale_faiss(doc: dict[str, Any]) -> str:
     lines.append(
         table(["n", "dim", "factory", "search", "p50", "p95", "recall@1", "recall@10", "place@1"], rows)
     )
+    notes = [doc["merged"]] if doc.get("merged") else []
+    for r in res:
+        if r.get("command") and r["command"] != doc.get("command"):
+            notes.append(f"n={r['n']:,} was measured by `{r['command']}`")
+        notes += [f"n={r['n']:,}: {n}" for n in r.get("notes", [])]
+    if notes:
+        lines += ["", "Notes:", "", *(f"- {n}" for n in notes)]
     return "\n".join(lines)
 
 

@@ -5,7 +5,8 @@ Layout of ``INDEX_DIR`` (written whole, by renaming a finished temporary directo
     index.json      metadata: format, backend, model manifest sha256, descriptor dim, count,
                     the backend's settings, files, sizes and sha256, records.jsonl sha256,
                     dataset, precision, skipped images
-    hnsw.bin        backend ``hnsw`` (default, runtime/index_hnsw.py): hnswlib over
+    hnsw.bin        backend ``hnsw`` (default, runtime/index_hnsw.py; ``faiss``: faiss.index
+                    and vectors.f32, runtime/index_faiss.py): hnswlib over
                     L2-normalised descriptors (ids = record positions)
     records.jsonl   one database image per line: name, path, condition, camera, pose, place
 

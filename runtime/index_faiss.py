@@ -93,7 +93,7 @@ FILL_BATCH = 32_768
 REFINE_FACTOR = 16
 
 #: automatic factory by size x dim (benchmarks/index_scale.py, faiss rows): exact search up to
-#: FLAT_MAX_FLOATS stored floats (50,000 x 512-d: single-query p50 14 ms on 1 thread, ~3 % of
+#: FLAT_MAX_FLOATS stored floats (50,000 x 512-d: single-query p50 12-14 ms on 1 thread, ~3 % of
 #: the fastest describe), IVF over the raw vectors up to IVF_FLAT_MAX_FLOATS (1M x 512-d,
 #: 1.9 GiB, the RAM an HNSW index holds too), PQ codes with refinement beyond
 FLAT_MAX_FLOATS = 50_000 * 512
@@ -103,8 +103,9 @@ IVF_FLAT_MAX_FLOATS = 1_000_000 * 512
 MAX_AUTO_NLIST = 4096
 #: (largest database size, nprobe) chosen from benchmarks/index_scale.py (structured 512-d data):
 #: the smallest nprobe with recall@1 >= ~0.975 against exact search, as EF_BY_SIZE for hnsw:
-#: 50k / 1024 lists: 16 -> 0.979; 200k / 2048: 64 -> 0.986 (32: 0.968); 1M / 4096: 128 -> 0.988
-#: IVF,Flat, 0.983 PQ64 + refinement (64: 0.973 / 0.969); NPROBE_LARGE beyond
+#: 50k / 1024 lists: 16 -> 0.979; 200k / 2048 (a 500-query probe): 64 -> 0.986 (32: 0.968);
+#: 1M / 4096: 128 -> 0.988 IVF,Flat, 0.983 PQ64 + refinement (64: 0.973 / 0.969); NPROBE_LARGE
+#: beyond (not measured with refinement)
 NPROBE_BY_SIZE: tuple[tuple[int, int], ...] = ((100_000, 16), (500_000, 64), (2_000_000, 128))
 NPROBE_LARGE = 256
 
