@@ -41,6 +41,7 @@ import os  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Iterator  # noqa: E402
 from dataclasses import dataclass  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -300,6 +301,22 @@ def index_bytes_estimate(n: int, dim: int, m: int) -> int:
 
 
 # ----------------------------------------------------------------------------- one configuration
+
+
+def stream_chunks(data: Any, whiten: Any, n: int, chunk: int) -> Iterator[tuple[int, int, np.ndarray, float]]:
+    """(lo, hi, descriptors lo:hi, seconds it took to make them), chunk by chunk: the database is
+    never held whole."""
+    for lo in range(0, n, chunk):
+        hi = min(n, lo + chunk)
+        with Timer() as t:
+            x = data.chunk(lo, hi)
+            if whiten is not None:
+                x = whiten(x)
+            x = np.ascontiguousarray(x, dtype=np.float32)
+        yield lo, hi, x, t.s
+        del x  # before the next chunk is made, as the loops did
+
+
 def run_one(
     data: Any,
     kind: str,
@@ -332,13 +349,8 @@ def run_one(
     best_i = np.zeros((nq, 0), np.int64)
     gen_s = gt_s = build_s = 0.0
     t_start = time.perf_counter()
-    for lo in range(0, n, chunk):
-        hi = min(n, lo + chunk)
-        with Timer() as t:
-            x = data.chunk(lo, hi)
-            if whiten is not None:
-                x = whiten(x)
-        gen_s += t.s
+    for lo, hi, x, took in stream_chunks(data, whiten, n, chunk):
+        gen_s += took
         with Timer() as t:
             best_s, best_i = _merge_topk(best_s, best_i, q @ x.T, lo, TOPK)
         gt_s += t.s
@@ -607,14 +619,8 @@ def run_faiss_row(
     best_i = np.zeros((nq, 0), np.int64)
     gen_s = gt_s = 0.0
     t_start = time.perf_counter()
-    for lo in range(0, n, chunk):
-        hi = min(n, lo + chunk)
-        with Timer() as t:
-            x = data.chunk(lo, hi)
-            if whiten is not None:
-                x = whiten(x)
-            x = np.ascontiguousarray(x, dtype=np.float32)
-        gen_s += t.s
+    for lo, hi, x, took in stream_chunks(data, whiten, n, chunk):
+        gen_s += took
         with Timer() as t:
             faiss.omp_set_num_threads(cores())
             s, i = faiss.knn(q, x, min(TOPK, hi - lo), metric=faiss.METRIC_INNER_PRODUCT)
