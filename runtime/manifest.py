@@ -87,6 +87,9 @@ class Manifest:
     opset: int = 17
     nightloc_version: str = "0.1.0"
     multiscale: str = "runs"
+    #: ``{"file": "condition.onnx", "sha256", "bins": [...], "side": 128, "stats_version": 2}``:
+    #: the model's own condition classifier for ``--condition auto`` (None: none)
+    classifier: dict[str, Any] | None = None
     #: ``{external-data file: sha256}``: the weights the branch graphs share or own
     data_files: dict[str, str] = field(default_factory=dict)
     format: str = FORMAT
@@ -138,6 +141,8 @@ def load_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
                 _check_hash(model_dir, br.int8_file, br.int8_sha256 or "", f"bin {b!r} int8")
         if m.whitening:
             _check_hash(model_dir, m.whitening["file"], m.whitening["sha256"], "whitening")
+        if m.classifier:
+            _check_hash(model_dir, m.classifier["file"], m.classifier["sha256"], "condition classifier")
         for name, sha in m.data_files.items():
             _check_hash(model_dir, name, sha, "weights")
     for b, br in m.branches.items():

@@ -23,6 +23,7 @@ import click
 import numpy as np
 
 from .cli_common import friendly_errors
+from .condition import AUTO, BinChoice, ConditionClassifier, check_fallback, load_classifier
 from .conditions import BinTable
 from .describe import Describer
 from .errors import FormatError, ImageError, NightlocError, UnknownConditionError
@@ -37,7 +38,8 @@ from .readers import LAYOUT_LABEL, detect_kind, find_layout, query_name
 from .records import ImageRecord
 from .results import write_results
 
-STAGES = ("decode", "describe", "search", "pose")
+#: the stages a query's timings hold (``classify`` only with ``--condition auto``)
+STAGES = ("decode", "classify", "describe", "search", "pose")
 #: exit status of a run in which no query image could be localized (bad input is 2)
 ALL_FAILED_STATUS = 1
 
@@ -243,17 +245,29 @@ class Localization:
     submission: str = ""
     #: the query's global descriptor (for hloc's descriptor file; not in the JSONL)
     descriptor: np.ndarray | None = field(default=None, repr=False)
+    #: ``--condition auto``: the classifier's probabilities and the bins searched
+    choice: BinChoice | None = None
+    searched: list[str] = field(default_factory=list)
 
     @property
     def submission_name(self) -> str:
         return self.submission or self.name
 
     def to_json(self) -> dict[str, Any]:
+        auto = {}
+        if self.choice is not None:
+            probs = self.choice.probabilities
+            auto = {
+                "bin_probability": round(probs[self.bin], 6),
+                "bin_probabilities": {b: round(p, 6) for b, p in probs.items()},
+                "bins_searched": self.searched,
+            }
         return {
             "name": self.name,
             "submission_name": self.submission_name,
             "condition": self.condition,
             "bin": self.bin,
+            **auto,
             "pose": self.pose.to_list() if self.pose is not None else None,
             "topk_names": self.topk_names,
             "topk_scores": [round(float(s), 6) for s in self.topk_scores],
@@ -264,7 +278,10 @@ class Localization:
 class Localizer:
     """Describe a query with its condition's branch, search the index, take the pose.
 
-    Only the branches of the conditions actually queried get an onnxruntime session.
+    Only the branches of the conditions actually queried get an onnxruntime session. The
+    condition ``"auto"`` asks the model's condition classifier (or the built-in day/night
+    one) for the bin; with ``auto_fallback`` P, a top probability below P describes with the
+    two most likely bins and keeps the better-scoring match.
     """
 
     def __init__(
@@ -278,7 +295,11 @@ class Localizer:
         verify: bool = True,
         ef: int | None = None,
         nprobe: int | None = None,
+        auto_fallback: float | None = None,
     ) -> None:
+        self.auto_fallback = check_fallback(auto_fallback)
+        self._classifier: ConditionClassifier | None = None
+        self._threads = threads
         self.describer = Describer(model_dir, precision=precision, threads=threads, verify=verify)
         self.index: ImageIndex = load_index(
             index_dir,
@@ -295,6 +316,17 @@ class Localizer:
         self.k = k
         self.fuse_topk = fuse_topk
 
+    @property
+    def classifier(self) -> ConditionClassifier:
+        """The classifier of ``condition="auto"`` (loaded on first use)."""
+        if self._classifier is None:
+            m = self.describer
+            self._classifier = load_classifier(m.model_dir, m.manifest, self._threads)
+        return self._classifier
+
+    def _bin(self, condition: str) -> str | None:
+        return None if condition == AUTO else self.describer.bin_for(condition)
+
     def localize(
         self,
         image: np.ndarray | str | os.PathLike,
@@ -308,7 +340,7 @@ class Localizer:
         An array must be ``(H, W)``, ``(H, W, 1|3|4)`` uint8 or uint16 with ``H, W >= 1`` and at
         most ``NIGHTLOC_MAX_PIXELS`` pixels (ImageError otherwise, also a ValueError).
         """
-        bin_name = self.describer.bin_for(condition)
+        bin_name = self._bin(condition)
         t0 = time.perf_counter()
         if isinstance(image, (str, os.PathLike)):
             name = name or Path(image).name
@@ -323,23 +355,35 @@ class Localizer:
         img: np.ndarray,
         name: str,
         condition: str,
-        bin_name: str,
+        bin_name: str | None,
         decode_s: float,
         k: int | None = None,
         fuse_topk: int | None = None,
     ) -> Localization:
         k = k or self.k
         fuse = fuse_topk or self.fuse_topk
-        t = {"decode": decode_s}
-        t0 = time.perf_counter()
-        desc = self.describer.describe_bin(img, bin_name)
-        t1 = time.perf_counter()
-        ids, scores = self.index.search(desc, max(k, fuse))
-        ids, scores = ids[0], scores[0]
+        t = {"decode": decode_s, "describe": 0.0, "search": 0.0}
+        choice = None
+        if bin_name is None:
+            t0 = time.perf_counter()
+            choice = BinChoice(self.classifier.classify(img))
+            t["classify"] = time.perf_counter() - t0
+        searched = [bin_name] if choice is None else choice.to_search(self.auto_fallback)
+        best: tuple[float, str, np.ndarray, np.ndarray, np.ndarray] | None = None
+        for b in searched:
+            t0 = time.perf_counter()
+            d = self.describer.describe_bin(img, b)
+            t1 = time.perf_counter()
+            i, sc = self.index.search(d, max(k, fuse))
+            t["describe"] += t1 - t0
+            t["search"] += time.perf_counter() - t1
+            if best is None or float(sc[0][0]) > best[0]:
+                best = (float(sc[0][0]), b, d, i[0], sc[0])
+        assert best is not None
+        _, bin_name, desc, ids, scores = best
         t2 = time.perf_counter()
         pose = self._pose(ids, scores, fuse)
-        t3 = time.perf_counter()
-        t.update(describe=t1 - t0, search=t2 - t1, pose=t3 - t2)
+        t["pose"] = time.perf_counter() - t2
         recs = self.index.records
         return Localization(
             name=name,
@@ -351,6 +395,8 @@ class Localizer:
             bin=bin_name,
             topk_ids=[int(i) for i in ids[:k]],
             descriptor=np.asarray(desc, np.float32).reshape(-1),
+            choice=choice,
+            searched=searched if choice is not None else [],
         )
 
     def _pose(self, ids: np.ndarray, scores: np.ndarray, fuse: int) -> Pose | None:
@@ -371,7 +417,7 @@ class Localizer:
         self, items: list[QueryItem], conditions: list[str], queue_size: int = 8
     ) -> Iterator[tuple[QueryItem, Localization | None, ImageError | None]]:
         """Localize many files, decoding ahead in a background thread (bounded queue)."""
-        bins = [self.describer.bin_for(c) for c in conditions]
+        bins = [self._bin(c) for c in conditions]
         for d in prefetch_images(range(len(items)), lambda i: items[i].path, maxsize=queue_size):
             it = items[d.item]
             if d.error is not None:
@@ -405,6 +451,9 @@ class RunSummary:
     seconds: float = 0.0
     #: paths of ``failed`` already reported while the run went (names the result file cannot hold)
     reported: set[str] = field(default_factory=set)
+    #: ``--condition auto``: queries per chosen bin, and how many searched two bins
+    auto_bins: dict[str, int] = field(default_factory=dict)
+    auto_two: int = 0
 
     @property
     def all_failed(self) -> bool:
@@ -413,10 +462,16 @@ class RunSummary:
 
     def line(self, out: Path, jsonl: Path) -> str:
         n = max(1, self.total - len(self.failed))
-        per = ", ".join(f"{s} {1000 * self.stage_sums[s] / n:.1f}" for s in STAGES)
+        shown = [s for s in STAGES if s != "classify" or self.stage_sums[s] > 0]
+        per = ", ".join(f"{s} {1000 * self.stage_sums[s] / n:.1f}" for s in shown)
+        auto = ""
+        if self.auto_bins:
+            counts = ", ".join(f"{b} {c}" for b, c in sorted(self.auto_bins.items(), key=lambda x: -x[1]))
+            auto = f"; auto bins: {counts}" + (f" ({self.auto_two} searched two)" if self.auto_two else "")
         return (
             f"localized {self.localized}/{self.total} images ({len(self.failed)} failed, "
-            f"{self.no_pose} without pose) in {self.seconds:.1f} s; mean ms/query: {per} -> {out}, {jsonl}"
+            f"{self.no_pose} without pose) in {self.seconds:.1f} s; mean ms/query: {per}{auto} -> {out}, "
+            f"{jsonl}"
         )
 
     def no_pose_note(self, jsonl: Path) -> str | None:
@@ -603,7 +658,10 @@ def _record_failure(summary: RunSummary, fj: Any, it: QueryItem, err: str) -> No
 
 def _record(summary: RunSummary, fj: Any, it: QueryItem, loc: Localization, poses: list) -> None:
     for s in STAGES:
-        summary.stage_sums[s] += loc.timings[s]
+        summary.stage_sums[s] += loc.timings.get(s, 0.0)
+    if loc.choice is not None:
+        summary.auto_bins[loc.bin] = summary.auto_bins.get(loc.bin, 0) + 1
+        summary.auto_two += len(loc.searched) > 1
     fj.write(json.dumps({**loc.to_json(), "path": str(it.path)}) + "\n")
     if loc.pose is None:
         summary.no_pose += 1
@@ -628,7 +686,19 @@ def _record(summary: RunSummary, fj: Any, it: QueryItem, loc: Localization, pose
     default=None,
     help="per-query details [default: OUT with suffix .jsonl]",
 )
-@click.option("--condition", default=None, help="condition or bin name of every query")
+@click.option(
+    "--condition",
+    default=None,
+    help="condition or bin name of every query; 'auto': the model's condition classifier (or the "
+    "built-in day/night one) chooses the bin of each image",
+)
+@click.option(
+    "--auto-fallback",
+    type=float,
+    default=None,
+    help="with --condition auto: when the top bin's probability is below P, describe with the two "
+    "most likely bins and keep the better-scoring match (up to 2x the cost)",
+)
 @click.option(
     "--condition-from-path",
     is_flag=True,
@@ -701,6 +771,7 @@ def cli(
     out: Path,
     jsonl: Path | None,
     condition: str | None,
+    auto_fallback: float | None,
     condition_from_path: bool,
     dataset: Path | None,
     root: Path | None,
@@ -725,6 +796,9 @@ def cli(
     """
     if (condition is None) == (not condition_from_path):
         raise NightlocError("give exactly one of --condition NAME or --condition-from-path")
+    if auto_fallback is not None and condition != AUTO:
+        raise NightlocError("--auto-fallback goes with --condition auto")
+    check_fallback(auto_fallback)
     jsonl = jsonl or default_jsonl(out)
     items = resolve_inputs(images, root)
     ins = _cli_inputs(model_dir, index_dir, root, images, items, dataset)
@@ -742,7 +816,10 @@ def cli(
         fuse_topk=fuse_topk,
         ef=ef,
         nprobe=nprobe,
+        auto_fallback=auto_fallback,
     )
+    if condition == AUTO:
+        click.echo(f"--condition auto: {loc.classifier.name}", err=True)
     items, conds = _conditions(items, condition, condition_from_path, loc.describer.manifest.bin_table)
     items, notes = name_items(items, dataset, condition_from_path)
     for line in notes:
@@ -806,6 +883,8 @@ def _conditions(
         conds = [condition_of_path(it.path, table) for it in items]
         return [QueryItem(it.path, robotcar_name(it.path), source=it.source) for it in items], conds
     assert condition is not None
+    if condition == AUTO:
+        return items, [AUTO] * len(items)
     try:
         table.bin_of(condition)
     except UnknownConditionError:

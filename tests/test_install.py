@@ -93,6 +93,8 @@ def test_runtime_install_has_no_torch(tmp_path: Path) -> None:
     probe = (
         "import importlib.util, nightloc.runtime.manifest, nightloc.runtime.conditions;"
         "import onnxruntime, hnswlib, cv2, click, numpy;"
+        "from nightloc.runtime.condition import BuiltinDayNight;"
+        "BuiltinDayNight(nightloc.runtime.conditions.BinTable.paper());"
         "print(nightloc.runtime.manifest.__file__);"
         "print('torch' if importlib.util.find_spec('torch') else 'no-torch')"
     )

@@ -499,3 +499,67 @@ def test_precision_mismatch_between_index_and_localizer(world, tmp_path):
         cli, [*base, str(world["q"]), "--condition", "night", "-o", str(tmp_path / "r.txt")]
     )
     assert r.exit_code == 2 and "pass --precision int8" in r.output and not (tmp_path / "r.txt").exists()
+
+
+# -- --condition auto ----------------------------------------------------------------------
+def _real_day_night(dest):
+    """Links to real day and night photos no part of the built-in classifier's training saw."""
+    gp, rc = data_dir("gardens-point-100-199"), data_dir("robotcar-day-night-unpaired")
+    pairs = [
+        (p, "night" in p.parent.name)
+        for f in ("day_left", "night_right")
+        for p in sorted((gp / f).glob("Image1[7-9]?.jpg"))
+    ]
+    pairs += [(p, s == "night") for s in ("day", "night") for p in sorted((rc / s).glob("*.jpg"))]
+    for p, night in pairs:
+        link = dest / ("night" if night else "day") / f"{p.parent.name}-{p.name}"
+        link.parent.mkdir(parents=True, exist_ok=True)
+        link.symlink_to(p)
+    return dest / "day", dest / "night"
+
+
+def test_condition_auto_puts_night_photos_in_the_night_bin(world, tmp_path):
+    """Acceptance: a model with no classifier of its own, real photos, the built-in classifier."""
+    day, night = _real_day_night(tmp_path / "photos")
+    out = tmp_path / "r.txt"
+    r = _run(world, day, night, "--condition", "auto", "-o", out, "--jsonl", tmp_path / "r.jsonl")
+    assert r.exit_code == 0, r.output
+    assert "built-in day/night classifier" in r.output and "auto bins: " in r.output
+    rows = [json.loads(x) for x in (tmp_path / "r.jsonl").read_text().splitlines()]
+    assert len(rows) == 2 * 30 + 16
+    right = [(x["bin"] == "night") == ("/night/" in x["path"]) for x in rows]
+    assert np.mean(right) >= 0.9
+    for x in rows:
+        assert x["condition"] == "auto" and x["bins_searched"] == [x["bin"]]
+        assert set(x["bin_probabilities"]) == {"night", "overcast"}
+        assert x["bin_probability"] == max(x["bin_probabilities"].values()) >= 0.5
+        assert x["timings_ms"]["classify"] > 0
+
+
+def test_auto_fallback_searches_two_bins_and_keeps_the_better_match(world, tmp_path):
+    loc = Localizer(world["model"], world["idx"], threads=1, auto_fallback=1.0)
+    img = noisy(world["images"][2], seed=9)
+    got = loc.localize(img, condition="auto")
+    assert got.searched == got.choice.ranked[:2] and got.bin in got.searched
+    scores = {b: loc.localize(img, condition=b).topk_scores[0] for b in got.searched}
+    assert got.topk_scores[0] == pytest.approx(max(scores.values()))
+    assert got.bin == max(scores, key=scores.get)
+    plain = Localizer(world["model"], world["idx"], threads=1).localize(img, condition="auto")
+    assert plain.searched == [plain.choice.top] and plain.timings["describe"] < got.timings["describe"]
+
+
+def test_condition_auto_errors(world, tmp_path):
+    q = world["q"]
+    r = _run(world, q, "--condition", "night", "--auto-fallback", "0.8", "-o", tmp_path / "a.txt")
+    assert r.exit_code == 2 and "--auto-fallback goes with --condition auto" in r.output
+    r = _run(world, q, "--condition", "auto", "--auto-fallback", "1.5", "-o", tmp_path / "b.txt")
+    assert r.exit_code == 2 and "(0, 1]" in r.output
+    seasons = make_tiny_model(tmp_path / "seasons", bins={"summer": ["summer"], "winter": ["winter"]})
+    db = make_db_folder(tmp_path / "db", world["images"][:4])
+    build_index(seasons, db, tmp_path / "si", condition="summer", threads=1)
+    args = ["--model", seasons, "--index", tmp_path / "si", "-o", tmp_path / "c.txt", "-q"]
+    r = CliRunner().invoke(cli, [str(q), "--condition", "auto", *map(str, args)])
+    assert r.exit_code == 2, r.output
+    line = r.output.strip()
+    assert line.count("\n") == 0 and "summer" in line and "nightloc-train classifier" in line
+    assert not (tmp_path / "c.txt").exists()

@@ -111,5 +111,9 @@ from .fit import fit_command  # noqa: E402
 
 main.add_command(fit_command)
 
+from .daynight import daynight_command  # noqa: E402
+
+main.add_command(daynight_command)
+
 if __name__ == "__main__":  # pragma: no cover  (python -m nightloc.train.cli, e.g. under torchrun)
     main()
