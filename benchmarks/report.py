@@ -28,6 +28,7 @@ FILES = {
     "accuracy": "accuracy.json",
     "footprint": "footprint.json",
     "int8_recovery": "int8_recovery.json",
+    "condition_auto": "condition_auto.json",
 }
 TITLES = {
     "latency": "1. Per-query latency: ONNX Runtime vs torch eager",
@@ -37,6 +38,7 @@ TITLES = {
     "accuracy": "5. Accuracy on the shared real images",
     "footprint": "6. Deployment footprint: disk, memory with k branches loaded, arenas, GFLOP/s",
     "int8_recovery": "7. int8 recipes on real night images (Gardens Point)",
+    "condition_auto": "8. `--condition auto`: condition classifiers",
 }
 ORDER = [
     "latency",
@@ -46,6 +48,7 @@ ORDER = [
     "accuracy",
     "footprint",
     "int8_recovery",
+    "condition_auto",
 ]
 
 
@@ -618,7 +621,69 @@ def section_int8_recovery(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def _confusion(conf: dict[str, dict[str, int]]) -> str:
+    cols = list(next(iter(conf.values())))
+    return table(["true \\ chosen", *cols], [[t, *(row.get(c, 0) for c in cols)] for t, row in conf.items()])
+
+
+def section_condition_auto(doc: dict[str, Any]) -> str:
+    r = doc["results"]
+    lines: list[str] = []
+    real = r.get("real_day_night")
+    if real:
+        lines += [
+            "Built-in day/night classifier on real images no part of its training saw:",
+            "",
+            table(
+                ["source", "images", "accuracy"],
+                [[k, v["n"], fmt(v["accuracy"], 3)] for k, v in real.items()],
+            ),
+            "",
+            _confusion(real["all"]["confusion"]),
+            "",
+        ]
+    own = r.get("real_model_classifier")
+    if own:
+        rows = [[k, v["n"], fmt(v["accuracy"], 3)] for k, v in own.items() if k != "train_images"]
+        lines += [
+            f"A model's own classifier (train/classifier.py) trained on Gardens Point places 100..169 "
+            f"({own['train_images']} images, bins day = day_left + day_right, night = night_right):",
+            "",
+            table(["tested on", "images", "accuracy"], rows),
+            "",
+        ]
+    syn = r.get("synthetic_bins")
+    if syn:
+        lines += [
+            f"A model's own classifier, trained on synthetic world seed 0 ({syn['train_images']} images), on "
+            f"the {syn['test_queries']} test queries of world seed 1: accuracy {fmt(syn['accuracy'], 3)}",
+            "",
+            _confusion(syn["confusion"]),
+            "",
+        ]
+    loc = r.get("localization")
+    if loc:
+        rows = [
+            [k, v["n"], *(" / ".join(fmt(x, 1) for x in v.get(c, [])) for c in ("day-all", "night-all"))]
+            for k, v in loc["rows"].items()
+        ]
+        lines += [
+            f"nightloc-demo ({loc['demo']}), held-out rear test queries, % at (0.25 m, 2°) / (0.5 m, 5°) "
+            "/ (5 m, 10°):",
+            "",
+            table(["model", "queries", "day-all", "night-all"], rows),
+            "",
+        ]
+    c = r.get("cost")
+    if c:
+        rows = [[k, fmt(v, 2), fmt(c["fraction_of_describe"].get(k), 4)] for k, v in c["p50_ms"].items()]
+        lines += [f"Cost on {c['image']}, {c['reps']} interleaved runs ({c['describe']}):", ""]
+        lines += [table(["step", "p50 ms", "fraction of describe"], rows)]
+    return "\n".join(lines)
+
+
 SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
+    "condition_auto": section_condition_auto,
     "footprint": section_footprint,
     "int8_recovery": section_int8_recovery,
     "index_scale": section_index_scale,

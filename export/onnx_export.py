@@ -26,7 +26,7 @@ from torch import nn
 from nightloc.runtime.errors import NightlocError
 from nightloc.runtime.io_utils import atomic_dir, sha256_file, write_json_atomic
 from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest
-from nightloc.train.checkpoint import load_checkpoint, nightloc_version
+from nightloc.train.checkpoint import load_checkpoint, nightloc_version, read_checkpoint
 from nightloc.train.functional import l2n
 from nightloc.train.model import ConditionExpertNet
 
@@ -201,6 +201,7 @@ def export_model(
     if int8 and calibration is None:
         raise ValueError("--int8 needs --calibration DIR (a folder of representative images)")
     model, cfg, white = load_checkpoint(checkpoint)
+    classifier = read_checkpoint(checkpoint).get("classifier")
     ckpt_sha = sha256_file(checkpoint)
     names = model.bins.names
     _check_bin_names(names)
@@ -303,6 +304,12 @@ def export_model(
                 raise NightlocError(
                     f"{branches[b].file}: onnxruntime disagrees with torch (cosine {cos:.6f})"
                 )
+        classifier_entry = None
+        if classifier is not None:
+            from .classifier_export import export_classifier
+
+            say("exporting condition.onnx (the condition classifier)")
+            classifier_entry = export_classifier(classifier, model.bins, tmp, opset, checkpoint)
         out_dim = int(white["proj"].shape[0]) if white is not None else model.out_dim
         manifest = Manifest(
             arch=model.arch,
@@ -315,6 +322,7 @@ def export_model(
             scales=scales,
             gem_p=float(model.gem.p.detach()),
             whitening=whitening_entry,
+            classifier=classifier_entry,
             source_checkpoint={"file": checkpoint.name, "sha256": ckpt_sha},
             preprocessing=_preprocessing(model),
             opset=opset,

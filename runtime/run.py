@@ -362,12 +362,13 @@ class Localizer:
     ) -> Localization:
         k = k or self.k
         fuse = fuse_topk or self.fuse_topk
-        t = {"decode": decode_s, "describe": 0.0, "search": 0.0}
+        t = {"decode": decode_s}
         choice = None
         if bin_name is None:
             t0 = time.perf_counter()
             choice = BinChoice(self.classifier.classify(img))
             t["classify"] = time.perf_counter() - t0
+        t.update(describe=0.0, search=0.0)
         searched = [bin_name] if choice is None else choice.to_search(self.auto_fallback)
         best: tuple[float, str, np.ndarray, np.ndarray, np.ndarray] | None = None
         for b in searched:
@@ -888,8 +889,9 @@ def _conditions(
     try:
         table.bin_of(condition)
     except UnknownConditionError:
+        names = ", ".join(table.conditions + table.names)
         raise UnknownConditionError(
-            f"unknown condition {condition!r}; valid names: {', '.join(table.conditions + table.names)}"
+            f"unknown condition {condition!r}; valid names: {names}, or auto"
         ) from None
     return items, [condition] * len(items)
 

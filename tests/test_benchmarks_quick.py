@@ -97,7 +97,7 @@ def test_report_has_the_tables(index_json: Path, tmp_path: Path) -> None:
     assert "| data | n | dim | build s |" in md and "| data | n | dim | search | p50 |" in md
     assert "HNSW ef=16" in md and "HNSW ef=64" in md and "Quick mode" in md
     # sections without JSON are marked, not silently dropped
-    assert md.count("_Not run in this results folder") == 6
+    assert md.count("_Not run in this results folder") == 7
     assert "## Machine" in md and "CPU:" in md
 
 
@@ -181,4 +181,22 @@ def test_report_renders_the_footprint_and_int8_tables(tmp_path: Path) -> None:
     assert "| backbone | N_S | one network | own blocks per bin |" in md
     assert "| resnet50 | 1 | 93.9 MB |" in md and "6.00 -> 1.05" in md
     assert "| backbone | GMAC | ms | bound ms | GFLOP/s | of GEMM |" in md
-    assert md.count("_Not run in this results folder") == 6
+    assert md.count("_Not run in this results folder") == 7
+
+
+def test_condition_auto_benchmark_json_renders(tmp_path: Path) -> None:
+    """benchmarks/condition_auto.py (real-image parts) writes JSON that the report renders."""
+    out = tmp_path / "condition_auto.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "condition_auto.py"), "--json", str(out)]
+    cmd += ["--skip", "synthetic", "--skip", "localization", "--skip", "cost"]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    if "not found" in proc.stderr and proc.returncode != 0:
+        pytest.skip(f"real data missing: {proc.stderr[-200:]}")
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    r = json.loads(out.read_text())["results"]
+    real = r["real_day_night"]
+    assert real["all"]["n"] == sum(v["n"] for k, v in real.items() if k != "all")
+    assert sum(sum(row.values()) for row in real["all"]["confusion"].values()) == real["all"]["n"]
+    assert r["real_model_classifier"]["gardens-point"]["n"] == 90
+    md = render(tmp_path)
+    assert "## 8. `--condition auto`" in md and "| gardens-point | 90 |" in md

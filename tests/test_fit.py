@@ -129,6 +129,12 @@ def test_checkpoint_reloads_weights_only_with_config_and_whitening(trained):
     assert ck["bins"] == resolve_bins("paper", []).to_dict()
     assert abs(ck["gem_p"] - float(raw["state_dict"]["gem.p"])) < 1e-6
     assert raw["whitening"]["proj"].shape == (64, 1280) and raw["whitening"]["mean"].shape == (1280,)
+    # the condition classifier, fitted on the training images' bins (overcast, night, sun here)
+    clf = json.loads(raw["classifier"]["config"])
+    assert clf["bins"] == list(resolve_bins("paper", []).names)
+    assert set(clf["per_bin"]) == {"overcast", "night", "sun"}
+    assert clf["held_out"]["accuracy"] >= 0.9
+    assert raw["classifier"]["head"]["weight"].shape == (6, 224 + 60)
     model, _, white = load_checkpoint(path)
     # whitened multi-scale descriptors of real training images: unit length, 64-D
     ds = open_dataset(cfg.data.path)

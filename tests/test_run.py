@@ -204,6 +204,7 @@ def test_interrupted_run_leaves_no_partial_outputs(world, tmp_path, monkeypatch)
 def test_condition_errors_list_valid_names(world, tmp_path):
     r = _run(world, world["q"], "--condition", "twilight", "-o", tmp_path / "r.txt")
     assert r.exit_code == 2 and "unknown condition 'twilight'" in r.output and "night-rain" in r.output
+    assert "or auto" in r.output
     write_rgb(tmp_path / "flat" / "a" / "x.png", world["images"][0])
     r = _run(world, tmp_path / "flat", "--condition-from-path", "-o", tmp_path / "r.txt")
     assert r.exit_code == 2 and "no known condition in the path" in r.output and "overcast-summer" in r.output

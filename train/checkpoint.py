@@ -3,7 +3,8 @@
 Layout (contract 3)::
 
     {"format": "nightloc-checkpoint", "format_version": 1, "config": <json str>,
-     "state_dict": {...tensors}, "whitening": {"mean": T, "proj": T} | None}
+     "state_dict": {...tensors}, "whitening": {"mean": T, "proj": T} | None,
+     "classifier": {"config": <json str>, "head": {...}, "features": {...}} (optional)}
 """
 
 from __future__ import annotations
@@ -71,9 +72,14 @@ def _whitening_tensors(whitening: dict | None) -> dict[str, torch.Tensor] | None
 
 
 def save_checkpoint(
-    path: str | os.PathLike, model: ConditionExpertNet, config: dict[str, Any], whitening: dict | None = None
+    path: str | os.PathLike,
+    model: ConditionExpertNet,
+    config: dict[str, Any],
+    whitening: dict | None = None,
+    classifier: dict | None = None,
 ) -> Path:
-    """Write ``model.pt`` atomically. ``config`` is completed from the model (arch, bins, gem_p...)."""
+    """Write ``model.pt`` atomically. ``config`` is completed from the model (arch, bins, gem_p...);
+    ``classifier``: the condition classifier entry (:func:`nightloc.train.classifier.pack`)."""
     cfg = make_config(model, **{k: v for k, v in config.items() if k not in ("arch", "n_specific", "bins")})
     cfg["gem_p"] = float(model.gem.p.detach())
     white = _whitening_tensors(whitening)
@@ -86,12 +92,26 @@ def save_checkpoint(
         "state_dict": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
         "whitening": white,
     }
+    if classifier is not None:
+        payload["classifier"] = classifier
+    return _write(path, payload)
+
+
+def _write(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
     buf = io.BytesIO()
     torch.save(payload, buf)
     path = Path(path)
     with atomic_open(path, "wb") as f:
         f.write(buf.getvalue())
     return path
+
+
+def replace_classifier(src: str | os.PathLike, out: str | os.PathLike, classifier: dict) -> Path:
+    """Copy checkpoint ``src`` to ``out`` (atomically; may be ``src``) with a new classifier."""
+    raw = read_checkpoint(src)
+    raw["config"] = json.dumps(raw["config"])
+    raw["classifier"] = classifier
+    return _write(out, raw)
 
 
 def load_tensors(path: Path, what: str = "torch checkpoint") -> Any:

@@ -115,5 +115,9 @@ from .daynight import daynight_command  # noqa: E402
 
 main.add_command(daynight_command)
 
+from .classifier import classifier_command  # noqa: E402
+
+main.add_command(classifier_command)
+
 if __name__ == "__main__":  # pragma: no cover  (python -m nightloc.train.cli, e.g. under torchrun)
     main()

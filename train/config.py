@@ -195,6 +195,20 @@ class AugmentConfig:
 
 
 @dataclass
+class ClassifierConfig:
+    """The model's own condition classifier for ``--condition auto`` (``train/classifier.py``),
+    fitted after training on the training images' condition bins."""
+
+    enable: bool = True
+    #: training images per bin at most (sampled by seed)
+    per_bin: int = 1000
+    #: fraction of each bin's images held out to measure its accuracy (recorded in the model)
+    held_out: float = 0.2
+    #: L2 penalty of the linear head
+    l2: float = 0.001
+
+
+@dataclass
 class OutputConfig:
     dir: str = "runs/train"
     #: final checkpoint name inside ``dir``
@@ -212,6 +226,7 @@ class TrainConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     whitening: WhiteningConfig = field(default_factory=WhiteningConfig)
     augment: AugmentConfig = field(default_factory=AugmentConfig)
+    classifier: ClassifierConfig = field(default_factory=ClassifierConfig)
     output: OutputConfig = field(default_factory=OutputConfig)
 
     # -- (de)serialisation -----------------------------------------------------------------
@@ -275,6 +290,9 @@ class TrainConfig:
                 "whitening.shrinkage must be in [0, 1] or 'auto'",
             ),
             (bool(self.output.name), "output.name must not be empty"),
+            (self.classifier.per_bin >= 2, "classifier.per_bin must be >= 2"),
+            (0.0 <= self.classifier.held_out < 1.0, "classifier.held_out must be in [0, 1)"),
+            (self.classifier.l2 >= 0.0, "classifier.l2 must be >= 0"),
         ]
         for ok, msg in checks:
             if not ok:

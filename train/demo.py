@@ -2,7 +2,8 @@
 
 synthesize -> train (fit) -> export -> index -> run -> eval, each step through the same
 command a user would type, printed before it runs; the off-the-shelf ImageNet model goes
-through the same export/index/run/eval path as the baseline.
+through the same export/index/run/eval path as the baseline, and the trained model runs a
+second time with ``--condition auto`` (its own condition classifier picks each query's bin).
 """
 
 from __future__ import annotations
@@ -70,6 +71,25 @@ def _test_queries(world: Path, out: Path) -> Path:
     return lst
 
 
+def auto_bins(jsonl: Path, model_dir: Path) -> dict:
+    """How often ``--condition auto`` chose each query's true bin (condition from its path)."""
+    from nightloc.runtime.manifest import load_manifest
+    from nightloc.runtime.run import condition_of_path
+
+    table = load_manifest(model_dir).bin_table
+    confusion: dict[str, dict[str, int]] = {}
+    for line in jsonl.read_text(encoding="utf-8").splitlines():
+        row = json.loads(line)
+        if "bin" not in row:
+            continue
+        true = table.bin_of(condition_of_path(row["path"], table))
+        confusion.setdefault(true, {}).setdefault(row["bin"], 0)
+        confusion[true][row["bin"]] += 1
+    n = sum(sum(c.values()) for c in confusion.values())
+    right = sum(c.get(b, 0) for b, c in confusion.items())
+    return {"n": n, "right": right, "confusion": confusion}
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path), default="runs/demo")
 @click.option("--epochs", default=4, show_default=True, help="training epochs")
@@ -115,20 +135,27 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) 
     )
     queries = _test_queries(world, out_dir)
     reports = {}
-    for label, ckpt, work in (("off-the-shelf", base / "model.pt", base), ("trained", run / "model.pt", run)):
-        model, index, results = work / "onnx", work / "index", work / "results.txt"
-        _step("nightloc-export", export_cli, [str(ckpt), "-o", str(model), "--overwrite"])
-        _step(
-            "nightloc-index",
-            index_cli,
-            ["--model", str(model), "--db", str(world), "-o", str(index), "--overwrite", "-q"],
-        )
+    runs = (
+        ("off-the-shelf", base / "model.pt", base, "results.txt"),
+        ("trained", run / "model.pt", run, "results.txt"),
+        ("trained, auto", run / "model.pt", run, "results_auto.txt"),
+    )
+    for label, ckpt, work, name in runs:
+        model, index, results = work / "onnx", work / "index", work / name
+        if name == "results.txt":
+            _step("nightloc-export", export_cli, [str(ckpt), "-o", str(model), "--overwrite"])
+            _step(
+                "nightloc-index",
+                index_cli,
+                ["--model", str(model), "--db", str(world), "-o", str(index), "--overwrite", "-q"],
+            )
+        condition = ["--condition", "auto"] if "auto" in label else ["--condition-from-path"]
         _step(
             "nightloc-run",
             run_cli,
             [
                 str(queries),
-                "--condition-from-path",
+                *condition,
                 "--root",
                 str(world / "images"),
                 "--model",
@@ -151,11 +178,11 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) 
                 "--split",
                 "test",
                 "--json",
-                str(work / "eval.json"),
+                str(results.with_suffix(".eval.json")),
                 "--overwrite",
             ],
         )
-        reports[label] = json.loads((work / "eval.json").read_text())
+        reports[label] = json.loads(results.with_suffix(".eval.json").read_text())
     click.echo("\nheld-out rear test queries, % localized at (0.25m,2deg) / (0.5m,5deg) / (5m,10deg):")
     for label, rep in reports.items():
         summ = rep["poses"]["summary"]
@@ -165,6 +192,12 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) 
             if k in summ
         )
         click.echo(f"  {label:>13}  {cells}")
+    auto = auto_bins(run / "results_auto.jsonl", run / "onnx")
+    reports["auto_bins"] = auto
+    click.echo(
+        f"--condition auto put {auto['right']}/{auto['n']} test queries in their condition's bin "
+        f"(confusion, true -> chosen: {auto['confusion']})"
+    )
     write_json_atomic(out_dir / "demo.json", reports)
     click.echo(f"demo finished in {time.perf_counter() - t0:.0f} s; outputs in {out_dir}")
 

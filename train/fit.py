@@ -550,6 +550,34 @@ class Trainer:
         return st
 
     # -- whitening ------------------------------------------------------------------------------
+    def fit_classifier(self) -> dict | None:
+        """The condition classifier on the training images' bins (``[classifier]``), or None
+        when it is off or the training images span one bin only."""
+        c = self.cfg.classifier
+        if not c.enable:
+            return None
+        from .classifier import train_classifier
+
+        # the images training uses: with a pose or a place (unposed queries are test queries)
+        recs = [
+            r
+            for r in (*self.split.train_db, *self.split.train_queries)
+            if r.pose is not None or r.place is not None
+        ]
+        if len({self.bins.bin_of(r.condition) for r in recs}) < 2:
+            self.log("classifier: the training images span one bin; no condition classifier")
+            return None
+        return train_classifier(
+            recs,
+            self.bins,
+            per_bin=c.per_bin,
+            held_out=c.held_out,
+            seed=self.cfg.optim.seed,
+            l2=c.l2,
+            log=self.log,
+            show_progress=self.show,
+        )
+
     def fit_whitening(self, max_side: int | None = None, quiet: bool = False) -> dict | None:
         """Learned whitening on descriptors of the test recipe (at ``max_side`` when given) of
         positive pairs balanced across conditions (synthetic night twins left out)."""
@@ -708,8 +736,9 @@ def train_run(
     final = out_dir / config.output.name
     ck = _checkpoint_config(config)
     ck["epoch"] = best[0] if config.optim.keep == "best" and best is not None else tr.epoch
+    classifier = tr.fit_classifier() if dist.is_main else None
     if dist.is_main:
-        save_checkpoint(final, tr.model, ck, white)
+        save_checkpoint(final, tr.model, ck, white, classifier)
         write_json_atomic(out_dir / LOG_NAME, {"config": config.to_dict(), "history": tr.history})
     dist.barrier()  # every rank returns once the checkpoint exists
     log(f"wrote {final} (epoch {ck['epoch']} of {tr.epoch})")
