@@ -26,6 +26,7 @@ from benchmarks.common import limit_cores_from_argv  # noqa: E402
 
 limit_cores_from_argv()
 
+import json  # noqa: E402
 import shutil  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -51,7 +52,7 @@ from nightloc.runtime.describe import Describer  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
 from nightloc.runtime.io_utils import sha256_file, write_json_atomic  # noqa: E402
 from nightloc.runtime.manifest import MANIFEST_NAME, load_manifest  # noqa: E402
-from nightloc.runtime.preprocess import resize_max_side, scale_sides, to_input  # noqa: E402
+from nightloc.runtime.preprocess import l2n, resize_max_side, scale_sides, to_input  # noqa: E402
 from nightloc.runtime.session import BranchSessions  # noqa: E402
 
 GP = DATA / "gardens-point-100-199"
@@ -66,6 +67,8 @@ RECIPES: list[tuple[str, QuantRecipe]] = [
     ("per-bin", QuantRecipe(fp32_first=1)),
     ("per-bin", QuantRecipe(fp32_depthwise=True)),
     ("per-bin", QuantRecipe(fp32_first=1, fp32_last=1)),
+    ("per-bin", QuantRecipe(fp32_last=4)),  # the head conv and the last MBConv block
+    ("per-bin", QuantRecipe(fp32_last=16)),  # the whole last block (stride 32: stages 6-7 + head)
 ]
 
 
@@ -111,22 +114,78 @@ def with_int8(fp32_dir: Path, out: Path, calib: dict[str, Calibration], recipe: 
     return out
 
 
-def describe(model_dir: Path, paths: list[Path], bin_name: str, precision: str) -> np.ndarray:
-    """The deployed descriptors (the runtime's Describer: multi-scale, whitening) of ``paths``."""
+def describe(
+    model_dir: Path, paths: list[Path], bin_name: str, precision: str, whiten: bool = True
+) -> np.ndarray:
+    """The deployed descriptors (the runtime's Describer: multi-scale, whitening) of ``paths``;
+    ``whiten=False``: the multi-scale pooled descriptor before the whitening."""
     d = Describer(model_dir, precision=precision, threads=cores())
+    if not whiten:
+        assert len(d.sides) > 1, "a single-scale graph whitens inside the graph"
+        d.whitening = None
     return np.asarray([d.describe_bin(read_image(p), bin_name) for p in paths], np.float32)
 
 
-def recall1(q: np.ndarray, d: np.ndarray) -> float:
+def recall1(q: np.ndarray, d: np.ndarray) -> tuple[float, np.ndarray]:
+    """(Recall@1 within the frame tolerance, each query's top-1 database index)."""
     top = np.argmax(q @ d.T, axis=1)
-    return float(np.mean(np.abs(top - np.arange(len(q))) <= TOLERANCE))
+    return float(np.mean(np.abs(top - np.arange(len(q))) <= TOLERANCE)), top
 
 
-def evaluate(model_dir: Path, precision: str, test: list[int]) -> dict[str, Any]:
-    q = describe(model_dir, images("night_right", test), "night", precision)
-    out: dict[str, Any] = {"night_desc": q}
+def whitening_variant(proj: np.ndarray, variant: str) -> np.ndarray:
+    """The model's whitening changed as ``variant`` says (``raw``: none at all, handled by the
+    caller): ``kN`` keeps its first N rows;
+    ``sA`` shrinks the pair-difference covariance it whitens, ``C = (proj^T proj)^-1``, towards
+    its mean eigenvalue by A (``C' = (1 - A) C + A mean(eig C) I``, ``proj' = C'^-1/2``; a
+    rotation of the whitened space does not change inner products, so this is the same
+    whitening at A = 0)."""
+    if variant.startswith("k"):
+        return proj[: int(variant[1:])]
+    a = float(variant[1:])
+    inv_vals, vecs = np.linalg.eigh(proj.astype(np.float64).T @ proj.astype(np.float64))
+    lam = 1.0 / np.clip(inv_vals, 1e-30, None)
+    lam = (1.0 - a) * lam + a * lam.mean()
+    return ((vecs / np.sqrt(lam)) @ vecs.T).astype(np.float32)
+
+
+def evaluate(model_dir: Path, precision: str, test: list[int], dims: list[str | None]) -> dict[str, Any]:
+    """R@1 and descriptors of the night queries for each whitening variant in ``dims``
+    (None: the model's own whitening, or none; else see :func:`whitening_variant`), from one
+    pass of multi-scale pooled descriptors: the runtime computes ``l2n(proj @ (pooled - mean))``."""
+    pooled = {
+        name: describe(model_dir, images(cond, test), b, precision, whiten=False)
+        for name, cond, b in (("night", "night_right", "night"), ("day_left", "day_left", "day"),
+                              ("day_right", "day_right", "day"))
+    }  # fmt: skip
+    m = load_manifest(model_dir)
+    white = np.load(model_dir / m.whitening["file"]) if m.whitening else None
+    out: dict[Any, Any] = {"night_pooled": pooled["night"]}
+    for k in dims:
+        if white is None or k == "raw":
+            desc = pooled
+        else:
+            proj = whitening_variant(white["proj"], k) if k else white["proj"]
+            desc = {n: l2n((x - white["mean"]) @ proj.T) for n, x in pooled.items()}
+        res: dict[str, Any] = {"night_desc": desc["night"]}
+        for db in ("day_left", "day_right"):
+            res[f"night->{db}"], res[f"top_{db}"] = recall1(desc["night"], desc[db])
+        out[k] = res
+    return out
+
+
+def _r1(res: dict[str, Any]) -> dict[str, float]:
+    return {k: res[k] for k in ("night->day_left", "night->day_right")}
+
+
+def _versus(res: dict[str, Any], ref: dict[str, Any]) -> dict[str, float]:
+    """int8 against fp32 at one whitening: R@1, its change, cosine, top-1 agreement."""
+    cos = np.sum(res["night_desc"] * ref["night_desc"], axis=1)
+    out: dict[str, float] = {**_r1(res)}
     for db in ("day_left", "day_right"):
-        out[f"night->{db}"] = recall1(q, describe(model_dir, images(db, test), "day", precision))
+        out[f"delta_night->{db}"] = round(res[f"night->{db}"] - ref[f"night->{db}"], 4)
+        out[f"top1_as_fp32_{db}"] = round(float(np.mean(res[f"top_{db}"] == ref[f"top_{db}"])), 4)
+    out["night_cosine_mean"] = round(float(cos.mean()), 4)
+    out["night_cosine_min"] = round(float(cos.min()), 4)
     return out
 
 
@@ -166,11 +225,20 @@ def graph_p50s(variants: dict[str, tuple[Path, str]], side: int, reps: int) -> d
 @click.option("--reps", default=15, show_default=True, help="timed runs of the night graph per precision")
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None)
 @click.option("--cores", default=2, show_default=True)
+@click.option(
+    "--whiten-dims", default="", help="also score with the whitening's first K rows, K in this list"
+)
+@click.option(
+    "--whiten-shrink", default="", help="also score with the whitening shrunk by A, A in this list (0..1)"
+)
 def main(model_dir: Path | None, side: int, per_condition: int, only: str | None, reps: int,
-         json_path: str | None, cores: int) -> None:  # fmt: skip
+         json_path: str | None, cores: int, whiten_dims: str, whiten_shrink: str) -> None:  # fmt: skip
     """int8 recipes vs fp32 on Gardens Point night queries (see the module doc)."""
     started = time.time()
     print(f"machine: {machine_line()}", flush=True)
+    dims_k = [f"k{int(k)}" for k in whiten_dims.split(",") if k.strip()]
+    dims_k += [f"s{float(a):g}" for a in whiten_shrink.split(",") if a.strip()]
+    dims_k += ["raw"]  # the pooled descriptor, unwhitened
     test = places(170, 200)
     calib_places = places(100, 170, max(1, 70 // per_condition))[:per_condition]
     with tempfile.TemporaryDirectory(prefix="nightloc-int8-") as td:
@@ -187,8 +255,9 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
             "mixed": {b: calibration(mixed, sides) for b in ("day", "night")},
             "per-bin": {b: calibration(per_bin[b], sides) for b in ("day", "night")},
         }
-        ref = evaluate(fp32, "fp32", test)
-        rows = [{"recipe": "fp32", **{k: v for k, v in ref.items() if k != "night_desc"}}]
+        dims: list[str | None] = [None, *dims_k]
+        ref = evaluate(fp32, "fp32", test, dims)
+        rows = [{"recipe": "fp32", **_r1(ref[None]), "by_whiten_dim": {k: _r1(ref[k]) for k in dims_k}}]
         variants = {"fp32": (fp32, "fp32")}
         log(f"fp32: {rows[0]}")
         chosen = [int(i) for i in only.split(",")] if only else range(len(RECIPES))
@@ -197,27 +266,29 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
             t0 = time.perf_counter()
             d = with_int8(fp32, work / f"int8-{i}", calib[cal], recipe)
             t_q = time.perf_counter() - t0
-            res = evaluate(d, "int8", test)
-            cos = np.sum(res.pop("night_desc") * ref["night_desc"], axis=1)
+            res = evaluate(d, "int8", test, dims)
+            cos_pooled = np.sum(res["night_pooled"] * ref["night_pooled"], axis=1)
             row = {
                 "recipe": f"{cal} {recipe.name()}",
                 "calibration": cal,
-                **res,
-                "delta_night->day_left": round(res["night->day_left"] - ref["night->day_left"], 4),
-                "delta_night->day_right": round(res["night->day_right"] - ref["night->day_right"], 4),
-                "night_cosine_mean": round(float(cos.mean()), 4),
-                "night_cosine_min": round(float(cos.min()), 4),
+                **_versus(res[None], ref[None]),
+                "night_cosine_pooled_mean": round(float(cos_pooled.mean()), 4),
+                "by_whiten_dim": {k: _versus(res[k], ref[k]) for k in dims_k},
                 "quantise_s": round(t_q, 1),
                 "excluded_nodes": len(recipe.excluded(d / "night.onnx")),
             }
-            rows.append(row)
-            variants[row["recipe"]] = (d, "int8")
+            same = (row["top1_as_fp32_day_left"], row["top1_as_fp32_day_right"])
+            by = row["by_whiten_dim"]
             log(
                 f"{row['recipe']}: night->day_left {row['night->day_left']:.3f} "
                 f"({row['delta_night->day_left']:+.3f}), "
                 f"night->day_right {row['night->day_right']:.3f} ({row['delta_night->day_right']:+.3f}), "
-                f"cosine {row['night_cosine_mean']:.4f}"
+                f"cosine {row['night_cosine_mean']:.4f} (pooled {row['night_cosine_pooled_mean']:.4f}), "
+                f"top-1 as fp32 {same[0]:.3f} / {same[1]:.3f}; by whitening dim "
+                + json.dumps({k: [v["night->day_left"], v["night->day_right"]] for k, v in by.items()})
             )  # fmt: skip
+            rows.append(row)
+            variants[row["recipe"]] = (d, "int8")
         p50 = graph_p50s(variants, m.max_side, reps)
         for row in rows:
             row["p50_ms"] = p50[row["recipe"]]
@@ -233,6 +304,7 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
         "calibration_places": calib_places,
         "per_condition": per_condition,
         "n_queries": len(test),
+        "whitening_variants": dims_k,
     }
     if json_path:
         write_result(json_path, result_doc("int8_recovery", params, rows, started, machine_info()))
