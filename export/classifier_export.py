@@ -11,9 +11,9 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from nightloc.runtime.condition import N_STATS
 from nightloc.runtime.conditions import BinTable
 from nightloc.runtime.errors import NightlocError
+from nightloc.runtime.image_stats import N_STATS
 from nightloc.runtime.io_utils import sha256_file
 from nightloc.train.classifier import FILE, unpack
 

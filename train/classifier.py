@@ -22,9 +22,9 @@ import torch
 from torch import nn
 
 from nightloc.runtime.cli_common import friendly_errors
-from nightloc.runtime.condition import STATS_VERSION, image_stats
 from nightloc.runtime.conditions import BinTable
 from nightloc.runtime.errors import FormatError, NightlocError, UnknownConditionError
+from nightloc.runtime.image_stats import STATS_VERSION, image_stats
 from nightloc.runtime.images import read_image
 from nightloc.runtime.preprocess import resize_max_side, to_input
 from nightloc.runtime.progress import progress_bar

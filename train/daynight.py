@@ -28,8 +28,9 @@ import click
 import numpy as np
 
 from nightloc.runtime.cli_common import friendly_errors
-from nightloc.runtime.condition import BUILTIN_FILE, NightHead, image_stats, write_builtin
+from nightloc.runtime.condition import BUILTIN_FILE, NightHead, write_builtin
 from nightloc.runtime.errors import NightlocError
+from nightloc.runtime.image_stats import image_stats
 from nightloc.runtime.images import list_images, read_image
 from nightloc.runtime.progress import progress_bar
 
