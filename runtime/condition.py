@@ -140,6 +140,12 @@ class ModelClassifier:
 
         spec = manifest.classifier or {}
         self.bins: list[str] = list(spec["bins"])
+        names = list(manifest.bin_table.names)
+        if sorted(self.bins) != sorted(names):
+            where = Path(model_dir) / "manifest.json"
+            raise FormatError(
+                where, f"the condition classifier's bins {self.bins} are not the model's {names}"
+            )
         self.side = int(spec["side"])
         if spec.get("stats_version") != STATS_VERSION:
             raise FormatError(

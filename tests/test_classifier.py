@@ -13,7 +13,7 @@ from click.testing import CliRunner
 from nightloc.export.onnx_export import export_model
 from nightloc.runtime.condition import ModelClassifier, load_classifier
 from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import MismatchError, NightlocError
+from nightloc.runtime.errors import FormatError, MismatchError, NightlocError
 from nightloc.runtime.images import read_image
 from nightloc.runtime.index import build_index
 from nightloc.runtime.manifest import load_manifest
@@ -123,6 +123,13 @@ def test_a_tampered_classifier_graph_is_refused(exported, tmp_path):
         f.write(b"\0")
     with pytest.raises(MismatchError, match="condition classifier: sha256"):
         load_manifest(bad)
+    edited = tmp_path / "edited"
+    shutil.copytree(exported["onnx"], edited)
+    raw = json.loads((edited / "manifest.json").read_text())
+    raw["classifier"]["bins"] = ["day", "night", "rain"]
+    (edited / "manifest.json").write_text(json.dumps(raw))
+    with pytest.raises(FormatError, match="classifier's bins"):
+        load_classifier(edited, load_manifest(edited))
 
 
 def test_classifier_command_adds_one_and_refuses_data_of_one_bin(exported, worlds, tmp_path):
