@@ -148,10 +148,17 @@ def whitening_variant(proj: np.ndarray, variant: str) -> np.ndarray:
     return ((vecs / np.sqrt(lam)) @ vecs.T).astype(np.float32)
 
 
-def evaluate(model_dir: Path, precision: str, test: list[int], dims: list[str | None]) -> dict[str, Any]:
+def evaluate(
+    model_dir: Path,
+    precision: str,
+    test: list[int],
+    dims: list[str | None],
+    shift: dict[str, np.ndarray] | None = None,
+) -> dict[str, Any]:
     """R@1 and descriptors of the night queries for each whitening variant in ``dims``
-    (None: the model's own whitening, or none; else see :func:`whitening_variant`), from one
-    pass of multi-scale pooled descriptors: the runtime computes ``l2n(proj @ (pooled - mean))``."""
+    (None: the model's own whitening, or none; ``bias``: the model's whitening after
+    subtracting ``shift[bin]``, int8's mean offset; else see :func:`whitening_variant`), from
+    one pass of multi-scale pooled descriptors: the runtime computes ``l2n(proj @ (pooled - mean))``."""
     pooled = {
         name: describe(model_dir, images(cond, test), b, precision, whiten=False)
         for name, cond, b in (("night", "night_right", "night"), ("day_left", "day_left", "day"),
@@ -163,6 +170,13 @@ def evaluate(model_dir: Path, precision: str, test: list[int], dims: list[str | 
     for k in dims:
         if white is None or k == "raw":
             desc = pooled
+        elif k == "bias":
+            off = shift or {}
+            bin_of = {"night": "night", "day_left": "day", "day_right": "day"}
+            desc = {
+                n: l2n((x - white["mean"] - off.get(bin_of[n], 0.0)) @ white["proj"].T)
+                for n, x in pooled.items()
+            }
         else:
             proj = whitening_variant(white["proj"], k) if k else white["proj"]
             desc = {n: l2n((x - white["mean"]) @ proj.T) for n, x in pooled.items()}
@@ -170,6 +184,25 @@ def evaluate(model_dir: Path, precision: str, test: list[int], dims: list[str | 
         for db in ("day_left", "day_right"):
             res[f"night->{db}"], res[f"top_{db}"] = recall1(desc["night"], desc[db])
         out[k] = res
+    return out
+
+
+def pooled_offsets(
+    fp32: dict[str, np.ndarray], model_dir: Path, place_ids: list[int]
+) -> dict[str, np.ndarray]:
+    """Per bin, the mean of int8 minus fp32 pooled descriptors on images of ``place_ids`` (the
+    bin's own conditions; ``fp32`` from :func:`pooled_by_bin` of the fp32 model)."""
+    q = pooled_by_bin(model_dir, "int8", place_ids)
+    return {b: (q[b] - fp32[b]).mean(axis=0) for b in q}
+
+
+def pooled_by_bin(model_dir: Path, precision: str, place_ids: list[int]) -> dict[str, np.ndarray]:
+    out = {}
+    for b in ("day", "night"):
+        conds = [c for c, bb in CONDITIONS.items() if bb == b]
+        out[b] = np.vstack(
+            [describe(model_dir, images(c, place_ids), b, precision, whiten=False) for c in conds]
+        )
     return out
 
 
@@ -229,10 +262,16 @@ def graph_p50s(variants: dict[str, tuple[Path, str]], side: int, reps: int) -> d
     "--whiten-dims", default="", help="also score with the whitening's first K rows, K in this list"
 )
 @click.option(
+    "--bias-correction",
+    is_flag=True,
+    help="also score int8 minus its mean pooled offset to fp32 (per bin, on other training places)",
+)
+@click.option(
     "--whiten-shrink", default="", help="also score with the whitening shrunk by A, A in this list (0..1)"
 )
 def main(model_dir: Path | None, side: int, per_condition: int, only: str | None, reps: int,
-         json_path: str | None, cores: int, whiten_dims: str, whiten_shrink: str) -> None:  # fmt: skip
+         json_path: str | None, cores: int, whiten_dims: str, whiten_shrink: str,
+         bias_correction: bool) -> None:  # fmt: skip
     """int8 recipes vs fp32 on Gardens Point night queries (see the module doc)."""
     started = time.time()
     print(f"machine: {machine_line()}", flush=True)
@@ -241,6 +280,7 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
     dims_k += ["raw"]  # the pooled descriptor, unwhitened
     test = places(170, 200)
     calib_places = places(100, 170, max(1, 70 // per_condition))[:per_condition]
+    bias_places = [p for p in places(100, 170) if p not in calib_places][::3][:16]
     with tempfile.TemporaryDirectory(prefix="nightloc-int8-") as td:
         work = Path(td)
         fp32 = model_dir if model_dir is not None else off_the_shelf(work, side)
@@ -256,8 +296,11 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
             "per-bin": {b: calibration(per_bin[b], sides) for b in ("day", "night")},
         }
         dims: list[str | None] = [None, *dims_k]
+        if bias_correction:
+            dims.append("bias")
+            fp32_bias = pooled_by_bin(fp32, "fp32", bias_places)
         ref = evaluate(fp32, "fp32", test, dims)
-        rows = [{"recipe": "fp32", **_r1(ref[None]), "by_whiten_dim": {k: _r1(ref[k]) for k in dims_k}}]
+        rows = [{"recipe": "fp32", **_r1(ref[None]), "by_whiten_dim": {k: _r1(ref[k]) for k in dims[1:]}}]
         variants = {"fp32": (fp32, "fp32")}
         log(f"fp32: {rows[0]}")
         chosen = [int(i) for i in only.split(",")] if only else range(len(RECIPES))
@@ -266,14 +309,15 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
             t0 = time.perf_counter()
             d = with_int8(fp32, work / f"int8-{i}", calib[cal], recipe)
             t_q = time.perf_counter() - t0
-            res = evaluate(d, "int8", test, dims)
+            shift = pooled_offsets(fp32_bias, d, bias_places) if bias_correction else None
+            res = evaluate(d, "int8", test, dims, shift)
             cos_pooled = np.sum(res["night_pooled"] * ref["night_pooled"], axis=1)
             row = {
                 "recipe": f"{cal} {recipe.name()}",
                 "calibration": cal,
                 **_versus(res[None], ref[None]),
                 "night_cosine_pooled_mean": round(float(cos_pooled.mean()), 4),
-                "by_whiten_dim": {k: _versus(res[k], ref[k]) for k in dims_k},
+                "by_whiten_dim": {k: _versus(res[k], ref[k]) for k in dims[1:]},
                 "quantise_s": round(t_q, 1),
                 "excluded_nodes": len(recipe.excluded(d / "night.onnx")),
             }
@@ -304,7 +348,8 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
         "calibration_places": calib_places,
         "per_condition": per_condition,
         "n_queries": len(test),
-        "whitening_variants": dims_k,
+        "whitening_variants": dims_k + (["bias"] if bias_correction else []),
+        "bias_places": bias_places if bias_correction else None,
     }
     if json_path:
         write_result(json_path, result_doc("int8_recovery", params, rows, started, machine_info()))
