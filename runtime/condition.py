@@ -91,17 +91,13 @@ class ConditionClassifier(Protocol):
 
 
 def day_night_bins(table: BinTable) -> tuple[str, str] | None:
-    """(day bin, night bin) of a model: the bins holding overcast-reference and night, or the
-    bins named day / overcast and night; None when a model has no such pair."""
-
-    def find(conds: tuple[str, ...], names: tuple[str, ...]) -> str | None:
-        for c in conds:
-            if c in table.conditions:
-                return table.bin_of(c)
-        return next((n for n in names if n in table.names), None)
-
-    day = find((REFERENCE_CONDITION,), ("day", "overcast"))
-    night = find(("night",), ("night",))
+    """(day bin, night bin) of a model: the bin holding overcast-reference (else the bin named
+    day or overcast) and :meth:`BinTable.night_bin`; None when a model has no such pair."""
+    if REFERENCE_CONDITION in table.conditions:
+        day: str | None = table.bin_of(REFERENCE_CONDITION)
+    else:
+        day = next((n for n in ("day", "overcast") if n in table.names), None)
+    night = table.night_bin()
     if day is None or night is None or day == night:
         return None
     return day, night
@@ -121,7 +117,6 @@ class BuiltinDayNight:
                 path, f"made for image_stats v{raw.get('stats_version')}, this is v{STATS_VERSION}"
             )
         self.head = NightHead.from_json(raw.get("head", {}), path)
-        self.info = {k: v for k, v in raw.items() if k != "head"}
         self.name = (
             f"built-in day/night classifier (this model has none of its own): night -> bin "
             f"{self.night_bin!r}, day -> bin {self.day_bin!r}"

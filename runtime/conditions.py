@@ -133,6 +133,19 @@ class BinTable:
         """Position of the bin of a condition (or bin) name."""
         return self.names.index(self.bin_of(name))
 
+    def night_bin(self, name: str = "") -> str | None:
+        """The night bin: ``name``'s bin when given, else the bin named ``night``, else the bin
+        holding the condition ``night``, else the only bin whose name contains "night" (None if
+        there is none)."""
+        if name:
+            return self.bin_of(name)
+        if "night" in self.names:
+            return "night"
+        if "night" in self.conditions:
+            return self.bin_of("night")
+        found = [b for b in self.names if "night" in b.lower()]
+        return found[0] if len(found) == 1 else None
+
     def describe(self) -> str:
         parts = [f"{b} = {' + '.join(cs)}" for b, cs in self.bins]
         return f"known conditions: {', '.join(self.conditions)}; known bins: " + "; ".join(parts)

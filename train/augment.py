@@ -85,16 +85,9 @@ def _lamps(h: int, w: int, rng: np.random.Generator) -> np.ndarray:
 
 
 def find_night_bin(bins: BinTable, name: str = "") -> str | None:
-    """The bin synthetic night joins: ``name``, else ``night``, else the bin holding the
-    condition ``night``, else the only bin whose name contains "night" (None if there is none)."""
-    if name:
-        return bins.bin_of(name)
-    if "night" in bins.names:
-        return "night"
-    if "night" in bins.conditions:
-        return bins.bin_of("night")
-    found = [b for b in bins.names if "night" in b.lower()]
-    return found[0] if len(found) == 1 else None
+    """The bin synthetic night joins: :meth:`BinTable.night_bin` (``name``, else ``night``, else
+    the bin holding the condition ``night``, else the only bin whose name contains "night")."""
+    return bins.night_bin(name)
 
 
 def night_twins(
