@@ -26,7 +26,7 @@ from torch import nn
 from nightloc.runtime.errors import NightlocError
 from nightloc.runtime.io_utils import atomic_dir, sha256_file, write_json_atomic
 from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest
-from nightloc.train.checkpoint import load_checkpoint, nightloc_version, read_checkpoint
+from nightloc.train.checkpoint import checkpoint_parts, nightloc_version, read_checkpoint
 from nightloc.train.functional import l2n
 from nightloc.train.model import ConditionExpertNet
 
@@ -200,8 +200,9 @@ def export_model(
         raise FileExistsError(f"{out_dir}: already exists (use --overwrite to replace it)")
     if int8 and calibration is None:
         raise ValueError("--int8 needs --calibration DIR (a folder of representative images)")
-    model, cfg, white = load_checkpoint(checkpoint)
-    classifier = read_checkpoint(checkpoint).get("classifier")
+    raw = read_checkpoint(checkpoint)  # read once: the network, its config and its classifier
+    model, cfg, white = checkpoint_parts(raw, checkpoint)
+    classifier = raw.get("classifier")
     ckpt_sha = sha256_file(checkpoint)
     names = model.bins.names
     _check_bin_names(names)

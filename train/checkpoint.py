@@ -106,9 +106,10 @@ def _write(path: str | os.PathLike, payload: dict[str, Any]) -> Path:
     return path
 
 
-def replace_classifier(src: str | os.PathLike, out: str | os.PathLike, classifier: dict) -> Path:
-    """Copy checkpoint ``src`` to ``out`` (atomically; may be ``src``) with a new classifier."""
-    raw = read_checkpoint(src)
+def replace_classifier(src: str | os.PathLike | dict, out: str | os.PathLike, classifier: dict) -> Path:
+    """Copy checkpoint ``src`` (a path, or what :func:`read_checkpoint` read from one) to ``out``
+    (atomically; may be the same file) with a new classifier."""
+    raw = dict(read_checkpoint(src) if not isinstance(src, dict) else src)
     raw["config"] = json.dumps(raw["config"])
     raw["classifier"] = classifier
     return _write(out, raw)
@@ -165,7 +166,13 @@ def read_checkpoint(path: str | os.PathLike) -> dict[str, Any]:
 
 def load_checkpoint(path: str | os.PathLike) -> tuple[ConditionExpertNet, dict[str, Any], dict | None]:
     """``(model in eval mode, config, whitening {"mean", "proj"} as float32 numpy or None)``."""
-    raw = read_checkpoint(path)
+    return checkpoint_parts(read_checkpoint(path), path)
+
+
+def checkpoint_parts(
+    raw: dict[str, Any], path: str | os.PathLike
+) -> tuple[ConditionExpertNet, dict[str, Any], dict | None]:
+    """:func:`load_checkpoint` of an already read checkpoint (``raw`` from :func:`read_checkpoint`)."""
     cfg = raw["config"]
     try:
         bins = BinTable.from_dict(cfg["bins"])

@@ -283,7 +283,7 @@ def classifier_command(
     entry = train_classifier(
         records, bins, per_bin=per_bin, held_out=held_out, seed=seed, log=say, show_progress=not quiet
     )
-    replace_classifier(checkpoint, output, entry)
+    replace_classifier(raw, output, entry)
     info = json.loads(entry["config"])
     acc = info.get("held_out", {}).get("accuracy")
     click.echo(
