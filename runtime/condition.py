@@ -24,10 +24,9 @@ import numpy as np
 
 from .conditions import REFERENCE_CONDITION, BinTable
 from .errors import FormatError, NightlocError
-from .image_stats import N_STATS, STATS_VERSION, image_stats
+from .image_stats import N_STATS, STATS_VERSION, classifier_inputs, image_stats
 from .io_utils import read_json
 from .manifest import Manifest
-from .preprocess import resize_max_side, to_input
 
 BUILTIN_FILE = Path(__file__).with_name("daynight.json")
 
@@ -150,8 +149,8 @@ class ModelClassifier:
         self.name = f"the model's condition classifier ({spec['file']}) over bins {', '.join(self.bins)}"
 
     def classify(self, img: np.ndarray) -> dict[str, float]:
-        x = to_input(resize_max_side(img, self.side))
-        (p,) = self.session.run(["probabilities"], {"image": x, "stats": image_stats(img)[None]})
+        x, stats = classifier_inputs(img, self.side)
+        (p,) = self.session.run(["probabilities"], {"image": x, "stats": stats})
         return {b: float(v) for b, v in zip(self.bins, p[0], strict=True)}
 
 

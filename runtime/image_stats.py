@@ -10,7 +10,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from .preprocess import resize_max_side
+from .preprocess import resize_max_side, to_input
 
 STATS_VERSION = 2
 #: image_stats works on the image resized to these longest sides
@@ -103,3 +103,12 @@ def _detail_stats(s: np.ndarray) -> np.ndarray:
 
 
 N_STATS = 60
+
+
+def classifier_inputs(img: np.ndarray, side: int) -> tuple[np.ndarray, np.ndarray]:
+    """What a model's condition classifier reads from one RGB uint8 image: the network input
+    ``(1, 3, h, w)`` at ``side`` px and ``image_stats`` ``(1, N_STATS)``, from one resize when
+    ``side`` is the statistics' own size (resizing to it again is a no-op)."""
+    small = resize_max_side(img, side)
+    stats = image_stats(small if side == DETAIL_SIDE else img)
+    return to_input(small), stats[None]

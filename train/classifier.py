@@ -2,7 +2,7 @@
 
 Features of an image: the first three blocks of a fixed ImageNet EfficientNet-Lite0 at
 :data:`SIDE` px (stride 16, mean and std pooled: 224 numbers) and the 60
-:func:`~nightloc.runtime.condition.image_stats`; a linear softmax head over the model's bins,
+:func:`~nightloc.runtime.image_stats.image_stats`; a linear softmax head over the model's bins,
 class-balanced, L2-regularised, fitted full-batch (L-BFGS) on the images' condition bins.
 Stored in ``model.pt`` as tensors (``classifier``) and exported as one small ONNX graph:
 inputs ``image`` (1, 3, H, W) in [0, 1] at ``SIDE`` px and ``stats`` (1, 60), output
@@ -24,9 +24,8 @@ from torch import nn
 from nightloc.runtime.cli_common import friendly_errors
 from nightloc.runtime.conditions import BinTable
 from nightloc.runtime.errors import FormatError, NightlocError, UnknownConditionError
-from nightloc.runtime.image_stats import STATS_VERSION, image_stats
+from nightloc.runtime.image_stats import STATS_VERSION, classifier_inputs
 from nightloc.runtime.images import read_image
-from nightloc.runtime.preprocess import resize_max_side, to_input
 from nightloc.runtime.progress import progress_bar
 from nightloc.runtime.records import ImageRecord
 
@@ -71,16 +70,17 @@ class ConditionGraph(nn.Module):
 
 def image_features(features: ConditionFeatures, img: np.ndarray) -> np.ndarray:
     """The head's input for one RGB uint8 image: network features then image_stats."""
+    x, stats = classifier_inputs(img, SIDE)
     with torch.no_grad():
-        net = features(torch.from_numpy(to_input(resize_max_side(img, SIDE))))[0].numpy()
-    return np.concatenate([net, image_stats(img)]).astype(np.float64)
+        net = features(torch.from_numpy(x))[0].numpy()
+    return np.concatenate([net, stats[0]]).astype(np.float64)
 
 
 def classify_image(graph: ConditionGraph, img: np.ndarray) -> np.ndarray:
     """Bin probabilities of one RGB uint8 image: what ``condition.onnx`` computes, in torch."""
-    x = torch.from_numpy(to_input(resize_max_side(img, SIDE)))
+    x, stats = classifier_inputs(img, SIDE)
     with torch.no_grad():
-        return graph(x, torch.from_numpy(image_stats(img)[None]))[0].numpy()
+        return graph(torch.from_numpy(x), torch.from_numpy(stats))[0].numpy()
 
 
 def labelled_records(
