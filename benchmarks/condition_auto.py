@@ -34,6 +34,7 @@ CORE_INFO = limit_cores_from_argv()
 import json  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Sequence  # noqa: E402
 from typing import Any  # noqa: E402
 
 import click  # noqa: E402
@@ -45,21 +46,28 @@ from nightloc.runtime.conditions import BinTable  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
 
 
+def tally(rows: list[tuple[str, str, str]], classes: Sequence[str]) -> dict[str, dict[str, Any]]:
+    """``(source, true class, chosen class)`` rows -> per source, then ``all``: the number of
+    images, the accuracy and the confusion matrix (true -> chosen)."""
+    out: dict[str, dict[str, Any]] = {}
+    for src in [*sorted({r[0] for r in rows}), "all"]:
+        conf = {t: dict.fromkeys(classes, 0) for t in classes}
+        for s, true, said in rows:
+            if src in ("all", s):
+                conf[true][said] += 1
+        n = sum(sum(c.values()) for c in conf.values())
+        out[src] = {"n": n, "accuracy": round(sum(conf[c][c] for c in classes) / n, 4), "confusion": conf}
+    return out
+
+
 def real_day_night() -> dict[str, Any]:
     """The built-in classifier on the held-out real images, per source."""
     from nightloc.train.daynight import collect
 
     _, held = collect(DATA, None)
     clf = BuiltinDayNight(BinTable.from_mapping({"day": ["day"], "night": ["night"]}))
-    out: dict[str, Any] = {}
-    for src in sorted({s for _, _, s in held}) + ["all"]:
-        rows = [(p, lab) for p, lab, s in held if src in ("all", s)]
-        conf = {t: {"day": 0, "night": 0} for t in ("day", "night")}
-        for p, lab in rows:
-            conf[lab][BinChoice(clf.classify(read_image(p))).top] += 1
-        right = conf["day"]["day"] + conf["night"]["night"]
-        out[src] = {"n": len(rows), "accuracy": round(right / len(rows), 4), "confusion": conf}
-    return out
+    rows = [(s, lab, BinChoice(clf.classify(read_image(p))).top) for p, lab, s in held]
+    return tally(rows, ("day", "night"))
 
 
 def synthetic_bins(tmp: Path) -> dict[str, Any]:
@@ -76,18 +84,15 @@ def synthetic_bins(tmp: Path) -> dict[str, Any]:
     graph, info = unpack(entry, bins, "classifier")
     names = split_names(test)["test"]
     queries = [r for r in open_dataset(test).queries if r.name in names]
-    conf = {b: dict.fromkeys(bins.names, 0) for b in bins.names}
-    for r in queries:
-        conf[bins.bin_of(r.condition)][
-            bins.names[int(np.argmax(classify_image(graph, read_image(r.path))))]
-        ] += 1
-    right = sum(conf[b][b] for b in bins.names)
+    said = [bins.names[int(np.argmax(classify_image(graph, read_image(r.path))))] for r in queries]
+    rows = [("synthetic", bins.bin_of(r.condition), b) for r, b in zip(queries, said, strict=True)]
+    scored = tally(rows, bins.names)["all"]
     return {
         "train_images": info["images"],
         "train_per_bin": info["per_bin"],
         "test_queries": len(queries),
-        "accuracy": round(right / len(queries), 4),
-        "confusion": conf,
+        "accuracy": scored["accuracy"],
+        "confusion": scored["confusion"],
     }
 
 
@@ -105,17 +110,10 @@ def real_model_classifier() -> dict[str, Any]:
     rc = DATA / "robotcar-day-night-unpaired"
     test += [(p, s, "robotcar") for s in ("day", "night") for p in sorted((rc / s).glob("*.jpg"))]
     graph, info = unpack(train_classifier(train, bins, seed=0, show_progress=False), bins, "classifier")
-    out: dict[str, Any] = {"train_images": info["images"]}
-    conf: dict[str, dict[str, dict[str, int]]] = {}
-    for path, true, src in test:
-        said = bins.names[int(np.argmax(classify_image(graph, read_image(path))))]
-        for key in (src, "all"):
-            c = conf.setdefault(key, {b: dict.fromkeys(bins.names, 0) for b in bins.names})
-            c[true][said] += 1
-    for key, c in sorted(conf.items(), key=lambda kv: kv[0] == "all"):
-        n = sum(sum(r.values()) for r in c.values())
-        out[key] = {"n": n, "accuracy": round(sum(c[b][b] for b in bins.names) / n, 4), "confusion": c}
-    return out
+    rows = [
+        (src, true, bins.names[int(np.argmax(classify_image(graph, read_image(p))))]) for p, true, src in test
+    ]
+    return {"train_images": info["images"], **tally(rows, bins.names)}
 
 
 def localization(demo_dir: Path) -> dict[str, Any]:
