@@ -267,11 +267,7 @@ def _merge_topk(best_s, best_i, s, offset, k):
     """Merge a chunk's scores ``s`` (nq, m) into the running top-k (scores, ids)."""
     kk = min(k, s.shape[1])
     part = np.argpartition(-s, kk - 1, axis=1)[:, :kk]
-    cs = np.take_along_axis(s, part, 1)
-    allsc = np.concatenate([best_s, cs], 1)
-    alli = np.concatenate([best_i, part + offset], 1)
-    top = np.argsort(-allsc, axis=1, kind="stable")[:, :k]
-    return np.take_along_axis(allsc, top, 1), np.take_along_axis(alli, top, 1)
+    return _merge_candidates(best_s, best_i, np.take_along_axis(s, part, 1), part + offset, k)
 
 
 def exact_single(db: np.ndarray, q: np.ndarray, k: int = TOPK) -> tuple[np.ndarray, np.ndarray]:

@@ -799,7 +799,6 @@ def cli(
         raise NightlocError("give exactly one of --condition NAME or --condition-from-path")
     if auto_fallback is not None and condition != AUTO:
         raise NightlocError("--auto-fallback goes with --condition auto")
-    check_fallback(auto_fallback)
     jsonl = jsonl or default_jsonl(out)
     items = resolve_inputs(images, root)
     ins = _cli_inputs(model_dir, index_dir, root, images, items, dataset)
