@@ -58,7 +58,7 @@ from typing import Any
 import numpy as np
 
 from .errors import FormatError, NightlocError
-from .io_utils import sha256_file
+from .io_utils import check_stored_sha256, check_stored_size, sha256_file
 
 try:
     import faiss
@@ -499,13 +499,7 @@ def write(
 def check(index_dir: Path, meta: dict[str, Any], verify: bool) -> tuple[Path, Path | None]:
     """Size, header and (``verify``) sha256 of every file against index.json, before faiss reads it."""
     fpath = index_dir / meta.get("faiss_file", FAISS_NAME)
-    if not fpath.is_file():
-        raise FormatError(fpath, "faiss index file missing")
-    size = fpath.stat().st_size
-    if size != meta["faiss_size"]:
-        raise FormatError(
-            fpath, f"corrupt or truncated faiss index: {size} bytes, index.json says {meta['faiss_size']}"
-        )
+    check_stored_size(fpath, meta["faiss_size"], "faiss index", "faiss index file missing")
     h = read_header(fpath)
     want = meta["faiss_header"]
     if (
@@ -517,19 +511,18 @@ def check(index_dir: Path, meta: dict[str, Any], verify: bool) -> tuple[Path, Pa
         or h["metric_type"] != METRIC_IP
     ):
         raise FormatError(fpath, "corrupt faiss index: its header does not match index.json")
-    if verify and sha256_file(fpath) != meta["faiss_sha256"]:
-        raise FormatError(fpath, "corrupt faiss index: sha256 does not match index.json")
+    if verify:
+        check_stored_sha256(fpath, meta["faiss_sha256"], "faiss index")
     rpath = None
     if meta.get("refine"):
         rpath = index_dir / meta.get("raw_file", RAW_NAME)
-        if not rpath.is_file():
-            raise FormatError(rpath, "raw vectors file missing (the index is refined with it)")
         expect = int(meta["count"]) * int(meta["descriptor_dim"]) * 4
-        rsize = rpath.stat().st_size
-        if rsize != expect or rsize != meta.get("raw_size"):
+        missing = "raw vectors file missing (the index is refined with it)"
+        rsize = check_stored_size(rpath, expect, "raw vectors", missing, says="expected")
+        if rsize != meta.get("raw_size"):
             raise FormatError(rpath, f"corrupt or truncated raw vectors: {rsize} bytes, expected {expect}")
-        if verify and sha256_file(rpath) != meta.get("raw_sha256"):
-            raise FormatError(rpath, "corrupt raw vectors: sha256 does not match index.json")
+        if verify:
+            check_stored_sha256(rpath, meta.get("raw_sha256"), "raw vectors")
     return fpath, rpath
 
 

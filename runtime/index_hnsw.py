@@ -16,7 +16,7 @@ import hnswlib
 import numpy as np
 
 from .errors import FormatError
-from .io_utils import sha256_file
+from .io_utils import check_stored_sha256, check_stored_size, sha256_file
 
 NAME = "hnsw"
 LABEL = "HNSW"
@@ -105,13 +105,7 @@ def read_header(path: Path) -> tuple:
 
 def check(path: Path, meta: dict[str, Any], verify: bool) -> None:
     """Size, header and hash of hnsw.bin against index.json, before hnswlib touches it."""
-    if not path.is_file():
-        raise FormatError(path, "HNSW index file missing")
-    size = path.stat().st_size
-    if size != meta["hnsw_size"]:
-        raise FormatError(
-            path, f"corrupt or truncated HNSW index: {size} bytes, index.json says {meta['hnsw_size']}"
-        )
+    size = check_stored_size(path, meta["hnsw_size"], "HNSW index", "HNSW index file missing")
     h = read_header(path)
     count, per_elem, M, efc, max_m0 = h[2], h[3], h[10], h[12], h[9]
     expect = max_m0 * 4 + 4 + meta["descriptor_dim"] * 4 + 8
@@ -125,8 +119,8 @@ def check(path: Path, meta: dict[str, Any], verify: bool) -> None:
         or size < _HNSW_HEADER.size + count * (per_elem + 4)
     ):
         raise FormatError(path, "corrupt HNSW index: its header does not match index.json")
-    if verify and sha256_file(path) != meta["hnsw_sha256"]:
-        raise FormatError(path, "corrupt HNSW index: sha256 does not match index.json")
+    if verify:
+        check_stored_sha256(path, meta["hnsw_sha256"], "HNSW index")
 
 
 class HnswSearcher:

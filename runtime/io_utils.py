@@ -163,6 +163,25 @@ def sha256_file(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
     return h.hexdigest()
 
 
+def check_stored_size(
+    path: Path, expected: int, what: str, missing: str, says: str = "index.json says"
+) -> int:
+    """The size of a file that index.json describes: FormatError naming it when it is missing
+    (``missing``) or not ``expected`` bytes ("corrupt or truncated <what>")."""
+    if not path.is_file():
+        raise FormatError(path, missing)
+    size = path.stat().st_size
+    if size != expected:
+        raise FormatError(path, f"corrupt or truncated {what}: {size} bytes, {says} {expected}")
+    return size
+
+
+def check_stored_sha256(path: Path, expected: str | None, what: str) -> None:
+    """FormatError naming the file when its sha256 is not the recorded one ("corrupt <what>")."""
+    if sha256_file(path) != expected:
+        raise FormatError(path, f"corrupt {what}: sha256 does not match index.json")
+
+
 def read_json(path: str | os.PathLike, missing: str = "file not found") -> Any:
     """Parse a JSON file; a missing or malformed file is a FormatError naming it (and the line)."""
     path = Path(path)
