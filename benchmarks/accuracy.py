@@ -48,6 +48,7 @@ from nightloc.runtime.conditions import UnknownConditionError  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
 from nightloc.runtime.io_utils import write_json_atomic  # noqa: E402
 from nightloc.runtime.manifest import MANIFEST_NAME, load_manifest  # noqa: E402
+from nightloc.runtime.readers.placeset import read_sped_night_pairs, sped_day_night, sped_night_sides  # noqa: E402
 
 DARK_MEAN = 12.0  # mean grey level (0..255) under which a Nordland frame counts as tunnel / blank
 DB_COND = "overcast-reference"
@@ -108,21 +109,18 @@ def sped(max_side: int, limit: int | None) -> EvalSet:
 
     with open(root / "ground_truth.csv", encoding="utf-8") as f:
         pairs = [(r["query"], r["ref"]) for r in csv.DictReader(f)]
-    cats: dict[int, str] = {}
-    with open(root / "night_pairs_visual.csv", encoding="utf-8") as f:
-        for r in csv.DictReader(f):
-            cats[int(r["index"])] = r["category"].strip()
+    cats = read_sped_night_pairs(root)
     refs = sorted((root / "ref").glob("*.png"))
     ref_place = np.array([int(p.stem) for p in refs])
     qs = [(root / q, int(Path(r).stem)) for q, r in pairs]
-    dn = {i for i, c in cats.items() if c in ("query_night_ref_day", "query_day_ref_night")}
+    dn = {i for i, c in cats.items() if sped_day_night(c)}
     if limit:  # quick: the first pairs plus every day<->night pair, database = their refs only
         qs = [x for i, x in enumerate(qs) if i < limit or x[1] in dn]
         keep = {p for _, p in qs}
         refs = [r for r in refs if int(r.stem) in keep]
         ref_place = np.array([int(p.stem) for p in refs])
     qp = np.array([p for _, p in qs])
-    cond = ["night" if cats.get(p, "").startswith("query_night") else "overcast-summer" for p in qp]
+    cond = ["night" if sped_night_sides(cats.get(p, ""))[0] else "overcast-summer" for p in qp]
     return EvalSet(
         "SPED",
         refs,

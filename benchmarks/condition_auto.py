@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/condition_auto.py --json benchmarks/results/condition_auto.json
 
-1. **Real day/night** — the built-in classifier (``runtime/daynight.json``) on the real images
+1. **Real day/night** — the built-in classifier (``runtime/daynight.onnx``) on the real images
    that no part of its training saw (Gardens Point places 170..199, the RobotCar frames, the
    odd-indexed SPED pairs), per source, with the confusion matrix; and a model's own
    classifier trained on Gardens Point places 100..169 alone, on places 170..199 and on the

@@ -54,7 +54,7 @@ from nightloc.runtime.io_utils import write_json_atomic  # noqa: E402
 from nightloc.runtime.manifest import load_manifest  # noqa: E402
 from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input  # noqa: E402
 from nightloc.runtime.readers import open_dataset  # noqa: E402
-from nightloc.runtime.readers.placeset import read_sped_night_pairs  # noqa: E402
+from nightloc.runtime.readers.placeset import read_sped_night_pairs, sped_day_night, sped_night_sides  # noqa: E402
 from nightloc.runtime.records import Dataset, ImageRecord  # noqa: E402
 from nightloc.runtime.session import BranchSessions  # noqa: E402
 
@@ -169,9 +169,9 @@ class Protocol:
             return None
         ds: Dataset = open_dataset(SPED)
         labels = read_sped_night_pairs(SPED)
-        night_q = {i for i, c in labels.items() if c.startswith("query_night")}
-        night_r = {i for i, c in labels.items() if c.endswith("ref_night")}
-        dn = {i for i, c in labels.items() if c in ("query_night_ref_day", "query_day_ref_night")}
+        night_q = {i for i, c in labels.items() if sped_night_sides(c)[0]}
+        night_r = {i for i, c in labels.items() if sped_night_sides(c)[1]}
+        dn = {i for i, c in labels.items() if sped_day_night(c)}
 
         def cond(r: ImageRecord, nights: set[int]) -> ImageRecord:
             return ImageRecord(

@@ -148,17 +148,34 @@ def whitening_variant(proj: np.ndarray, variant: str) -> np.ndarray:
     return ((vecs / np.sqrt(lam)) @ vecs.T).astype(np.float32)
 
 
+def noise_whitening(proj: np.ndarray, noise: np.ndarray, a: float) -> np.ndarray:
+    """The whitening relearned with int8's error as part of the positive-pair variation:
+    ``proj' = (C + a N)^-1/2`` with ``C = (proj^T proj)^-1`` the pair-difference covariance it
+    whitens and ``N`` the second moment of int8-minus-fp32 pooled descriptors (both bins),
+    kept in the model's rotation (``proj = R C^-1/2``, ``proj' = R (C + a N)^-1/2``: at a = 0 it
+    is ``proj``, so cosines to fp32 stay meaningful)."""
+    p = proj.astype(np.float64)
+    inv_vals, vecs = np.linalg.eigh(p.T @ p)
+    inv_vals = np.clip(inv_vals, 1e-30, None)
+    rot = p @ ((vecs / np.sqrt(inv_vals)) @ vecs.T)  # R = proj C^1/2
+    vals, vecs = np.linalg.eigh((vecs / inv_vals) @ vecs.T + a * noise)
+    vals = np.clip(vals, 1e-12 * vals.max(), None)
+    return (rot @ ((vecs / np.sqrt(vals)) @ vecs.T)).astype(np.float32)
+
+
 def evaluate(
     model_dir: Path,
     precision: str,
     test: list[int],
     dims: list[str | None],
     shift: dict[str, np.ndarray] | None = None,
+    noise: np.ndarray | None = None,
 ) -> dict[str, Any]:
     """R@1 and descriptors of the night queries for each whitening variant in ``dims``
     (None: the model's own whitening, or none; ``bias``: the model's whitening after
-    subtracting ``shift[bin]``, int8's mean offset; else see :func:`whitening_variant`), from
-    one pass of multi-scale pooled descriptors: the runtime computes ``l2n(proj @ (pooled - mean))``."""
+    subtracting ``shift[bin]``, int8's mean offset; ``nA``: :func:`noise_whitening` with
+    ``noise`` and A; else see :func:`whitening_variant`), from one pass of multi-scale pooled
+    descriptors: the runtime computes ``l2n(proj @ (pooled - mean))``."""
     pooled = {
         name: describe(model_dir, images(cond, test), b, precision, whiten=False)
         for name, cond, b in (("night", "night_right", "night"), ("day_left", "day_left", "day"),
@@ -177,6 +194,11 @@ def evaluate(
                 n: l2n((x - white["mean"] - off.get(bin_of[n], 0.0)) @ white["proj"].T)
                 for n, x in pooled.items()
             }
+        elif k and k.startswith("n"):
+            if noise is None:
+                continue
+            proj = noise_whitening(white["proj"], noise, float(k[1:]))
+            desc = {n: l2n((x - white["mean"]) @ proj.T) for n, x in pooled.items()}
         else:
             proj = whitening_variant(white["proj"], k) if k else white["proj"]
             desc = {n: l2n((x - white["mean"]) @ proj.T) for n, x in pooled.items()}
@@ -194,6 +216,14 @@ def pooled_offsets(
     bin's own conditions; ``fp32`` from :func:`pooled_by_bin` of the fp32 model)."""
     q = pooled_by_bin(model_dir, "int8", place_ids)
     return {b: (q[b] - fp32[b]).mean(axis=0) for b in q}
+
+
+def pooled_noise(fp32: dict[str, np.ndarray], model_dir: Path, place_ids: list[int]) -> np.ndarray:
+    """Second moment of int8 minus fp32 pooled descriptors, summed over the day and night bins
+    (a positive pair's two sides come from two branches), on images of ``place_ids``."""
+    q = pooled_by_bin(model_dir, "int8", place_ids)
+    d = {b: (q[b] - fp32[b]).astype(np.float64) for b in q}
+    return sum(x.T @ x / len(x) for x in d.values())
 
 
 def pooled_by_bin(model_dir: Path, precision: str, place_ids: list[int]) -> dict[str, np.ndarray]:
@@ -269,18 +299,26 @@ def graph_p50s(variants: dict[str, tuple[Path, str]], side: int, reps: int) -> d
 @click.option(
     "--whiten-shrink", default="", help="also score with the whitening shrunk by A, A in this list (0..1)"
 )
+@click.option(
+    "--noise-whitening",
+    default="",
+    help="also score with the whitening relearned with int8's error covariance x A, A in this list "
+    "(error measured on the training places not calibrated on)",
+)
 def main(model_dir: Path | None, side: int, per_condition: int, only: str | None, reps: int,
          json_path: str | None, cores: int, whiten_dims: str, whiten_shrink: str,
-         bias_correction: bool) -> None:  # fmt: skip
+         bias_correction: bool, noise_whitening: str) -> None:  # fmt: skip
     """int8 recipes vs fp32 on Gardens Point night queries (see the module doc)."""
     started = time.time()
     print(f"machine: {machine_line()}", flush=True)
     dims_k = [f"k{int(k)}" for k in whiten_dims.split(",") if k.strip()]
     dims_k += [f"s{float(a):g}" for a in whiten_shrink.split(",") if a.strip()]
+    dims_k += [f"n{float(a):g}" for a in noise_whitening.split(",") if a.strip()]
     dims_k += ["raw"]  # the pooled descriptor, unwhitened
     test = places(170, 200)
     calib_places = places(100, 170, max(1, 70 // per_condition))[:per_condition]
     bias_places = [p for p in places(100, 170) if p not in calib_places][::3][:16]
+    noise_places = [p for p in places(100, 170) if p not in calib_places]
     with tempfile.TemporaryDirectory(prefix="nightloc-int8-") as td:
         work = Path(td)
         fp32 = model_dir if model_dir is not None else off_the_shelf(work, side)
@@ -299,8 +337,11 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
         if bias_correction:
             dims.append("bias")
             fp32_bias = pooled_by_bin(fp32, "fp32", bias_places)
-        ref = evaluate(fp32, "fp32", test, dims)
-        rows = [{"recipe": "fp32", **_r1(ref[None]), "by_whiten_dim": {k: _r1(ref[k]) for k in dims[1:]}}]
+        if noise_whitening:
+            fp32_noise = pooled_by_bin(fp32, "fp32", noise_places)
+        ref = evaluate(fp32, "fp32", test, dims)  # ``nA`` is scored per int8 recipe (its own error)
+        by_fp32 = {k: _r1(ref[k]) for k in dims[1:] if k in ref}
+        rows = [{"recipe": "fp32", **_r1(ref[None]), "by_whiten_dim": by_fp32}]
         variants = {"fp32": (fp32, "fp32")}
         log(f"fp32: {rows[0]}")
         chosen = [int(i) for i in only.split(",")] if only else range(len(RECIPES))
@@ -310,14 +351,16 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
             d = with_int8(fp32, work / f"int8-{i}", calib[cal], recipe)
             t_q = time.perf_counter() - t0
             shift = pooled_offsets(fp32_bias, d, bias_places) if bias_correction else None
-            res = evaluate(d, "int8", test, dims, shift)
+            noise = pooled_noise(fp32_noise, d, noise_places) if noise_whitening else None
+            res = evaluate(d, "int8", test, dims, shift, noise)
             cos_pooled = np.sum(res["night_pooled"] * ref["night_pooled"], axis=1)
             row = {
                 "recipe": f"{cal} {recipe.name()}",
                 "calibration": cal,
                 **_versus(res[None], ref[None]),
                 "night_cosine_pooled_mean": round(float(cos_pooled.mean()), 4),
-                "by_whiten_dim": {k: _versus(res[k], ref[k]) for k in dims[1:]},
+                # nA against fp32 as deployed (its own whitening): nA exists for int8 only
+                "by_whiten_dim": {k: _versus(res[k], ref.get(k, ref[None])) for k in dims[1:] if k in res},
                 "quantise_s": round(t_q, 1),
                 "excluded_nodes": len(recipe.excluded(d / "night.onnx")),
             }
@@ -350,6 +393,7 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
         "n_queries": len(test),
         "whitening_variants": dims_k + (["bias"] if bias_correction else []),
         "bias_places": bias_places if bias_correction else None,
+        "noise_places": noise_places if noise_whitening else None,
     }
     if json_path:
         write_result(json_path, result_doc("int8_recovery", params, rows, started, machine_info()))

@@ -20,13 +20,9 @@ from nightloc.train.classifier import FILE, unpack
 from .same_padding import fold_same_padding
 
 
-def export_classifier(
-    entry: Any, bins: BinTable, out_dir: Path, opset: int, source: object
-) -> dict[str, Any]:
-    """Write ``out_dir/condition.onnx``, check it against torch, return its manifest entry."""
-    graph, config = unpack(entry, bins, source)
-    path = out_dir / FILE
-    side = int(config["side"])
+def export_condition_graph(graph: torch.nn.Module, side: int, path: Path, opset: int) -> None:
+    """Write ``graph`` (inputs ``image`` at ``side`` px and ``stats``, output ``probabilities``)
+    as ONNX at ``path`` and check onnxruntime against torch on one input."""
     image = torch.rand(1, 3, side * 3 // 4, side)
     stats = torch.rand(1, N_STATS)
     with warnings.catch_warnings(), torch.no_grad():
@@ -56,6 +52,16 @@ def export_classifier(
     (got,) = sess.run(["probabilities"], {"image": x, "stats": s})
     if not np.allclose(got, want, atol=1e-4):
         raise NightlocError(f"{path}: onnxruntime disagrees with torch (max {np.abs(got - want).max():.2e})")
+
+
+def export_classifier(
+    entry: Any, bins: BinTable, out_dir: Path, opset: int, source: object
+) -> dict[str, Any]:
+    """Write ``out_dir/condition.onnx``, check it against torch, return its manifest entry."""
+    graph, config = unpack(entry, bins, source)
+    path = out_dir / FILE
+    side = int(config["side"])
+    export_condition_graph(graph, side, path, opset)
     return {
         "file": FILE,
         "sha256": sha256_file(path),

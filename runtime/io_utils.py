@@ -176,10 +176,10 @@ def check_stored_size(
     return size
 
 
-def check_stored_sha256(path: Path, expected: str | None, what: str) -> None:
-    """FormatError naming the file when its sha256 is not the recorded one ("corrupt <what>")."""
+def check_stored_sha256(path: Path, expected: str | None, what: str, record: str = "index.json") -> None:
+    """FormatError naming the file when its sha256 is not the one ``record`` holds ("corrupt <what>")."""
     if sha256_file(path) != expected:
-        raise FormatError(path, f"corrupt {what}: sha256 does not match index.json")
+        raise FormatError(path, f"corrupt {what}: sha256 does not match {record}")
 
 
 def read_json(path: str | os.PathLike, missing: str = "file not found") -> Any:

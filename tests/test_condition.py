@@ -73,18 +73,47 @@ def test_shipped_classifier_is_what_the_training_command_makes(tmp_path):
     out = tmp_path / "daynight.json"
     r = CliRunner().invoke(train_cli, ["daynight", "-o", str(out)])
     assert r.exit_code == 0, r.output
-    assert "held out all:" in r.output
+    assert "held out all:" in r.output and (tmp_path / "daynight.onnx").is_file()
     made, shipped = json.loads(out.read_text()), json.loads(BUILTIN_FILE.read_text())
-    for key in ("mean", "scale", "W1", "b1", "w2", "b2"):
-        np.testing.assert_allclose(made["head"][key], shipped["head"][key], rtol=1e-9, atol=1e-12)
     assert made["held_out_accuracy"] == shipped["held_out_accuracy"]
-    assert made["stats_version"] == shipped["stats_version"]
+    for key in ("format", "version", "stats_version", "side", "classes", "trained_on"):
+        assert made[key] == shipped[key], key
+    # the graphs agree on real day and night photos (bytes may differ with the exporter)
+    table = BinTable.from_mapping({"day": ["day_left"], "night": ["night_right"]})
+    ours, theirs = BuiltinDayNight(table, out), BuiltinDayNight(table)
+    gp = data_dir("gardens-point-100-199")
+    for p in [gp / "day_left" / "Image175.jpg", gp / "night_right" / "Image175.jpg"]:
+        img = read_image(p)
+        assert ours.classify(img) == pytest.approx(theirs.classify(img), abs=1e-5)
 
 
-def test_builtin_file_of_another_feature_version_is_refused(tmp_path):
+def _builtin_copy(tmp_path, **change):
+    """A copy of the shipped classifier files in ``tmp_path`` with JSON fields changed."""
+    import shutil
+
     raw = json.loads(BUILTIN_FILE.read_text())
-    raw["stats_version"] = 1
+    shutil.copy(BUILTIN_FILE.with_name(raw["file"]), tmp_path / raw["file"])
+    raw.update(change)
     f = tmp_path / "daynight.json"
     f.write_text(json.dumps(raw))
+    return f
+
+
+def test_builtin_file_of_another_version_or_a_changed_graph_is_refused(tmp_path):
+    table = BinTable.paper()
     with pytest.raises(FormatError, match="image_stats v1"):
-        BuiltinDayNight(BinTable.paper(), f)
+        BuiltinDayNight(table, _builtin_copy(tmp_path, stats_version=1))
+    with pytest.raises(FormatError, match="nightloc-daynight v2 file .*version 1"):
+        BuiltinDayNight(table, _builtin_copy(tmp_path, version=1))
+    f = _builtin_copy(tmp_path)
+    with open(tmp_path / "daynight.onnx", "r+b") as g:
+        g.seek(-20, 2)
+        g.write(b"\0" * 20)
+    with pytest.raises(
+        FormatError,
+        match=r"daynight.onnx: corrupt built-in day/night graph: sha256 does not match daynight.json",
+    ):
+        BuiltinDayNight(table, f)
+    (tmp_path / "daynight.onnx").unlink()
+    with pytest.raises(FormatError, match="graph missing"):
+        BuiltinDayNight(table, f)

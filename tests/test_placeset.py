@@ -7,7 +7,13 @@ import pytest
 from conftest import data_dir
 from nightloc.runtime.errors import FormatError
 from nightloc.runtime.readers import open_dataset
-from nightloc.runtime.readers.placeset import load_nordland, load_sped, read_sped_night_pairs
+from nightloc.runtime.readers.placeset import (
+    load_nordland,
+    load_sped,
+    read_sped_night_pairs,
+    sped_day_night,
+    sped_night_sides,
+)
 
 
 def test_nordland_real():
@@ -68,6 +74,21 @@ def test_sped_real_with_gap_at_115():
         assert db[q.place].path.name == q.path.name
     pairs = read_sped_night_pairs(root)
     assert len(pairs) == 51 and set(pairs.values()) >= {"query_night_ref_day"}
+    # the README: 36 day<->night pairs and 15 night<->night pairs, night on both sides
+    assert sum(sped_day_night(c) for c in pairs.values()) == 36
+    both = [i for i, c in pairs.items() if sped_night_sides(c) == (True, True)]
+    assert len(both) == 15
+    sides = [sped_night_sides(c) for c in pairs.values()]
+    assert sum(q for q, _ in sides) == 11 + 15 and sum(r for _, r in sides) == 25 + 15
+
+
+def test_sped_night_pairs_unknown_category_names_the_line(tmp_path):
+    (tmp_path / "night_pairs_visual.csv").write_text(
+        "index,category,confidence\n4,query_night_ref_day,seen\n8,night_and_night,seen\n"
+    )
+    with pytest.raises(FormatError, match=r"night_pairs_visual.csv:3: unknown category 'night_and_night'"):
+        read_sped_night_pairs(tmp_path)
+    assert sped_night_sides("") == (False, False)
 
 
 def test_robotcar_demo_pairs():

@@ -32,6 +32,12 @@ log = logging.getLogger(__name__)
 
 SPED_GT = "ground_truth.csv"
 SPED_NIGHT_PAIRS = "night_pairs_visual.csv"
+#: ``night_pairs_visual.csv`` categories -> (query side is night, ref side is night)
+SPED_NIGHT_SIDES: dict[str, tuple[bool, bool]] = {
+    "query_night_ref_day": (True, False),
+    "query_day_ref_night": (False, True),
+    "both_night": (True, True),
+}
 
 
 def _images_in(d: Path) -> list[str]:
@@ -187,7 +193,8 @@ def _read_pairs(path: Path, qfiles: set[str], rfiles: set[str], rname: str) -> d
 
 
 def read_sped_night_pairs(root: str | os.PathLike) -> dict[int, str]:
-    """``{index: category}`` from ``night_pairs_visual.csv`` (day<->night, night<->night pairs)."""
+    """``{index: category}`` from ``night_pairs_visual.csv`` (day<->night, night<->night pairs);
+    categories are those of :data:`SPED_NIGHT_SIDES` (see :func:`sped_night_sides`)."""
     path = Path(root) / SPED_NIGHT_PAIRS
     out: dict[int, str] = {}
     if not path.is_file():
@@ -197,7 +204,23 @@ def read_sped_night_pairs(root: str | os.PathLike) -> dict[int, str]:
             if lineno == 1 or not row:
                 continue
             try:
-                out[int(row[0])] = row[1].strip()
+                index, category = int(row[0]), row[1].strip()
             except (ValueError, IndexError):
                 raise FormatError(path, "expected index,category[,confidence]", lineno) from None
+            if category not in SPED_NIGHT_SIDES:
+                known = ", ".join(SPED_NIGHT_SIDES)
+                raise FormatError(path, f"unknown category {category!r} (expected one of {known})", lineno)
+            out[index] = category
     return out
+
+
+def sped_night_sides(category: str) -> tuple[bool, bool]:
+    """(query side is night, ref side is night) of a ``night_pairs_visual.csv`` category;
+    ``both_night`` pairs are night on both sides, an unlabelled pair (``""``) on neither."""
+    return SPED_NIGHT_SIDES.get(category, (False, False))
+
+
+def sped_day_night(category: str) -> bool:
+    """True for a day<->night pair (one side night, the other day)."""
+    q, r = sped_night_sides(category)
+    return q != r
