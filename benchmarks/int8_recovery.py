@@ -69,6 +69,8 @@ RECIPES: list[tuple[str, QuantRecipe]] = [
     ("per-bin", QuantRecipe(fp32_first=1, fp32_last=1)),
     ("per-bin", QuantRecipe(fp32_last=4)),  # the head conv and the last MBConv block
     ("per-bin", QuantRecipe(fp32_last=16)),  # the whole last block (stride 32: stages 6-7 + head)
+    ("per-bin", QuantRecipe(bias_correction="analytic")),
+    ("per-bin", QuantRecipe(bias_correction="empirical")),
 ]
 
 

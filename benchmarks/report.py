@@ -28,6 +28,7 @@ FILES = {
     "accuracy": "accuracy.json",
     "footprint": "footprint.json",
     "int8_recovery": "int8_recovery.json",
+    "int8_recovery_bias": "int8_recovery_bias.json",
     "condition_auto": "condition_auto.json",
 }
 TITLES = {
@@ -38,6 +39,7 @@ TITLES = {
     "accuracy": "5. Accuracy on the shared real images",
     "footprint": "6. Deployment footprint: disk, memory with k branches loaded, arenas, GFLOP/s",
     "int8_recovery": "7. int8 recipes on real night images (Gardens Point)",
+    "int8_recovery_bias": "7b. int8 bias correction on a trained, whitened model (Gardens Point)",
     "condition_auto": "8. `--condition auto`: condition classifiers",
 }
 ORDER = [
@@ -48,6 +50,7 @@ ORDER = [
     "accuracy",
     "footprint",
     "int8_recovery",
+    "int8_recovery_bias",
     "condition_auto",
 ]
 
@@ -686,6 +689,7 @@ SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "condition_auto": section_condition_auto,
     "footprint": section_footprint,
     "int8_recovery": section_int8_recovery,
+    "int8_recovery_bias": section_int8_recovery,
     "index_scale": section_index_scale,
     "latency": section_latency,
     "constant_cost": section_constant_cost,

@@ -27,6 +27,14 @@ from nightloc.runtime.cli_common import friendly_errors, scales_option
     help="folder of representative images for --int8 (every 5th is held out for the cosine check)",
 )
 @click.option(
+    "--int8-bias-correction",
+    type=click.Choice(["none", "analytic", "empirical"]),  # export.bias_correction.METHODS
+    default="analytic",
+    show_default=True,
+    help="correct each int8 Conv's bias for its mean output shift on the calibration images: "
+    "analytic = the weight error, one pass; empirical = measured Conv by Conv, one pass per Conv",
+)
+@click.option(
     "--max-side",
     type=click.IntRange(16, 8192),
     default=None,
@@ -51,6 +59,7 @@ def main(
     out_dir: Path,
     int8: bool,
     calibration: Path | None,
+    int8_bias_correction: str,
     max_side: int | None,
     scales: list[float] | None,
     self_contained: bool,
@@ -69,6 +78,7 @@ def main(
         opset=opset,
         int8=int8,
         calibration=calibration,
+        bias_correction="" if int8_bias_correction == "none" else int8_bias_correction,
         overwrite=overwrite,
         progress=lambda msg: click.echo(msg, err=True),
         max_side=max_side,

@@ -180,6 +180,7 @@ def export_model(
     max_side: int | None = None,
     scales: list[float] | None = None,
     self_contained: bool = False,
+    bias_correction: str = "analytic",
 ) -> Manifest:
     """Write ``out_dir`` (atomically): ``<bin>.onnx`` per bin, ``whitening.npz``, ``manifest.json``.
 
@@ -188,7 +189,9 @@ def export_model(
     weights inside every graph instead (N_c full copies).
 
     With ``int8`` also ``<bin>.int8.onnx`` (static QDQ, calibrated on images of ``calibration``),
-    and the manifest records each bin's mean cosine to fp32 on held-out calibration images.
+    and the manifest records each bin's mean cosine to fp32 on held-out calibration images;
+    ``bias_correction`` (``analytic`` | ``empirical`` | ``""``) corrects their Conv biases for
+    int8's mean shift (:mod:`.bias_correction`).
     ``max_side`` / ``scales`` override the checkpoint's test recipe (its ``max_side`` and
     ``scales``: the deployed descriptor, by default the paper's 1024 px at 1, 1/sqrt2, 1/2).
     Nothing is written when the checkpoint or calibration folder is bad.
@@ -258,7 +261,7 @@ def export_model(
             "pretrained": cfg.get("pretrained"),
         }
         if calib is not None:
-            from .quantize import QUANTIZED_OPS, quantize_branch
+            from .quantize import QUANTIZED_OPS, QuantRecipe, quantize_branch
 
             first_set = calib[names[0]]
             extra["int8"] = {
@@ -277,7 +280,9 @@ def export_model(
                 "skipped": sorted({e for c in calib.values() for e in c.skipped}),
                 "quantized_ops": list(QUANTIZED_OPS),
                 "format": "QDQ (static, per-channel weights)",
+                "bias_correction": bias_correction or None,
             }
+            recipe = QuantRecipe(bias_correction=bias_correction)
             done: dict[tuple[str, int], tuple[str, float]] = {}
             for b in names:
                 int8_name = f"{b}.int8.onnx"
@@ -287,7 +292,7 @@ def export_model(
                     shutil.copyfile(tmp / done[key][0], tmp / int8_name)
                     cos = done[key][1]
                 else:
-                    cos = quantize_branch(tmp / branches[b].file, tmp / int8_name, calib[b])
+                    cos = quantize_branch(tmp / branches[b].file, tmp / int8_name, calib[b], recipe)
                     done[key] = (int8_name, cos)
                 branches[b].int8_file = int8_name
                 branches[b].int8_cosine = cos

@@ -31,6 +31,9 @@ from nightloc.runtime.errors import ImageError, NightlocError
 from nightloc.runtime.images import IMAGE_SUFFIXES, list_images, read_image
 from nightloc.runtime.preprocess import resize_max_side, scale_sides, to_input
 
+from .bias_correction import METHODS as BIAS_METHODS
+from .bias_correction import correct_bias
+
 HOLD_OUT_EVERY = 5
 #: Conv with its ReLU/ReLU6 (Clip) so activations are calibrated after the clamp; quantising Conv
 #: alone (pre-activation ranges) gave cosine 0.89 instead of 0.993 on EfficientNet-Lite0 (SPED, 128 px).
@@ -54,12 +57,16 @@ class QuantRecipe:
     fp32_last: int = 0
     #: depthwise Conv layers (group == channels) kept in float
     fp32_depthwise: bool = False
+    #: ``""`` (none) | ``analytic`` | ``empirical``: Conv biases corrected for int8's mean
+    #: output shift on the calibration inputs (:mod:`nightloc.export.bias_correction`)
+    bias_correction: str = ""
 
     def name(self) -> str:
         parts = [self.method + (f"{self.percentile:g}" if self.method == "percentile" else "")]
         parts += [f"fp32-first{self.fp32_first}"] if self.fp32_first else []
         parts += [f"fp32-last{self.fp32_last}"] if self.fp32_last else []
         parts += ["fp32-depthwise"] if self.fp32_depthwise else []
+        parts += [f"bias-{self.bias_correction}"] if self.bias_correction else []
         return "+".join(parts)
 
     def excluded(self, graph_path: str | os.PathLike) -> list[str]:
@@ -255,6 +262,10 @@ def quantize_branch(
         raise NightlocError(
             f"unknown calibration method {recipe.method!r}; choose one of {', '.join(_METHODS)}"
         )
+    if recipe.bias_correction and recipe.bias_correction not in BIAS_METHODS:
+        raise NightlocError(
+            f"unknown bias correction {recipe.bias_correction!r}; choose one of {', '.join(BIAS_METHODS)}"
+        )
     # not CalibMaxIntermediateOutputs: onnxruntime 1.32 clears the collected outputs every N
     # inputs without computing their ranges (calibrate.py MinMaxCalibrater.collect_data), so it
     # silently calibrates on the last inputs only
@@ -286,6 +297,8 @@ def quantize_branch(
                 calibrate_method=_METHODS[recipe.method],
                 extra_options=extra,
             )
+        if recipe.bias_correction:  # on the graph the quantiser saw (same Conv names)
+            correct_bias(pre, out, calib.calibrate, INPUT_NAME, recipe.bias_correction)
     ref, q = session(fp32), session(out)
     cos = [
         float(cosine(*(s.run(["descriptor"], {INPUT_NAME: x})[0] for s in (ref, q)))[0])
