@@ -29,6 +29,9 @@ FILES = {
     "footprint": "footprint.json",
     "int8_recovery": "int8_recovery.json",
     "int8_recovery_bias": "int8_recovery_bias.json",
+    "int8_recovery_bias16": "int8_recovery_bias16.json",
+    "int8_recovery_bias16_ns0": "int8_recovery_bias16_ns0.json",
+    "int8_recovery_bias16_ns2": "int8_recovery_bias16_ns2.json",
     "condition_auto": "condition_auto.json",
 }
 TITLES = {
@@ -40,6 +43,9 @@ TITLES = {
     "footprint": "6. Deployment footprint: disk, memory with k branches loaded, arenas, GFLOP/s",
     "int8_recovery": "7. int8 recipes on real night images (Gardens Point)",
     "int8_recovery_bias": "7b. int8 bias correction on a trained, whitened model (Gardens Point)",
+    "int8_recovery_bias16": "7c. int8 bias correction, 16 calibration images per condition (GP N_S=1 seed 0)",
+    "int8_recovery_bias16_ns0": "7d. int8 bias correction, 16 per condition, another model (GP N_S=0 seed 0)",
+    "int8_recovery_bias16_ns2": "7e. int8 bias correction, 16 per condition, another model (GP N_S=2 seed 2)",
     "condition_auto": "8. `--condition auto`: condition classifiers",
 }
 ORDER = [
@@ -51,6 +57,9 @@ ORDER = [
     "footprint",
     "int8_recovery",
     "int8_recovery_bias",
+    "int8_recovery_bias16",
+    "int8_recovery_bias16_ns0",
+    "int8_recovery_bias16_ns2",
     "condition_auto",
 ]
 
@@ -690,6 +699,9 @@ SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "footprint": section_footprint,
     "int8_recovery": section_int8_recovery,
     "int8_recovery_bias": section_int8_recovery,
+    "int8_recovery_bias16": section_int8_recovery,
+    "int8_recovery_bias16_ns0": section_int8_recovery,
+    "int8_recovery_bias16_ns2": section_int8_recovery,
     "index_scale": section_index_scale,
     "latency": section_latency,
     "constant_cost": section_constant_cost,
