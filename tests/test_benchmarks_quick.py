@@ -15,7 +15,7 @@ sys.path.insert(0, str(ROOT))
 
 from benchmarks import index_scale  # noqa: E402
 from benchmarks.common import cpu_times, percentile, round_robin, steal_fraction, summarize  # noqa: E402
-from benchmarks.report import render  # noqa: E402
+from benchmarks.report import ORDER, render  # noqa: E402
 
 
 @pytest.fixture(scope="module")
@@ -97,7 +97,7 @@ def test_report_has_the_tables(index_json: Path, tmp_path: Path) -> None:
     assert "| data | n | dim | build s |" in md and "| data | n | dim | search | p50 |" in md
     assert "HNSW ef=16" in md and "HNSW ef=64" in md and "Quick mode" in md
     # sections without JSON are marked, not silently dropped
-    assert md.count("_Not run in this results folder") == 7
+    assert md.count("_Not run in this results folder") == len(ORDER) - 1  # all sections but the one given
     assert "## Machine" in md and "CPU:" in md
 
 
@@ -181,7 +181,7 @@ def test_report_renders_the_footprint_and_int8_tables(tmp_path: Path) -> None:
     assert "| backbone | N_S | one network | own blocks per bin |" in md
     assert "| resnet50 | 1 | 93.9 MB |" in md and "6.00 -> 1.05" in md
     assert "| backbone | GMAC | ms | bound ms | GFLOP/s | of GEMM |" in md
-    assert md.count("_Not run in this results folder") == 7
+    assert md.count("_Not run in this results folder") == len(ORDER) - 1  # all sections but the one given
 
 
 def test_condition_auto_benchmark_json_renders(tmp_path: Path) -> None:
