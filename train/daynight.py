@@ -120,6 +120,27 @@ def features(net: ConditionFeatures, samples: list[Sample], label: str) -> np.nd
     return np.asarray(out, np.float64)
 
 
+def half_weights(path: Path) -> None:
+    """Store the graph's float weights as float16, each cast back to float32 by a Cast node
+    (onnxruntime folds them at load, so it still computes in float32): the shipped file is
+    half the size. The held-out accuracy is measured on this graph."""
+    import onnx
+    from onnx import TensorProto, helper, numpy_helper
+
+    model = onnx.load(str(path))
+    casts = []
+    for t in model.graph.initializer:
+        if t.data_type == TensorProto.FLOAT and int(np.prod(t.dims)) >= 64:
+            name = t.name
+            t.CopyFrom(numpy_helper.from_array(numpy_helper.to_array(t).astype(np.float16), f"{name}_fp16"))
+            casts.append(helper.make_node("Cast", [f"{name}_fp16"], [name], to=TensorProto.FLOAT))
+    nodes = casts + list(model.graph.node)
+    del model.graph.node[:]
+    model.graph.node.extend(nodes)
+    onnx.checker.check_model(model, full_check=True)
+    onnx.save_model(model, str(path))
+
+
 def night_probabilities(graph: ClassifierGraph, samples: list[Sample]) -> np.ndarray:
     """P(night) of ``samples`` by the exported graph (what the runtime computes)."""
     out = []
@@ -183,6 +204,7 @@ def daynight_command(data_root: Path, output: Path, l2: float, threads: int) -> 
     with tempfile.TemporaryDirectory(prefix=".daynight-", dir=output.parent) as td:
         tmp = Path(td) / onnx_path.name
         export_condition_graph(TorchGraph(net, head), SIDE, tmp, DEFAULT_OPSET)
+        half_weights(tmp)
         os.replace(tmp, onnx_path)
     acc = accuracy_by_source(night_probabilities(ClassifierGraph(onnx_path, SIDE), held), held)
     counts = Counter(f"{s}:{lab}" for _, lab, s in train)
