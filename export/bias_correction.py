@@ -28,8 +28,9 @@ from onnx import NodeProto, TensorProto, helper, numpy_helper
 def _session(model: onnx.ModelProto, threads: int | None):
     import onnxruntime as ort
 
-    opts = ort.SessionOptions()
-    opts.intra_op_num_threads = threads or 0
+    from nightloc.runtime.session import session_options
+
+    opts = session_options(threads)
     # no QDQ fusion: the float tensors between DequantizeLinear and Conv must stay readable
     opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
     return ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
