@@ -71,6 +71,8 @@ RECIPES: list[tuple[str, QuantRecipe]] = [
     ("per-bin", QuantRecipe(fp32_last=16)),  # the whole last block (stride 32: stages 6-7 + head)
     ("per-bin", QuantRecipe(bias_correction="analytic")),
     ("per-bin", QuantRecipe(bias_correction="empirical")),
+    ("per-bin", QuantRecipe(weight_rounding="gptq")),
+    ("per-bin", QuantRecipe(weight_rounding="gptq", bias_correction="empirical")),
 ]
 
 

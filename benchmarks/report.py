@@ -32,6 +32,9 @@ FILES = {
     "int8_recovery_bias16": "int8_recovery_bias16.json",
     "int8_recovery_bias16_ns0": "int8_recovery_bias16_ns0.json",
     "int8_recovery_bias16_ns2": "int8_recovery_bias16_ns2.json",
+    "int8_recovery_gptq16_ns1": "int8_recovery_gptq16_ns1.json",
+    "int8_recovery_gptq16_ns0": "int8_recovery_gptq16_ns0.json",
+    "int8_recovery_gptq16_ns2": "int8_recovery_gptq16_ns2.json",
     "condition_auto": "condition_auto.json",
 }
 TITLES = {
@@ -46,6 +49,9 @@ TITLES = {
     "int8_recovery_bias16": "7c. int8 bias correction, 16 calibration images per condition (GP N_S=1 seed 0)",
     "int8_recovery_bias16_ns0": "7d. int8 bias correction, 16 per condition, another model (GP N_S=0 seed 0)",
     "int8_recovery_bias16_ns2": "7e. int8 bias correction, 16 per condition, another model (GP N_S=2 seed 2)",
+    "int8_recovery_gptq16_ns1": "7f. int8 GPTQ weight rounding + empirical bias correction (GP N_S=1 seed 0)",
+    "int8_recovery_gptq16_ns0": "7g. int8 GPTQ weight rounding + empirical bias correction (GP N_S=0 seed 0)",
+    "int8_recovery_gptq16_ns2": "7h. int8 GPTQ weight rounding + empirical bias correction (GP N_S=2 seed 2)",
     "condition_auto": "8. `--condition auto`: condition classifiers",
 }
 ORDER = [
@@ -60,6 +66,9 @@ ORDER = [
     "int8_recovery_bias16",
     "int8_recovery_bias16_ns0",
     "int8_recovery_bias16_ns2",
+    "int8_recovery_gptq16_ns1",
+    "int8_recovery_gptq16_ns0",
+    "int8_recovery_gptq16_ns2",
     "condition_auto",
 ]
 
@@ -702,6 +711,9 @@ SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "int8_recovery_bias16": section_int8_recovery,
     "int8_recovery_bias16_ns0": section_int8_recovery,
     "int8_recovery_bias16_ns2": section_int8_recovery,
+    "int8_recovery_gptq16_ns1": section_int8_recovery,
+    "int8_recovery_gptq16_ns0": section_int8_recovery,
+    "int8_recovery_gptq16_ns2": section_int8_recovery,
     "index_scale": section_index_scale,
     "latency": section_latency,
     "constant_cost": section_constant_cost,

@@ -35,6 +35,14 @@ from nightloc.runtime.cli_common import friendly_errors, scales_option
     "analytic = the weight error, one pass; empirical = measured Conv by Conv, one pass per Conv",
 )
 @click.option(
+    "--int8-weight-rounding",
+    type=click.Choice(["nearest", "gptq"]),  # export.quantize.ROUNDINGS
+    default="nearest",
+    show_default=True,
+    help="round each int8 Conv's weights to the nearest grid point, or with GPTQ error "
+    "compensation on the calibration images (slower to export; same graph speed)",
+)
+@click.option(
     "--max-side",
     type=click.IntRange(16, 8192),
     default=None,
@@ -60,6 +68,7 @@ def main(
     int8: bool,
     calibration: Path | None,
     int8_bias_correction: str,
+    int8_weight_rounding: str,
     max_side: int | None,
     scales: list[float] | None,
     self_contained: bool,
@@ -79,6 +88,7 @@ def main(
         int8=int8,
         calibration=calibration,
         bias_correction="" if int8_bias_correction == "none" else int8_bias_correction,
+        weight_rounding="" if int8_weight_rounding == "nearest" else int8_weight_rounding,
         overwrite=overwrite,
         progress=lambda msg: click.echo(msg, err=True),
         max_side=max_side,

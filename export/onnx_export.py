@@ -181,6 +181,7 @@ def export_model(
     scales: list[float] | None = None,
     self_contained: bool = False,
     bias_correction: str = "analytic",
+    weight_rounding: str = "",
 ) -> Manifest:
     """Write ``out_dir`` (atomically): ``<bin>.onnx`` per bin, ``whitening.npz``, ``manifest.json``.
 
@@ -191,7 +192,8 @@ def export_model(
     With ``int8`` also ``<bin>.int8.onnx`` (static QDQ, calibrated on images of ``calibration``),
     and the manifest records each bin's mean cosine to fp32 on held-out calibration images;
     ``bias_correction`` (``analytic`` | ``empirical`` | ``""``) corrects their Conv biases for
-    int8's mean shift (:mod:`.bias_correction`).
+    int8's mean shift (:mod:`.bias_correction`); ``weight_rounding`` ``gptq`` rounds their Conv
+    weights with error compensation first (:mod:`.weight_rounding`).
     ``max_side`` / ``scales`` override the checkpoint's test recipe (its ``max_side`` and
     ``scales``: the deployed descriptor, by default the paper's 1024 px at 1, 1/sqrt2, 1/2).
     Nothing is written when the checkpoint or calibration folder is bad.
@@ -281,8 +283,9 @@ def export_model(
                 "quantized_ops": list(QUANTIZED_OPS),
                 "format": "QDQ (static, per-channel weights)",
                 "bias_correction": bias_correction or None,
+                "weight_rounding": weight_rounding or "nearest",
             }
-            recipe = QuantRecipe(bias_correction=bias_correction)
+            recipe = QuantRecipe(bias_correction=bias_correction, weight_rounding=weight_rounding)
             done: dict[tuple[str, int], tuple[str, float]] = {}
             for b in names:
                 int8_name = f"{b}.int8.onnx"

@@ -33,6 +33,10 @@ from nightloc.runtime.preprocess import resize_max_side, scale_sides, to_input
 
 from .bias_correction import METHODS as BIAS_METHODS
 from .bias_correction import correct_bias
+from .weight_rounding import round_weights
+
+#: the weight roundings besides nearest (``QuantRecipe.weight_rounding``)
+ROUNDINGS = ("gptq",)
 
 HOLD_OUT_EVERY = 5
 #: Conv with its ReLU/ReLU6 (Clip) so activations are calibrated after the clamp; quantising Conv
@@ -60,12 +64,16 @@ class QuantRecipe:
     #: ``""`` (none) | ``analytic`` | ``empirical``: Conv biases corrected for int8's mean
     #: output shift on the calibration inputs (:mod:`nightloc.export.bias_correction`)
     bias_correction: str = ""
+    #: ``""`` (nearest) | ``gptq``: Conv weights rounded with error compensation on the
+    #: calibration inputs' second moments (:mod:`nightloc.export.weight_rounding`)
+    weight_rounding: str = ""
 
     def name(self) -> str:
         parts = [self.method + (f"{self.percentile:g}" if self.method == "percentile" else "")]
         parts += [f"fp32-first{self.fp32_first}"] if self.fp32_first else []
         parts += [f"fp32-last{self.fp32_last}"] if self.fp32_last else []
         parts += ["fp32-depthwise"] if self.fp32_depthwise else []
+        parts += [f"round-{self.weight_rounding}"] if self.weight_rounding else []
         parts += [f"bias-{self.bias_correction}"] if self.bias_correction else []
         return "+".join(parts)
 
@@ -266,6 +274,10 @@ def quantize_branch(
         raise NightlocError(
             f"unknown bias correction {recipe.bias_correction!r}; choose one of {', '.join(BIAS_METHODS)}"
         )
+    if recipe.weight_rounding not in ("", *ROUNDINGS):
+        raise NightlocError(
+            f"unknown weight rounding {recipe.weight_rounding!r}; choose one of {', '.join(ROUNDINGS)}"
+        )
     # not CalibMaxIntermediateOutputs: onnxruntime 1.32 clears the collected outputs every N
     # inputs without computing their ranges (calibrate.py MinMaxCalibrater.collect_data), so it
     # silently calibrates on the last inputs only
@@ -297,6 +309,8 @@ def quantize_branch(
                 calibrate_method=_METHODS[recipe.method],
                 extra_options=extra,
             )
+        if recipe.weight_rounding:  # before the bias correction, which measures the rounded weights
+            round_weights(pre, out, calib.calibrate, INPUT_NAME)
         if recipe.bias_correction:  # on the graph the quantiser saw (same Conv names)
             correct_bias(pre, out, calib.calibrate, INPUT_NAME, recipe.bias_correction)
     ref, q = session(fp32), session(out)

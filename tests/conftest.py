@@ -25,3 +25,50 @@ def data_dir(name: str) -> Path:
     if not p.is_dir():
         pytest.skip(f"{p} not found (set NIGHTLOC_DATA)")
     return p
+
+
+def gp_night(places: range, side: int) -> list:
+    """Gardens Point ``night_right`` images of ``places`` as graph inputs at ``side`` px."""
+    from nightloc.runtime.images import read_image
+    from nightloc.runtime.preprocess import resize_max_side, to_input
+
+    gp = data_dir("gardens-point-100-199")
+    return [
+        to_input(resize_max_side(read_image(gp / "night_right" / f"Image{p:03d}.jpg"), side)) for p in places
+    ]
+
+
+@pytest.fixture(scope="session")
+def offtheshelf_graph(tmp_path_factory) -> Path:
+    """The off-the-shelf ImageNet EfficientNet-Lite0 (N_S=0) exported fp32 at 160 px: its graph."""
+    from click.testing import CliRunner
+
+    from nightloc.export.cli import main as export_cli
+    from nightloc.runtime.manifest import load_manifest
+    from nightloc.train.cli import main as train_cli
+
+    tmp = tmp_path_factory.mktemp("offtheshelf")
+    ckpt = tmp / "m.pt"
+    r = CliRunner().invoke(
+        train_cli, ["init", "--arch", "efficientnet_lite0", "--n-specific", "0", "-o", str(ckpt)]
+    )
+    assert r.exit_code == 0, r.output
+    out = tmp / "onnx"
+    r = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--max-side", "160", "--scales", "1"])
+    assert r.exit_code == 0, r.output
+    m = load_manifest(out)
+    return out / m.branches[m.bin_table.names[0]].file
+
+
+def graph_cosines(a_path: Path, b_path: Path, inputs: list):
+    """Per input, the cosine between the ``descriptor`` outputs of two graphs."""
+    import numpy as np
+
+    from nightloc.runtime.session import open_session
+
+    a, b = open_session(a_path, 2), open_session(b_path, 2)
+    out = []
+    for x in inputs:
+        da, db = (s.run(["descriptor"], {"image": x})[0][0] for s in (a, b))
+        out.append(float(da @ db / (np.linalg.norm(da) * np.linalg.norm(db))))
+    return np.asarray(out)

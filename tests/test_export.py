@@ -239,6 +239,7 @@ def test_int8_graphs_agree_with_fp32_on_held_out_images(int8_export) -> None:
     assert m.extra["int8"]["held_out_images"] == 1 and len(m.extra["int8"]["skipped"]) == 1
     assert m.extra["int8"]["cosine_on"] == "held-out images"
     assert m.extra["int8"]["bias_correction"] == "analytic"  # the default
+    assert m.extra["int8"]["weight_rounding"] == "nearest"  # the default
     fresh = [_street_like(100 + i) for i in range(8)]  # seen neither by calibration nor the hold-out
     for b in BINS.names:
         br = m.branches[b]
