@@ -31,13 +31,34 @@ def _attr(node: NodeProto, name: str, default):
     return default if a is None else helper.get_attribute_value(a)
 
 
+def pads(conv: NodeProto, x_shape: Sequence[int], kernel: tuple[int, int]) -> list[int]:
+    """``conv``'s (top, left, bottom, right) padding on an input of ``x_shape`` (N, C, H, W),
+    ``auto_pad`` (``SAME_UPPER`` / ``SAME_LOWER`` / ``VALID``) resolved as onnxruntime does."""
+    mode = _attr(conv, "auto_pad", b"NOTSET")
+    mode = mode.decode() if isinstance(mode, bytes) else mode
+    if mode in ("NOTSET", ""):
+        return list(_attr(conv, "pads", [0, 0, 0, 0]))
+    if mode == "VALID":
+        return [0, 0, 0, 0]
+    s = _attr(conv, "strides", [1, 1])
+    d = _attr(conv, "dilations", [1, 1])
+    begin, end = [], []
+    for i in range(2):
+        size = x_shape[2 + i]
+        total = max(0, (-(-size // s[i]) - 1) * s[i] + d[i] * (kernel[i] - 1) + 1 - size)
+        small = total // 2
+        begin.append(small if mode == "SAME_UPPER" else total - small)
+        end.append(total - begin[-1])
+    return begin + end
+
+
 def patches(x: np.ndarray, conv: NodeProto, kernel: tuple[int, int], positions: np.ndarray) -> np.ndarray:
     """im2col columns of ``conv`` on ``x`` (1, C, H, W) at the output ``positions`` (P, 2):
     (group, C/group * kh * kw, P), rows in the order of the weight's (C_in/g, kh, kw)."""
     kh, kw = kernel
     sy, sx = _attr(conv, "strides", [1, 1])
     dy, dx = _attr(conv, "dilations", [1, 1])
-    top, left, bottom, right = _attr(conv, "pads", [0, 0, 0, 0])
+    top, left, bottom, right = pads(conv, x.shape, kernel)
     group = _attr(conv, "group", 1)
     xp = np.pad(x[0], ((0, 0), (top, bottom), (left, right)))
     rows = positions[:, 0, None] * sy + np.arange(kh) * dy  # (P, kh)
@@ -51,7 +72,7 @@ def output_size(x_shape: Sequence[int], conv: NodeProto, kernel: tuple[int, int]
     """The (H, W) of ``conv``'s output on an input of ``x_shape`` (N, C, H, W)."""
     s = _attr(conv, "strides", [1, 1])
     d = _attr(conv, "dilations", [1, 1])
-    p = _attr(conv, "pads", [0, 0, 0, 0])
+    p = pads(conv, x_shape, kernel)
     size = [x_shape[2] + p[0] + p[2], x_shape[3] + p[1] + p[3]]
     return tuple((size[i] - d[i] * (kernel[i] - 1) - 1) // s[i] + 1 for i in range(2))  # type: ignore[return-value]
 

@@ -34,13 +34,17 @@ def _conv_graph(w: np.ndarray, **attrs) -> tuple[onnx.NodeProto, ort.InferenceSe
         (6, 4, 2, 3, 1, [0, 1, 2, 0], 1),  # grouped, uneven padding
         (5, 3, 1, 3, 1, [2, 2, 2, 2], 2),  # dilated
         (8, 5, 1, 1, 1, [0, 0, 0, 0], 1),  # pointwise
+        (6, 4, 1, 3, 2, "SAME_UPPER", 1),  # EfficientNet's folded TensorFlow "same" (odd input)
+        (6, 6, 6, 5, 2, "SAME_LOWER", 1),
+        (6, 4, 1, 3, 2, "VALID", 1),
     ],
 )
 def test_patches_times_the_weights_is_the_convolution(c_in, c_out, group, k, stride, pads, dilation):
     rng = np.random.default_rng(0)
     w = rng.standard_normal((c_out, c_in // group, k, k)).astype(np.float32)
     x = rng.standard_normal((1, c_in, 11, 9)).astype(np.float32)
-    node, sess = _conv_graph(w, strides=[stride] * 2, pads=pads, dilations=[dilation] * 2, group=group)
+    padding = {"auto_pad": pads} if isinstance(pads, str) else {"pads": pads}
+    node, sess = _conv_graph(w, strides=[stride] * 2, dilations=[dilation] * 2, group=group, **padding)
     y = sess.run(["y"], {"x": x})[0]
     oh, ow = output_size(x.shape, node, (k, k))
     assert (oh, ow) == y.shape[2:]
