@@ -72,3 +72,20 @@ def graph_cosines(a_path: Path, b_path: Path, inputs: list):
         da, db = (s.run(["descriptor"], {"image": x})[0][0] for s in (a, b))
         out.append(float(da @ db / (np.linalg.norm(da) * np.linalg.norm(db))))
     return np.asarray(out)
+
+
+def int8_cosines(graph: Path, recipes: dict, out_dir: Path) -> dict:
+    """Per recipe name, the cosines to ``graph`` of its int8 twin (``QuantRecipe``) calibrated on
+    Gardens Point night places 100..115, on night places 170..199 (unseen), at 160 px."""
+    from nightloc.export.quantize import Calibration, quantize_branch
+
+    calib = Calibration()
+    calib.calibrate = gp_night(range(100, 116), 160)
+    calib.held_out = calib.calibrate[:1]
+    test = gp_night(range(170, 200), 160)
+    cos = {}
+    for name, recipe in recipes.items():
+        out = out_dir / f"int8-{name or 'plain'}.onnx"
+        quantize_branch(graph, out, calib, recipe)
+        cos[name] = graph_cosines(graph, out, test)
+    return cos

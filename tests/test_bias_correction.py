@@ -6,10 +6,10 @@ import numpy as np
 import pytest
 import torch
 
-from conftest import gp_night, graph_cosines
+from conftest import gp_night, int8_cosines
 from nightloc.export.bias_correction import correct_bias, weight_shift
 from nightloc.export.cli import main as export_cli
-from nightloc.export.quantize import Calibration, QuantRecipe, quantize_branch
+from nightloc.export.quantize import QuantRecipe
 
 
 @pytest.mark.parametrize("c_in, c_out, group", [(6, 4, 1), (6, 6, 6), (6, 4, 2)])
@@ -28,15 +28,8 @@ def test_weight_shift_is_the_conv_of_the_weight_error_on_the_mean_input(c_in, c_
 
 def test_bias_correction_brings_int8_closer_to_fp32_on_real_night_images(offtheshelf_graph, tmp_path):
     """Calibrated on Gardens Point night places 100..115, checked on places 170..199 (unseen)."""
-    calib = Calibration()
-    calib.calibrate = gp_night(range(100, 116), 160)
-    calib.held_out = calib.calibrate[:1]
-    test = gp_night(range(170, 200), 160)
-    cos = {}
-    for bc in ("", "analytic", "empirical"):
-        out = tmp_path / f"int8-{bc or 'none'}.onnx"
-        quantize_branch(offtheshelf_graph, out, calib, QuantRecipe(bias_correction=bc))
-        cos[bc] = graph_cosines(offtheshelf_graph, out, test)
+    recipes = {bc: QuantRecipe(bias_correction=bc) for bc in ("", "analytic", "empirical")}
+    cos = int8_cosines(offtheshelf_graph, recipes, tmp_path)
     err = {k: float(np.mean(1.0 - v)) for k, v in cos.items()}
     # both corrections cut the mean cosine error of plain int8 by a clear factor on unseen images
     assert err["analytic"] < 0.8 * err[""], err

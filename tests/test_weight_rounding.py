@@ -8,7 +8,7 @@ import onnxruntime as ort
 import pytest
 from onnx import TensorProto, helper, numpy_helper
 
-from conftest import gp_night, graph_cosines
+from conftest import gp_night, int8_cosines
 from nightloc.export.quantize import Calibration, QuantRecipe, quantize_branch
 from nightloc.export.weight_rounding import gptq_round, output_error, output_size, patches, round_weights
 
@@ -84,18 +84,11 @@ def test_gptq_rounding_is_nearest_rounding_when_inputs_are_uncorrelated():
 
 def test_gptq_brings_int8_closer_to_fp32_on_real_night_images(offtheshelf_graph, tmp_path):
     """Calibrated on Gardens Point night places 100..115, checked on places 170..199 (unseen)."""
-    calib = Calibration()
-    calib.calibrate = gp_night(range(100, 116), 160)
-    calib.held_out = calib.calibrate[:1]
-    test = gp_night(range(170, 200), 160)
-    err = {}
-    for rounding in ("", "gptq"):
-        out = tmp_path / f"int8-{rounding or 'nearest'}.onnx"
-        quantize_branch(offtheshelf_graph, out, calib, QuantRecipe(weight_rounding=rounding))
-        err[rounding] = float(np.mean(1.0 - graph_cosines(offtheshelf_graph, out, test)))
+    recipes = {r: QuantRecipe(weight_rounding=r) for r in ("", "gptq")}
+    err = {k: float(np.mean(1.0 - v)) for k, v in int8_cosines(offtheshelf_graph, recipes, tmp_path).items()}
     assert err["gptq"] < 0.8 * err[""], err
     # same nodes: the rounding changes int8 weight values only
-    a, b = (onnx.load(str(tmp_path / f"int8-{r}.onnx")) for r in ("nearest", "gptq"))
+    a, b = (onnx.load(str(tmp_path / f"int8-{r}.onnx")) for r in ("plain", "gptq"))
     assert [n.op_type for n in a.graph.node] == [n.op_type for n in b.graph.node]
 
 
