@@ -255,6 +255,24 @@ def test_int8_graphs_agree_with_fp32_on_held_out_images(int8_export) -> None:
         assert max(cos) < 0.99999  # and it is a different (quantised) graph, not a copy of fp32
 
 
+def test_int8_weight_rounding_gptq_is_recorded_and_no_worse(int8_export, tmp_path) -> None:
+    """--int8-weight-rounding gptq: the manifest says so, same nodes, held-out cosine closer to fp32."""
+    out = tmp_path / "model"
+    args = [str(int8_export["ckpt"]), "-o", str(out), "--int8", "--calibration", str(int8_export["calib"])]
+    res = CliRunner().invoke(export_cli, [*args, "--int8-weight-rounding", "gptq"])
+    assert res.exit_code == 0, res.output
+    m, plain = load_manifest(out), load_manifest(int8_export["dir"])
+    assert m.extra["int8"]["weight_rounding"] == "gptq"
+    for b in BINS.names:
+        a, g = (
+            onnx.load(str(d / mm.branches[b].int8_file)) for d, mm in ((int8_export["dir"], plain), (out, m))
+        )
+        assert [n.op_type for n in a.graph.node] == [n.op_type for n in g.graph.node]
+        assert a.SerializeToString() != g.SerializeToString()  # some weights rounded otherwise
+        # measured 0.9972 against 0.9940 (nearest rounding + analytic bias correction both)
+        assert m.branches[b].int8_cosine > plain.branches[b].int8_cosine
+
+
 def test_int8_precision_through_index_and_run(int8_export, tmp_path) -> None:
     """nightloc-index / nightloc-run --precision int8 on the int8 export; mixing is refused."""
     model = int8_export["dir"]
