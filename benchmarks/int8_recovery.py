@@ -130,10 +130,13 @@ def describe(
     return np.asarray([d.describe_bin(read_image(p), bin_name) for p in paths], np.float32)
 
 
-def recall1(q: np.ndarray, d: np.ndarray) -> tuple[float, np.ndarray]:
-    """(Recall@1 within the frame tolerance, each query's top-1 database index)."""
+def recall1(
+    q: np.ndarray, d: np.ndarray, q_places: list[int], d_places: list[int]
+) -> tuple[float, np.ndarray]:
+    """(Recall@1 within the frame tolerance of the place ids, each query's top-1 database index)."""
     top = np.argmax(q @ d.T, axis=1)
-    return float(np.mean(np.abs(top - np.arange(len(q))) <= TOLERANCE)), top
+    hit = np.abs(np.asarray(d_places)[top] - np.asarray(q_places)) <= TOLERANCE
+    return float(np.mean(hit)), top
 
 
 def whitening_variant(proj: np.ndarray, variant: str) -> np.ndarray:
@@ -171,17 +174,20 @@ def evaluate(
     model_dir: Path,
     precision: str,
     test: list[int],
+    database: list[int],
     dims: list[str | None],
     shift: dict[str, np.ndarray] | None = None,
     noise: np.ndarray | None = None,
 ) -> dict[str, Any]:
-    """R@1 and descriptors of the night queries for each whitening variant in ``dims``
+    """R@1 and descriptors of the night queries of places ``test`` against the day images of
+    places ``database`` for each whitening variant in ``dims``
     (None: the model's own whitening, or none; ``bias``: the model's whitening after
     subtracting ``shift[bin]``, int8's mean offset; ``nA``: :func:`noise_whitening` with
     ``noise`` and A; else see :func:`whitening_variant`), from one pass of multi-scale pooled
     descriptors: the runtime computes ``l2n(proj @ (pooled - mean))``."""
+    ids = {"night": test, "day": database}
     pooled = {
-        name: describe(model_dir, images(cond, test), b, precision, whiten=False)
+        name: describe(model_dir, images(cond, ids[b]), b, precision, whiten=False)
         for name, cond, b in (("night", "night_right", "night"), ("day_left", "day_left", "day"),
                               ("day_right", "day_right", "day"))
     }  # fmt: skip
@@ -208,7 +214,7 @@ def evaluate(
             desc = {n: l2n((x - white["mean"]) @ proj.T) for n, x in pooled.items()}
         res: dict[str, Any] = {"night_desc": desc["night"]}
         for db in ("day_left", "day_right"):
-            res[f"night->{db}"], res[f"top_{db}"] = recall1(desc["night"], desc[db])
+            res[f"night->{db}"], res[f"top_{db}"] = recall1(desc["night"], desc[db], test, database)
         out[k] = res
     return out
 
@@ -293,6 +299,13 @@ def graph_p50s(variants: dict[str, tuple[Path, str]], side: int, reps: int) -> d
 @click.option("--json", "json_path", type=click.Path(dir_okay=False), default=None)
 @click.option("--cores", default=2, show_default=True)
 @click.option(
+    "--test-from",
+    default=170,
+    show_default=True,
+    help="night queries of places N..199 not calibrated on, against day images of min(N, 170)..199; "
+    "below 170 the queries include training places of a trained model (use with the off-the-shelf one)",
+)
+@click.option(
     "--whiten-dims", default="", help="also score with the whitening's first K rows, K in this list"
 )
 @click.option(
@@ -311,7 +324,7 @@ def graph_p50s(variants: dict[str, tuple[Path, str]], side: int, reps: int) -> d
 )
 def main(model_dir: Path | None, side: int, per_condition: int, only: str | None, reps: int,
          json_path: str | None, cores: int, whiten_dims: str, whiten_shrink: str,
-         bias_correction: bool, noise_whitening: str) -> None:  # fmt: skip
+         bias_correction: bool, noise_whitening: str, test_from: int) -> None:  # fmt: skip
     """int8 recipes vs fp32 on Gardens Point night queries (see the module doc)."""
     started = time.time()
     print(f"machine: {machine_line()}", flush=True)
@@ -319,10 +332,15 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
     dims_k += [f"s{float(a):g}" for a in whiten_shrink.split(",") if a.strip()]
     dims_k += [f"n{float(a):g}" for a in noise_whitening.split(",") if a.strip()]
     dims_k += ["raw"]  # the pooled descriptor, unwhitened
-    test = places(170, 200)
+    database = places(min(test_from, 170), 200)
     calib_places = places(100, 170, max(1, 70 // per_condition))[:per_condition]
     bias_places = [p for p in places(100, 170) if p not in calib_places][::3][:16]
     noise_places = [p for p in places(100, 170) if p not in calib_places]
+    test = [p for p in places(test_from, 200) if p not in calib_places]
+    if test_from < 170 and (bias_correction or noise_whitening):
+        raise click.UsageError(
+            "--test-from below 170 overlaps the places --bias-correction / --noise-whitening use"
+        )
     with tempfile.TemporaryDirectory(prefix="nightloc-int8-") as td:
         work = Path(td)
         fp32 = model_dir if model_dir is not None else off_the_shelf(work, side)
@@ -343,7 +361,7 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
             fp32_bias = pooled_by_bin(fp32, "fp32", bias_places)
         if noise_whitening:
             fp32_noise = pooled_by_bin(fp32, "fp32", noise_places)
-        ref = evaluate(fp32, "fp32", test, dims)  # ``nA`` is scored per int8 recipe (its own error)
+        ref = evaluate(fp32, "fp32", test, database, dims)  # ``nA`` is scored per int8 recipe (its own error)
         by_fp32 = {k: _r1(ref[k]) for k in dims[1:] if k in ref}
         rows = [{"recipe": "fp32", **_r1(ref[None]), "by_whiten_dim": by_fp32}]
         variants = {"fp32": (fp32, "fp32")}
@@ -356,7 +374,7 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
             t_q = time.perf_counter() - t0
             shift = pooled_offsets(fp32_bias, d, bias_places) if bias_correction else None
             noise = pooled_noise(fp32_noise, d, noise_places) if noise_whitening else None
-            res = evaluate(d, "int8", test, dims, shift, noise)
+            res = evaluate(d, "int8", test, database, dims, shift, noise)
             cos_pooled = np.sum(res["night_pooled"] * ref["night_pooled"], axis=1)
             row = {
                 "recipe": f"{cal} {recipe.name()}",
@@ -392,6 +410,7 @@ def main(model_dir: Path | None, side: int, per_condition: int, only: str | None
         "sides": sides,
         "whitened": bool(m.whitening),
         "test_places": [test[0], test[-1]],
+        "database_places": [database[0], database[-1]],
         "calibration_places": calib_places,
         "per_condition": per_condition,
         "n_queries": len(test),

@@ -35,6 +35,7 @@ FILES = {
     "int8_recovery_gptq16_ns1": "int8_recovery_gptq16_ns1.json",
     "int8_recovery_gptq16_ns0": "int8_recovery_gptq16_ns0.json",
     "int8_recovery_gptq16_ns2": "int8_recovery_gptq16_ns2.json",
+    "int8_recovery_84q": "int8_recovery_84q.json",
     "condition_auto": "condition_auto.json",
 }
 TITLES = {
@@ -52,6 +53,7 @@ TITLES = {
     "int8_recovery_gptq16_ns1": "7f. int8 GPTQ weight rounding + empirical bias correction (GP N_S=1 seed 0)",
     "int8_recovery_gptq16_ns0": "7g. int8 GPTQ weight rounding + empirical bias correction (GP N_S=0 seed 0)",
     "int8_recovery_gptq16_ns2": "7h. int8 GPTQ weight rounding + empirical bias correction (GP N_S=2 seed 2)",
+    "int8_recovery_84q": "7i. int8 recipes on 84 night queries (off-the-shelf, GP 100..199 uncalibrated)",
     "condition_auto": "8. `--condition auto`: condition classifiers",
 }
 ORDER = [
@@ -69,6 +71,7 @@ ORDER = [
     "int8_recovery_gptq16_ns1",
     "int8_recovery_gptq16_ns0",
     "int8_recovery_gptq16_ns2",
+    "int8_recovery_84q",
     "condition_auto",
 ]
 
@@ -607,7 +610,8 @@ def section_int8_recovery(doc: dict[str, Any]) -> str:
     p = doc["params"]
     lines = [
         f"Model: {p.get('model')}; sides {p.get('sides')}; whitened {p.get('whitened')}; "
-        f"{p.get('n_queries')} night queries of places {p.get('test_places')}; calibration places "
+        f"{p.get('n_queries')} night queries of places {p.get('test_places')} (database places "
+        f"{p.get('database_places', p.get('test_places'))}); calibration places "
         f"{p.get('calibration_places')} ({p.get('per_condition')} per condition).",
         "",
     ]
@@ -714,6 +718,7 @@ SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "int8_recovery_gptq16_ns1": section_int8_recovery,
     "int8_recovery_gptq16_ns0": section_int8_recovery,
     "int8_recovery_gptq16_ns2": section_int8_recovery,
+    "int8_recovery_84q": section_int8_recovery,
     "index_scale": section_index_scale,
     "latency": section_latency,
     "constant_cost": section_constant_cost,

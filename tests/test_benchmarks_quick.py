@@ -200,3 +200,18 @@ def test_condition_auto_benchmark_json_renders(tmp_path: Path) -> None:
     assert r["real_model_classifier"]["gardens-point"]["n"] == 90
     md = render(tmp_path)
     assert "## 8. `--condition auto`" in md and "| gardens-point | 90 |" in md
+
+
+def test_int8_recovery_recall_counts_by_place_ids() -> None:
+    """Queries and database may be different place lists (``--test-from``): the frame tolerance
+    is on place ids, not on list positions."""
+    from benchmarks import int8_recovery
+
+    d_places = list(range(100, 110))
+    q_places = [101, 105, 109]  # places with gaps, as when calibration places are left out
+    d = np.eye(10, dtype=np.float32)
+    q = d[[1, 5, 2]]  # the last query's top-1 is place 102: 7 frames from 109
+    r, top = int8_recovery.recall1(q, d, q_places, d_places)
+    assert list(top) == [1, 5, 2] and r == pytest.approx(2 / 3)
+    r, _ = int8_recovery.recall1(d[[3, 5, 9]], d, q_places, d_places)  # 103 is within 2 of 101
+    assert r == 1.0
