@@ -19,25 +19,7 @@ if __package__ in (None, ""):
 
 from benchmarks.common import portable  # noqa: E402
 
-#: benchmark name -> JSON file name written by run_all.py
-FILES = {
-    "index_scale": "index_scale.json",
-    "latency": "latency.json",
-    "constant_cost": "constant_cost.json",
-    "index_throughput": "index_throughput.json",
-    "accuracy": "accuracy.json",
-    "footprint": "footprint.json",
-    "int8_recovery": "int8_recovery.json",
-    "int8_recovery_bias": "int8_recovery_bias.json",
-    "int8_recovery_bias16": "int8_recovery_bias16.json",
-    "int8_recovery_bias16_ns0": "int8_recovery_bias16_ns0.json",
-    "int8_recovery_bias16_ns2": "int8_recovery_bias16_ns2.json",
-    "int8_recovery_gptq16_ns1": "int8_recovery_gptq16_ns1.json",
-    "int8_recovery_gptq16_ns0": "int8_recovery_gptq16_ns0.json",
-    "int8_recovery_gptq16_ns2": "int8_recovery_gptq16_ns2.json",
-    "int8_recovery_84q": "int8_recovery_84q.json",
-    "condition_auto": "condition_auto.json",
-}
+#: benchmark name (its JSON is ``<name>.json``) -> section title, in report order
 TITLES = {
     "latency": "1. Per-query latency: ONNX Runtime vs torch eager",
     "constant_cost": "2. Constant cost in the number of condition bins N_c",
@@ -45,6 +27,7 @@ TITLES = {
     "index_throughput": "4. Index build throughput (nightloc-index)",
     "accuracy": "5. Accuracy on the shared real images",
     "footprint": "6. Deployment footprint: disk, memory with k branches loaded, arenas, GFLOP/s",
+    # every int8_recovery* section is a run of benchmarks/int8_recovery.py
     "int8_recovery": "7. int8 recipes on real night images (Gardens Point)",
     "int8_recovery_bias": "7b. int8 bias correction on a trained, whitened model (Gardens Point)",
     "int8_recovery_bias16": "7c. int8 bias correction, 16 calibration images per condition (GP N_S=1 seed 0)",
@@ -56,24 +39,9 @@ TITLES = {
     "int8_recovery_84q": "7i. int8 recipes on 84 night queries (off-the-shelf, GP 100..199 uncalibrated)",
     "condition_auto": "8. `--condition auto`: condition classifiers",
 }
-ORDER = [
-    "latency",
-    "constant_cost",
-    "index_scale",
-    "index_throughput",
-    "accuracy",
-    "footprint",
-    "int8_recovery",
-    "int8_recovery_bias",
-    "int8_recovery_bias16",
-    "int8_recovery_bias16_ns0",
-    "int8_recovery_bias16_ns2",
-    "int8_recovery_gptq16_ns1",
-    "int8_recovery_gptq16_ns0",
-    "int8_recovery_gptq16_ns2",
-    "int8_recovery_84q",
-    "condition_auto",
-]
+ORDER = list(TITLES)
+#: benchmark name -> JSON file name written by run_all.py (or the benchmark's ``--json``)
+FILES = {name: f"{name}.json" for name in TITLES}
 
 
 # ----------------------------------------------------------------------------- formatting
@@ -710,15 +678,7 @@ def section_condition_auto(doc: dict[str, Any]) -> str:
 SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "condition_auto": section_condition_auto,
     "footprint": section_footprint,
-    "int8_recovery": section_int8_recovery,
-    "int8_recovery_bias": section_int8_recovery,
-    "int8_recovery_bias16": section_int8_recovery,
-    "int8_recovery_bias16_ns0": section_int8_recovery,
-    "int8_recovery_bias16_ns2": section_int8_recovery,
-    "int8_recovery_gptq16_ns1": section_int8_recovery,
-    "int8_recovery_gptq16_ns0": section_int8_recovery,
-    "int8_recovery_gptq16_ns2": section_int8_recovery,
-    "int8_recovery_84q": section_int8_recovery,
+    **{name: section_int8_recovery for name in TITLES if name.startswith("int8_recovery")},
     "index_scale": section_index_scale,
     "latency": section_latency,
     "constant_cost": section_constant_cost,

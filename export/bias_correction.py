@@ -22,18 +22,9 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from onnx import NodeProto, TensorProto, helper, numpy_helper
+from onnx import NodeProto, TensorProto, numpy_helper
 
-
-def _session(model: onnx.ModelProto, threads: int | None):
-    import onnxruntime as ort
-
-    from nightloc.runtime.session import session_options
-
-    opts = session_options(threads)
-    # no QDQ fusion: the float tensors between DequantizeLinear and Conv must stay readable
-    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
-    return ort.InferenceSession(model.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+from .onnx_graph import attr, initializers, probe, quantised_convs, save_atomic
 
 
 def channel_means(
@@ -42,14 +33,8 @@ def channel_means(
 ) -> dict[str, np.ndarray]:  # fmt: skip
     """Per-channel mean of the NCHW tensors ``names`` of ``model`` over ``inputs`` (each input
     weighs the same, whatever its size)."""
-    probe = onnx.ModelProto()
-    probe.CopyFrom(model)
-    have = {o.name for o in probe.graph.output}
     wanted = list(dict.fromkeys(names))
-    probe.graph.output.extend(
-        helper.make_tensor_value_info(n, TensorProto.FLOAT, None) for n in wanted if n not in have
-    )
-    sess = _session(probe, threads)
+    sess = probe(model, wanted, threads)
     acc = {n: np.zeros(0) for n in wanted}
     for x in inputs:
         for n, out in zip(wanted, sess.run(wanted, {input_name: x}), strict=True):
@@ -88,11 +73,6 @@ def _shift_bias(inits: dict[str, TensorProto], bdq: NodeProto, shift: np.ndarray
     bias.CopyFrom(numpy_helper.from_array(np.clip(values, info.min, info.max).astype(np.int32), bias.name))
 
 
-def _is_dequantized(node: NodeProto | None, inits: dict[str, TensorProto]) -> bool:
-    """True for a DequantizeLinear of an initializer (a quantised weight or bias)."""
-    return node is not None and node.op_type == "DequantizeLinear" and node.input[0] in inits
-
-
 def _cut(model: onnx.ModelProto, input_name: str, output: str) -> onnx.ModelProto:
     """``model`` cut down to what ``output`` needs (onnxruntime runs every node it is given)."""
     from onnx.utils import Extractor
@@ -100,48 +80,45 @@ def _cut(model: onnx.ModelProto, input_name: str, output: str) -> onnx.ModelProt
     return Extractor(model).extract_model([input_name], [output])
 
 
+def correct_bias_model(
+    q: onnx.ModelProto, ref: onnx.ModelProto, inputs: Sequence[np.ndarray], input_name: str,
+    method: str = "analytic", threads: int | None = None,
+) -> int:  # fmt: skip
+    """Correct the Conv biases of ``q`` (a QDQ graph of ``ref``) in place by ``method``; return
+    how many Conv layers were corrected: those with quantised weights and bias and a Conv of the
+    same name in ``ref``."""
+    if method not in METHODS:
+        raise ValueError(f"unknown bias correction {method!r}; choose one of {', '.join(METHODS)}")
+    convs = [c for c in quantised_convs(q, ref) if c.bias_dq is not None]
+    if not convs:
+        return 0
+    qinits, finits = initializers(q), initializers(ref)
+    if method == "analytic":
+        means = channel_means(q, [c.node.input[0] for c in convs], inputs, input_name, threads)
+        for c in convs:
+            w = numpy_helper.to_array(finits[c.fp32.input[1]]).astype(np.float64)
+            shift = weight_shift(
+                _dequantized(qinits, c.weight_dq), w, means[c.node.input[0]], attr(c.node, "group", 1)
+            )
+            _shift_bias(qinits, c.bias_dq, shift)
+    else:
+        want = channel_means(ref, [c.fp32.output[0] for c in convs], inputs, input_name, threads)
+        for c in convs:
+            out = c.node.output[0]
+            got = channel_means(_cut(q, input_name, out), [out], inputs, input_name, threads)
+            _shift_bias(qinits, c.bias_dq, got[out] - want[c.fp32.output[0]])
+    return len(convs)
+
+
 def correct_bias(
     fp32: str | os.PathLike, int8: str | os.PathLike, inputs: Sequence[np.ndarray], input_name: str,
     method: str = "analytic", threads: int | None = None,
 ) -> int:  # fmt: skip
     """Rewrite ``int8`` (a QDQ graph of ``fp32``) with its Conv biases corrected by ``method``
-    (see the module doc) on ``inputs``; return how many Conv layers were corrected.
-
-    A Conv is corrected when its weights and bias come through DequantizeLinear (the quantised
-    ones) and ``fp32`` has a Conv of the same name; the others are left alone."""
-    if method not in METHODS:
-        raise ValueError(f"unknown bias correction {method!r}; choose one of {', '.join(METHODS)}")
-    int8 = Path(int8)
+    (see the module doc and :func:`correct_bias_model`) on ``inputs``; return how many Conv
+    layers were corrected. A graph with none is left as it is."""
     q = onnx.load(str(int8))
-    ref = onnx.load(str(fp32))
-    producer = {o: n for n in q.graph.node for o in n.output}
-    qinits = {t.name: t for t in q.graph.initializer}
-    finits = {t.name: t for t in ref.graph.initializer}
-    fconv = {n.name: n for n in ref.graph.node if n.op_type == "Conv"}
-    convs = []
-    for n in q.graph.node:
-        if n.op_type != "Conv" or len(n.input) < 3 or n.name not in fconv:
-            continue
-        wdq, bdq = producer.get(n.input[1]), producer.get(n.input[2])
-        if not all(_is_dequantized(d, qinits) for d in (wdq, bdq)):
-            continue
-        if fconv[n.name].input[1] not in finits:
-            continue
-        convs.append((n, wdq, bdq))
-    if not convs:
-        return 0
-    if method == "analytic":
-        means = channel_means(q, [n.input[0] for n, _, _ in convs], inputs, input_name, threads)
-        for n, wdq, bdq in convs:
-            group = next((a.i for a in n.attribute if a.name == "group"), 1)
-            w = numpy_helper.to_array(finits[fconv[n.name].input[1]]).astype(np.float64)
-            _shift_bias(qinits, bdq, weight_shift(_dequantized(qinits, wdq), w, means[n.input[0]], group))
-    else:
-        want = channel_means(ref, [fconv[n.name].output[0] for n, _, _ in convs], inputs, input_name, threads)
-        for n, _, bdq in convs:
-            got = channel_means(_cut(q, input_name, n.output[0]), [n.output[0]], inputs, input_name, threads)
-            _shift_bias(qinits, bdq, got[n.output[0]] - want[fconv[n.name].output[0]])
-    tmp = int8.with_name(int8.name + ".tmp")
-    onnx.save_model(q, str(tmp))
-    os.replace(tmp, int8)
-    return len(convs)
+    n = correct_bias_model(q, onnx.load(str(fp32)), inputs, input_name, method, threads)
+    if n:
+        save_atomic(q, Path(int8))
+    return n

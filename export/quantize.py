@@ -18,6 +18,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+import onnx
 from onnxruntime.quantization import (
     CalibrationDataReader,
     CalibrationMethod,
@@ -32,8 +33,9 @@ from nightloc.runtime.images import IMAGE_SUFFIXES, list_images, read_image
 from nightloc.runtime.preprocess import resize_max_side, scale_sides, to_input
 
 from .bias_correction import METHODS as BIAS_METHODS
-from .bias_correction import correct_bias
-from .weight_rounding import round_weights
+from .bias_correction import correct_bias_model
+from .onnx_graph import attr, save_atomic
+from .weight_rounding import round_weights_model
 
 #: the weight roundings besides nearest (``QuantRecipe.weight_rounding``)
 ROUNDINGS = ("gptq",)
@@ -79,15 +81,13 @@ class QuantRecipe:
 
     def excluded(self, graph_path: str | os.PathLike) -> list[str]:
         """Names of the Conv nodes of ``graph_path`` this recipe keeps in float."""
-        import onnx
-
         m = onnx.load(str(graph_path), load_external_data=False)
         convs = [n for n in m.graph.node if n.op_type == "Conv"]
         keep = convs[: self.fp32_first] + (convs[-self.fp32_last :] if self.fp32_last else [])
         if self.fp32_depthwise:
             dims = {t.name: list(t.dims) for t in m.graph.initializer}
             for n in convs:
-                group = next((a.i for a in n.attribute if a.name == "group"), 1)
+                group = attr(n, "group", 1)
                 w = dims.get(n.input[1])
                 if group > 1 and w is not None and w[1] == 1:
                     keep.append(n)
@@ -309,10 +309,13 @@ def quantize_branch(
                 calibrate_method=_METHODS[recipe.method],
                 extra_options=extra,
             )
-        if recipe.weight_rounding:  # before the bias correction, which measures the rounded weights
-            round_weights(pre, out, calib.calibrate, INPUT_NAME)
-        if recipe.bias_correction:  # on the graph the quantiser saw (same Conv names)
-            correct_bias(pre, out, calib.calibrate, INPUT_NAME, recipe.bias_correction)
+        if recipe.weight_rounding or recipe.bias_correction:  # against the graph the quantiser saw
+            q, ref = onnx.load(str(out)), onnx.load(str(pre))
+            if recipe.weight_rounding:  # first: the bias correction measures the rounded weights
+                round_weights_model(q, ref, calib.calibrate, INPUT_NAME)
+            if recipe.bias_correction:
+                correct_bias_model(q, ref, calib.calibrate, INPUT_NAME, recipe.bias_correction)
+            save_atomic(q, out)
     ref, q = session(fp32), session(out)
     cos = [
         float(cosine(*(s.run(["descriptor"], {INPUT_NAME: x})[0] for s in (ref, q)))[0])

@@ -13,12 +13,7 @@ from __future__ import annotations
 import onnx
 from onnx import helper
 
-
-def _attr(node: onnx.NodeProto, name: str, default=None):  # noqa: ANN001, ANN202
-    for a in node.attribute:
-        if a.name == name:
-            return helper.get_attribute_value(a)
-    return default
+from .onnx_graph import attr
 
 
 def fold_same_padding(model: onnx.ModelProto) -> int:
@@ -36,7 +31,7 @@ def fold_same_padding(model: onnx.ModelProto) -> int:
         if len(users) != 1 or pad.output[0] in outputs:
             continue
         conv = users[0]
-        mode = _attr(pad, "mode", b"constant")
+        mode = attr(pad, "mode", b"constant")
         value_given = len(pad.input) > 2 and pad.input[2]
         if (
             conv.op_type != "Conv"
@@ -45,9 +40,9 @@ def fold_same_padding(model: onnx.ModelProto) -> int:
             or len(pad.input) > 3
         ):
             continue
-        if any(_attr(conv, "pads", [0, 0, 0, 0])) or list(_attr(conv, "strides", [1, 1])) != [2, 2]:
+        if any(attr(conv, "pads", [0, 0, 0, 0])) or list(attr(conv, "strides", [1, 1])) != [2, 2]:
             continue
-        if list(_attr(conv, "dilations", [1, 1])) != [1, 1]:
+        if list(attr(conv, "dilations", [1, 1])) != [1, 1]:
             continue
         conv.input[0] = pad.input[0]
         keep = [a for a in conv.attribute if a.name not in ("pads", "auto_pad")]

@@ -18,7 +18,9 @@ from pathlib import Path
 
 import numpy as np
 import onnx
-from onnx import NodeProto, TensorProto, helper, numpy_helper
+from onnx import NodeProto, TensorProto, numpy_helper
+
+from .onnx_graph import attr, initializers, probe, quantised_convs, save_atomic
 
 #: sampled output positions per input and Conv for the second moments
 POSITIONS = 2048
@@ -26,22 +28,17 @@ POSITIONS = 2048
 DAMP = 0.01
 
 
-def _attr(node: NodeProto, name: str, default):
-    a = next((a for a in node.attribute if a.name == name), None)
-    return default if a is None else helper.get_attribute_value(a)
-
-
 def pads(conv: NodeProto, x_shape: Sequence[int], kernel: tuple[int, int]) -> list[int]:
     """``conv``'s (top, left, bottom, right) padding on an input of ``x_shape`` (N, C, H, W),
     ``auto_pad`` (``SAME_UPPER`` / ``SAME_LOWER`` / ``VALID``) resolved as onnxruntime does."""
-    mode = _attr(conv, "auto_pad", b"NOTSET")
+    mode = attr(conv, "auto_pad", b"NOTSET")
     mode = mode.decode() if isinstance(mode, bytes) else mode
     if mode in ("NOTSET", ""):
-        return list(_attr(conv, "pads", [0, 0, 0, 0]))
+        return list(attr(conv, "pads", [0, 0, 0, 0]))
     if mode == "VALID":
         return [0, 0, 0, 0]
-    s = _attr(conv, "strides", [1, 1])
-    d = _attr(conv, "dilations", [1, 1])
+    s = attr(conv, "strides", [1, 1])
+    d = attr(conv, "dilations", [1, 1])
     begin, end = [], []
     for i in range(2):
         size = x_shape[2 + i]
@@ -56,10 +53,10 @@ def patches(x: np.ndarray, conv: NodeProto, kernel: tuple[int, int], positions: 
     """im2col columns of ``conv`` on ``x`` (1, C, H, W) at the output ``positions`` (P, 2):
     (group, C/group * kh * kw, P), rows in the order of the weight's (C_in/g, kh, kw)."""
     kh, kw = kernel
-    sy, sx = _attr(conv, "strides", [1, 1])
-    dy, dx = _attr(conv, "dilations", [1, 1])
+    sy, sx = attr(conv, "strides", [1, 1])
+    dy, dx = attr(conv, "dilations", [1, 1])
     top, left, bottom, right = pads(conv, x.shape, kernel)
-    group = _attr(conv, "group", 1)
+    group = attr(conv, "group", 1)
     xp = np.pad(x[0], ((0, 0), (top, bottom), (left, right)))
     rows = positions[:, 0, None] * sy + np.arange(kh) * dy  # (P, kh)
     cols = positions[:, 1, None] * sx + np.arange(kw) * dx  # (P, kw)
@@ -70,8 +67,8 @@ def patches(x: np.ndarray, conv: NodeProto, kernel: tuple[int, int], positions: 
 
 def output_size(x_shape: Sequence[int], conv: NodeProto, kernel: tuple[int, int]) -> tuple[int, int]:
     """The (H, W) of ``conv``'s output on an input of ``x_shape`` (N, C, H, W)."""
-    s = _attr(conv, "strides", [1, 1])
-    d = _attr(conv, "dilations", [1, 1])
+    s = attr(conv, "strides", [1, 1])
+    d = attr(conv, "dilations", [1, 1])
     p = pads(conv, x_shape, kernel)
     size = [x_shape[2] + p[0] + p[2], x_shape[3] + p[1] + p[3]]
     return tuple((size[i] - d[i] * (kernel[i] - 1) - 1) // s[i] + 1 for i in range(2))  # type: ignore[return-value]
@@ -83,16 +80,8 @@ def second_moments(
 ) -> dict[str, np.ndarray]:  # fmt: skip
     """Per Conv (by name) of ``model`` the mean ``x x^T`` of its im2col patches over ``inputs``,
     (group, d, d), from ``positions`` output positions sampled per input (seeded)."""
-    from .bias_correction import _session
-
-    probe = onnx.ModelProto()
-    probe.CopyFrom(model)
-    have = {o.name for o in probe.graph.output}
     wanted = list(dict.fromkeys(c.input[0] for c, _ in convs))
-    probe.graph.output.extend(
-        helper.make_tensor_value_info(n, TensorProto.FLOAT, None) for n in wanted if n not in have
-    )
-    sess = _session(probe, threads)
+    sess = probe(model, wanted, threads)
     rng = np.random.default_rng(seed)
     acc: dict[str, np.ndarray] = {}
     count: dict[str, int] = {}
@@ -139,56 +128,43 @@ def output_error(w_q: np.ndarray, w: np.ndarray, h: np.ndarray) -> float:
     return float(np.einsum("grd,gde,gre->", dw, h, dw))
 
 
-def _is_weight(node: NodeProto | None, inits: dict[str, onnx.TensorProto]) -> bool:
-    return node is not None and node.op_type == "DequantizeLinear" and node.input[0] in inits
-
-
-def round_weights(
-    fp32: str | os.PathLike, int8: str | os.PathLike, inputs: Sequence[np.ndarray], input_name: str,
+def round_weights_model(
+    q: onnx.ModelProto, ref: onnx.ModelProto, inputs: Sequence[np.ndarray], input_name: str,
     threads: int | None = None, positions: int = POSITIONS,
 ) -> dict[str, float]:  # fmt: skip
-    """Rewrite ``int8`` (a QDQ graph of ``fp32`` with symmetric per-channel int8 weights) with
-    GPTQ-rounded Conv weights; return the summed relative output error before and after
+    """Round the Conv weights of ``q`` (a QDQ graph of ``ref`` with symmetric per-channel int8
+    weights) in place by GPTQ; return the summed relative output error before and after
     (``{"nearest": e0, "gptq": e1, "convs": n}``, errors relative to ``E ||W x||^2``).
 
     A Conv is rewritten when its weights come through a DequantizeLinear of an int8 initializer
-    with zero zero-points, used by it alone, and ``fp32`` has a Conv of the same name."""
-    int8 = Path(int8)
-    q = onnx.load(str(int8))
-    ref = onnx.load(str(fp32))
-    producer = {o: n for n in q.graph.node for o in n.output}
+    with zero zero-points, used by it alone, and ``ref`` has a Conv of the same name."""
     uses: dict[str, int] = {}
     for n in q.graph.node:
         for i in n.input:
             uses[i] = uses.get(i, 0) + 1
-    qinits = {t.name: t for t in q.graph.initializer}
-    finits = {t.name: t for t in ref.graph.initializer}
-    fconv = {n.name: n for n in ref.graph.node if n.op_type == "Conv"}
+    qinits, finits = initializers(q), initializers(ref)
     todo = []
-    for n in q.graph.node:
-        dq = producer.get(n.input[1]) if n.op_type == "Conv" else None
-        if not _is_weight(dq, qinits) or n.name not in fconv or fconv[n.name].input[1] not in finits:
-            continue
-        wq = qinits[dq.input[0]]
+    for c in quantised_convs(q, ref):
+        dq = c.weight_dq
         zero = numpy_helper.to_array(qinits[dq.input[2]]) if len(dq.input) > 2 else np.zeros(1)
-        if wq.data_type != TensorProto.INT8 or np.any(zero != 0) or uses[dq.input[0]] != 1:
+        if qinits[dq.input[0]].data_type != TensorProto.INT8 or np.any(zero != 0) or uses[dq.input[0]] != 1:
             continue
-        w = numpy_helper.to_array(finits[fconv[n.name].input[1]])
-        todo.append((n, dq, w))
+        todo.append((c, numpy_helper.to_array(finits[c.fp32.input[1]])))
     if not todo:
         return {"nearest": 0.0, "gptq": 0.0, "convs": 0}
     moments = second_moments(
-        ref, [(fconv[n.name], tuple(w.shape[2:])) for n, _, w in todo], inputs, input_name, threads, positions
+        ref, [(c.fp32, tuple(w.shape[2:])) for c, w in todo], inputs, input_name, threads, positions
     )
     before = after = total = 0.0
-    for n, dq, w in todo:
-        group = _attr(n, "group", 1)
+    for c, w in todo:
+        group = attr(c.node, "group", 1)
         c_out = w.shape[0]
         wg = w.reshape(group, c_out // group, -1).astype(np.float64)
-        scale = numpy_helper.to_array(qinits[dq.input[1]]).astype(np.float64)
+        scale = numpy_helper.to_array(qinits[c.weight_dq.input[1]]).astype(np.float64)
         scale = np.broadcast_to(scale, (c_out,)).reshape(group, c_out // group)
-        h = moments[n.name]
-        old = numpy_helper.to_array(qinits[dq.input[0]]).reshape(wg.shape).astype(np.float64)
+        h = moments[c.node.name]
+        t = qinits[c.weight_dq.input[0]]
+        old = numpy_helper.to_array(t).reshape(wg.shape).astype(np.float64)
         new = gptq_round(wg, scale, h)
         e_old = output_error(old * scale[..., None], wg, h)
         e_new = output_error(new * scale[..., None], wg, h)
@@ -196,9 +172,18 @@ def round_weights(
         if e_new >= e_old:  # never worse than nearest rounding on the calibration moments
             new, e_new = old, e_old
         before, after = before + e_old, after + e_new
-        t = qinits[dq.input[0]]
         t.CopyFrom(numpy_helper.from_array(new.reshape(w.shape).astype(np.int8), t.name))
-    tmp = int8.with_name(int8.name + ".tmp")
-    onnx.save_model(q, str(tmp))
-    os.replace(tmp, int8)
     return {"nearest": before / total, "gptq": after / total, "convs": len(todo)}
+
+
+def round_weights(
+    fp32: str | os.PathLike, int8: str | os.PathLike, inputs: Sequence[np.ndarray], input_name: str,
+    threads: int | None = None, positions: int = POSITIONS,
+) -> dict[str, float]:  # fmt: skip
+    """Rewrite ``int8`` (a QDQ graph of ``fp32``) with GPTQ-rounded Conv weights (see
+    :func:`round_weights_model`); a graph with no such Conv is left as it is."""
+    q = onnx.load(str(int8))
+    stats = round_weights_model(q, onnx.load(str(fp32)), inputs, input_name, threads, positions)
+    if stats["convs"]:
+        save_atomic(q, Path(int8))
+    return stats

@@ -12,6 +12,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
+from conftest import graph_cosines
 from nightloc.export.cli import main as export_cli
 from nightloc.export.onnx_export import DescriptorGraph, cosine, export_graph, export_model, session
 from nightloc.export.quantize import load_calibration
@@ -223,13 +224,8 @@ def int8_export(tmp_path_factory):
 
 def _int8_vs_fp32(model_dir, br, images, side: int) -> list[float]:
     """Cosine of the int8 graph's descriptor to the fp32 graph's, run by onnxruntime, per image."""
-    fp32, q8 = session(model_dir / br.file), session(model_dir / br.int8_file)
-    out = []
-    for img in images:
-        x = to_input(resize_max_side(img, side))
-        a, b = (s.run(["descriptor"], {"image": x})[0] for s in (fp32, q8))
-        out.append(float(cosine(a, b)[0]))
-    return out
+    inputs = [to_input(resize_max_side(img, side)) for img in images]
+    return graph_cosines(model_dir / br.file, model_dir / br.int8_file, inputs).tolist()
 
 
 def test_int8_graphs_agree_with_fp32_on_held_out_images(int8_export) -> None:

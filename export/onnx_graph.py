@@ -1,0 +1,85 @@
+"""Small helpers for reading and rewriting exported ONNX graphs: node attributes, probe sessions
+that expose intermediate tensors, the quantised Convs of a QDQ graph matched to its fp32 source,
+and an atomic save. Shared by :mod:`.same_padding`, :mod:`.quantize`, :mod:`.bias_correction`
+and :mod:`.weight_rounding`."""
+
+from __future__ import annotations
+
+import os
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import onnx
+from onnx import NodeProto, TensorProto, helper
+
+from nightloc.runtime.io_utils import atomic_open
+
+
+def attr(node: NodeProto, name: str, default: Any = None) -> Any:
+    """The value of ``node``'s attribute ``name``, or ``default`` when it is not set."""
+    for a in node.attribute:
+        if a.name == name:
+            return helper.get_attribute_value(a)
+    return default
+
+
+def probe(model: onnx.ModelProto, names: Sequence[str], threads: int | None = None):
+    """An onnxruntime session of a copy of ``model`` that also outputs the float tensors ``names``
+    (no QDQ fusion, so the float tensors between DequantizeLinear and Conv stay readable)."""
+    import onnxruntime as ort
+
+    from nightloc.runtime.session import session_options
+
+    copy = onnx.ModelProto()
+    copy.CopyFrom(model)
+    extra = [n for n in dict.fromkeys(names) if n not in {o.name for o in copy.graph.output}]
+    copy.graph.output.extend(helper.make_tensor_value_info(n, TensorProto.FLOAT, None) for n in extra)
+    opts = session_options(threads)
+    opts.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_BASIC
+    return ort.InferenceSession(copy.SerializeToString(), opts, providers=["CPUExecutionProvider"])
+
+
+@dataclass
+class QuantConv:
+    """A Conv of a QDQ graph whose weights come through a DequantizeLinear of an initializer."""
+
+    node: NodeProto
+    #: the fp32 graph's Conv of the same name
+    fp32: NodeProto
+    weight_dq: NodeProto
+    #: the DequantizeLinear of its int32 bias, None when the bias is float or absent
+    bias_dq: NodeProto | None
+
+
+def _is_dequantized(node: NodeProto | None, inits: dict[str, TensorProto]) -> bool:
+    """True for a DequantizeLinear of an initializer (a quantised weight or bias)."""
+    return node is not None and node.op_type == "DequantizeLinear" and node.input[0] in inits
+
+
+def initializers(model: onnx.ModelProto) -> dict[str, TensorProto]:
+    return {t.name: t for t in model.graph.initializer}
+
+
+def quantised_convs(q: onnx.ModelProto, ref: onnx.ModelProto) -> list[QuantConv]:
+    """The Convs of ``q`` (a QDQ graph of ``ref``) with quantised weights and a Conv of the same
+    name in ``ref`` whose weights are an initializer, in graph order."""
+    producer = {o: n for n in q.graph.node for o in n.output}
+    qinits, finits = initializers(q), initializers(ref)
+    fconv = {n.name: n for n in ref.graph.node if n.op_type == "Conv"}
+    out = []
+    for n in q.graph.node:
+        if n.op_type != "Conv" or n.name not in fconv or fconv[n.name].input[1] not in finits:
+            continue
+        wdq = producer.get(n.input[1])
+        if not _is_dequantized(wdq, qinits):
+            continue
+        bdq = producer.get(n.input[2]) if len(n.input) > 2 else None
+        out.append(QuantConv(n, fconv[n.name], wdq, bdq if _is_dequantized(bdq, qinits) else None))
+    return out
+
+
+def save_atomic(model: onnx.ModelProto, path: str | os.PathLike) -> None:
+    """Write ``model`` (weights inside) at ``path`` through a temporary file and a rename."""
+    with atomic_open(path, "wb") as f:
+        f.write(model.SerializeToString())
