@@ -3,12 +3,14 @@
 Gardens Point day/night (``../shared/data/gardens-point-100-199``): int8 graphs are calibrated
 on training places 100..169 and tested on places 170..199 (never calibrated on): night_right
 queries against day_left and day_right databases, Recall@1 within +-2 frames, next to the
-fp32 graphs of the same model. Per recipe: calibration set (``mixed`` = every condition in turn
-for every bin, as ``nightloc-export --calibration FOLDER`` does with a flat folder; ``per-bin`` =
-each bin's graph on images of its own conditions), range estimator, layers kept in float.
-Reported: R@1 (whitened when the model has whitening, else raw), cosine of int8 to fp32
-descriptors on the night queries, p50 of one night-graph run at ``--side`` px (every variant
-timed round-robin at the end, side by side).
+fp32 graphs of the same model. ``--test-from N``: the night queries of every place N..199 not
+calibrated on, against the day images of all of them (for a model never trained on them).
+Per recipe: calibration set (``mixed`` = every condition in turn for every bin, as
+``nightloc-export --calibration FOLDER`` does with a flat folder; ``per-bin`` = each bin's
+graph on images of its own conditions), range estimator, layers kept in float, weight
+rounding, bias correction. Reported: R@1 (whitened when the model has whitening, else raw),
+cosine of int8 to fp32 descriptors on the night queries, p50 of one night-graph run at
+``--side`` px (every variant timed round-robin at the end, side by side).
 
     python benchmarks/int8_recovery.py --json benchmarks/results/int8_recovery.json
     python benchmarks/int8_recovery.py --model runs/gardens_point/N_S_1/seed0/onnx   # a trained model
