@@ -75,6 +75,11 @@ RECIPES: list[tuple[str, QuantRecipe]] = [
     ("per-bin", QuantRecipe(bias_correction="empirical")),
     ("per-bin", QuantRecipe(weight_rounding="gptq")),
     ("per-bin", QuantRecipe(weight_rounding="gptq", bias_correction="empirical")),
+    # the stem and first two MBConv blocks in float (1/8 of EfficientNet-Lite0's MACs): the most
+    # sensitive Convs of a trained model, one by one (whitened cosine error on GP night, 512 px)
+    ("per-bin", QuantRecipe(fp32_first=6, bias_correction="empirical")),
+    ("per-bin", QuantRecipe(fp32_first=6)),
+    ("per-bin", QuantRecipe(fp32_first=6, bias_correction="analytic")),
 ]
 
 

@@ -37,6 +37,13 @@ TITLES = {
     "int8_recovery_gptq16_ns0": "7g. int8 GPTQ weight rounding + empirical bias correction (GP N_S=0 seed 0)",
     "int8_recovery_gptq16_ns2": "7h. int8 GPTQ weight rounding + empirical bias correction (GP N_S=2 seed 2)",
     "int8_recovery_84q": "7i. int8 recipes on 84 night queries (off-the-shelf, GP 100..199 uncalibrated)",
+    "int8_recovery_first6_ns1": "7j. int8 with the first 6 Convs in float (GP N_S=1 seed 0)",
+    "int8_recovery_first6_ns0": "7k. int8 with the first 6 Convs in float (GP N_S=0 seed 0)",
+    "int8_recovery_first6_ns2": "7l. int8 with the first 6 Convs in float (GP N_S=2 seed 2)",
+    "int8_float_layers": "7m. int8: how many first Convs to keep in float (GP N_S=1 night graph)",
+    "int8_recovery_first6a_ns1": "7n. int8, first 6 Convs in float + analytic bias corr. (GP N_S=1 seed 0)",
+    "int8_recovery_first6a_ns0": "7o. int8, first 6 Convs in float + analytic bias corr. (GP N_S=0 seed 0)",
+    "int8_recovery_first6a_ns2": "7p. int8, first 6 Convs in float + analytic bias corr. (GP N_S=2 seed 2)",
     "condition_auto": "8. `--condition auto`: condition classifiers",
 }
 ORDER = list(TITLES)
@@ -614,6 +621,25 @@ def section_int8_recovery(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def section_int8_float_layers(doc: dict[str, Any]) -> str:
+    p = doc["params"]
+    lines = [
+        f"Model: {p.get('model')} (night graph), {p.get('side')} px single scale; whitened "
+        f"{p.get('whitened')}; calibrated on night places {p.get('calibration_places')}, checked "
+        f"on night places {p.get('test_places')}.",
+        "",
+    ]
+    rows = [
+        [r["fp32_first"], r["bias_correction"], fmt(r["cosine_error"], 5), fmt(r["float_mac_share"], 3),
+         fmt(r["quantise_s"], 1)]
+        for r in doc["results"]
+    ]  # fmt: skip
+    headers = ["first Convs in float", "bias correction", "1 - cosine to fp32", "share of MACs in float",
+               "quantise s"]  # fmt: skip
+    lines.append(table(headers, rows))
+    return "\n".join(lines)
+
+
 def _confusion(conf: dict[str, dict[str, int]]) -> str:
     cols = list(next(iter(conf.values())))
     return table(["true \\ chosen", *cols], [[t, *(row.get(c, 0) for c in cols)] for t, row in conf.items()])
@@ -678,6 +704,7 @@ def section_condition_auto(doc: dict[str, Any]) -> str:
 SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "condition_auto": section_condition_auto,
     "footprint": section_footprint,
+    "int8_float_layers": section_int8_float_layers,
     **{name: section_int8_recovery for name in TITLES if name.startswith("int8_recovery")},
     "index_scale": section_index_scale,
     "latency": section_latency,

@@ -43,6 +43,14 @@ from nightloc.runtime.cli_common import friendly_errors, scales_option
     "compensation on the calibration images (slower to export; same graph speed)",
 )
 @click.option(
+    "--int8-fp32-first",
+    type=click.IntRange(0, None),
+    default=0,
+    show_default=True,
+    help="keep the first N Conv layers in float (the stem and first blocks: the most sensitive "
+    "to int8 on night images; each costs speed at its resolution)",
+)
+@click.option(
     "--max-side",
     type=click.IntRange(16, 8192),
     default=None,
@@ -69,6 +77,7 @@ def main(
     calibration: Path | None,
     int8_bias_correction: str,
     int8_weight_rounding: str,
+    int8_fp32_first: int,
     max_side: int | None,
     scales: list[float] | None,
     self_contained: bool,
@@ -89,6 +98,7 @@ def main(
         calibration=calibration,
         bias_correction="" if int8_bias_correction == "none" else int8_bias_correction,
         weight_rounding="" if int8_weight_rounding == "nearest" else int8_weight_rounding,
+        fp32_first=int8_fp32_first,
         overwrite=overwrite,
         progress=lambda msg: click.echo(msg, err=True),
         max_side=max_side,

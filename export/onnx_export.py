@@ -26,6 +26,7 @@ from torch import nn
 from nightloc.runtime.errors import NightlocError
 from nightloc.runtime.io_utils import atomic_dir, sha256_file, write_json_atomic
 from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest
+from nightloc.runtime.session import keep_float_weights
 from nightloc.train.checkpoint import checkpoint_parts, nightloc_version, read_checkpoint
 from nightloc.train.functional import l2n
 from nightloc.train.model import ConditionExpertNet
@@ -105,6 +106,7 @@ def session(path: str | os.PathLike, threads: int = 2) -> ort.InferenceSession:
     so.intra_op_num_threads = threads
     so.inter_op_num_threads = 1
     so.log_severity_level = 3
+    keep_float_weights(so)
     return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
 
 
@@ -182,6 +184,7 @@ def export_model(
     self_contained: bool = False,
     bias_correction: str = "analytic",
     weight_rounding: str = "",
+    fp32_first: int = 0,
 ) -> Manifest:
     """Write ``out_dir`` (atomically): ``<bin>.onnx`` per bin, ``whitening.npz``, ``manifest.json``.
 
@@ -193,7 +196,8 @@ def export_model(
     and the manifest records each bin's mean cosine to fp32 on held-out calibration images;
     ``bias_correction`` (``analytic`` | ``empirical`` | ``""``) corrects their Conv biases for
     int8's mean shift (:mod:`.bias_correction`); ``weight_rounding`` ``gptq`` rounds their Conv
-    weights with error compensation first (:mod:`.weight_rounding`).
+    weights with error compensation first (:mod:`.weight_rounding`); the first ``fp32_first``
+    Conv layers stay in float.
     ``max_side`` / ``scales`` override the checkpoint's test recipe (its ``max_side`` and
     ``scales``: the deployed descriptor, by default the paper's 1024 px at 1, 1/sqrt2, 1/2).
     Nothing is written when the checkpoint or calibration folder is bad.
@@ -284,8 +288,11 @@ def export_model(
                 "format": "QDQ (static, per-channel weights)",
                 "bias_correction": bias_correction or None,
                 "weight_rounding": weight_rounding or "nearest",
+                "fp32_first": fp32_first,
             }
-            recipe = QuantRecipe(bias_correction=bias_correction, weight_rounding=weight_rounding)
+            recipe = QuantRecipe(
+                bias_correction=bias_correction, weight_rounding=weight_rounding, fp32_first=fp32_first
+            )
             done: dict[tuple[str, int], tuple[str, float]] = {}
             for b in names:
                 int8_name = f"{b}.int8.onnx"

@@ -54,6 +54,21 @@ def arena_mode() -> str:
     return mode
 
 
+#: onnxruntime graph transformers our int8 graphs must not get: ``WeightBiasQuantization`` (a
+#: basic-level one in recent onnxruntime) rounds the float weights of every Conv between a
+#: DequantizeLinear and a QuantizeLinear to one int8 scale per tensor, so a Conv that an int8
+#: recipe keeps in float ran coarser than its per-channel int8 twin. EfficientNet-Lite0 with its
+#: depthwise Convs kept in float, Gardens Point night at 160 px: cosine error to fp32 0.064 with
+#: it, 0.0075 without it, 0.0096 all int8 (tests/test_quantize.py)
+DISABLED_OPTIMIZERS = ("WeightBiasQuantization",)
+
+
+def keep_float_weights(so: ort.SessionOptions) -> ort.SessionOptions:
+    """Turn off :data:`DISABLED_OPTIMIZERS` in ``so`` (an onnxruntime without them ignores the names)."""
+    so.add_session_config_entry("optimization.disable_specified_optimizers", ";".join(DISABLED_OPTIMIZERS))
+    return so
+
+
 def session_options(threads: int | None = None) -> ort.SessionOptions:
     """CPU options: ``threads`` intra-op threads (default: all cores), sequential execution, and
     activation memory by :func:`arena_mode`: ``shared`` = the process's one arena
@@ -69,6 +84,7 @@ def session_options(threads: int | None = None) -> ort.SessionOptions:
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
+    keep_float_weights(so)
     if mode == "shared":
         shared_arena()
         so.enable_mem_pattern = False

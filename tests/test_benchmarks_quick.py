@@ -215,3 +215,22 @@ def test_int8_recovery_recall_counts_by_place_ids() -> None:
     assert list(top) == [1, 5, 2] and r == pytest.approx(2 / 3)
     r, _ = int8_recovery.recall1(d[[3, 5, 9]], d, q_places, d_places)  # 103 is within 2 of 101
     assert r == 1.0
+
+
+def test_report_renders_the_int8_float_layers_sweep(tmp_path: Path) -> None:
+    """benchmarks/int8_float_layers.py's JSON renders as one row per (count, bias correction)."""
+    import json
+    import shutil
+
+    src = ROOT / "benchmarks" / "results" / "int8_float_layers.json"
+    shutil.copy(src, tmp_path / src.name)
+    doc = json.loads(src.read_text())
+    md = render(tmp_path)
+    assert "## 7m. int8: how many first Convs to keep in float" in md
+    assert "| first Convs in float | bias correction | 1 - cosine to fp32 |" in md
+    for r in doc["results"]:
+        assert f"| {r['fp32_first']} | {r['bias_correction']} |" in md
+    # the measured sweep itself: more float layers, less error, at either bias correction
+    for bias in {r["bias_correction"] for r in doc["results"]}:
+        errs = [r["cosine_error"] for r in doc["results"] if r["bias_correction"] == bias]
+        assert errs == sorted(errs, reverse=True)

@@ -236,6 +236,7 @@ def test_int8_graphs_agree_with_fp32_on_held_out_images(int8_export) -> None:
     assert m.extra["int8"]["cosine_on"] == "held-out images"
     assert m.extra["int8"]["bias_correction"] == "analytic"  # the default
     assert m.extra["int8"]["weight_rounding"] == "nearest"  # the default
+    assert m.extra["int8"]["fp32_first"] == 0  # the default
     fresh = [_street_like(100 + i) for i in range(8)]  # seen neither by calibration nor the hold-out
     for b in BINS.names:
         br = m.branches[b]
@@ -267,6 +268,21 @@ def test_int8_weight_rounding_gptq_is_recorded_and_no_worse(int8_export, tmp_pat
         assert a.SerializeToString() != g.SerializeToString()  # some weights rounded otherwise
         # measured 0.9972 against 0.9940 (nearest rounding + analytic bias correction both)
         assert m.branches[b].int8_cosine > plain.branches[b].int8_cosine
+
+
+def test_int8_fp32_first_keeps_the_stem_in_float(int8_export, tmp_path) -> None:
+    """--int8-fp32-first 3: the manifest says so and the first 3 Convs keep float weights."""
+    out = tmp_path / "model"
+    args = [str(int8_export["ckpt"]), "-o", str(out), "--int8", "--calibration", str(int8_export["calib"])]
+    res = CliRunner().invoke(export_cli, [*args, "--int8-fp32-first", "3"])
+    assert res.exit_code == 0, res.output
+    m = load_manifest(out)
+    assert m.extra["int8"]["fp32_first"] == 3
+    for b in BINS.names:
+        g = onnx.load(str(out / m.branches[b].int8_file))
+        inits = {t.name for t in g.graph.initializer}
+        float_w = [n.input[1] in inits for n in g.graph.node if n.op_type == "Conv"]
+        assert float_w[:4] == [True, True, True, False] and not any(float_w[3:])
 
 
 def test_int8_precision_through_index_and_run(int8_export, tmp_path) -> None:

@@ -152,3 +152,48 @@ def test_bad_arena_mode_is_named(model, monkeypatch):
     monkeypatch.setenv("NIGHTLOC_ORT_ARENA", "huge")
     with pytest.raises(NightlocError, match="ARENA='huge': choose one of shared, session, none"):
         BranchSessions(model, load_manifest(model)).get("night")
+
+
+def test_float_conv_after_dequantize_runs_in_float(tmp_path):
+    """A Conv an int8 recipe keeps in float (float weights between a DequantizeLinear and a
+    QuantizeLinear) is not re-quantised by onnxruntime's WeightBiasQuantization: it computes
+    with its own weights."""
+    import onnx
+    import onnxruntime as ort
+    from onnx import TensorProto, helper, numpy_helper
+
+    rng = np.random.default_rng(0)
+    spread = np.geomspace(0.01, 10, 8)[:, None, None, None]  # per-channel weight scales
+    w = (rng.standard_normal((8, 4, 3, 3)) * spread).astype(np.float32)
+    b = rng.standard_normal(8).astype(np.float32)
+    nodes = [
+        helper.make_node("QuantizeLinear", ["x", "s", "zp"], ["xq"]),
+        helper.make_node("DequantizeLinear", ["xq", "s", "zp"], ["xd"]),
+        helper.make_node("Conv", ["xd", "w", "b"], ["c"], pads=[1, 1, 1, 1]),
+        helper.make_node("QuantizeLinear", ["c", "s_out", "zp"], ["cq"]),
+        helper.make_node("DequantizeLinear", ["cq", "s_out", "zp"], ["y"]),
+    ]
+    inits = [
+        numpy_helper.from_array(np.array(0.02, np.float32), "s"),
+        numpy_helper.from_array(np.array(0.5, np.float32), "s_out"),
+        numpy_helper.from_array(np.array(128, np.uint8), "zp"),
+        numpy_helper.from_array(w, "w"),
+        numpy_helper.from_array(b, "b"),
+    ]
+    g = helper.make_graph(
+        nodes,
+        "g",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 16, 16])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, None)],
+        inits,
+    )
+    path = tmp_path / "qdq-float-conv.onnx"
+    onnx.save(helper.make_model(g, opset_imports=[helper.make_opsetid("", 17)]), str(path))
+    x = rng.uniform(-2, 2, (1, 4, 16, 16)).astype(np.float32)
+    plain = ort.SessionOptions()
+    plain.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    want = ort.InferenceSession(str(path), plain, providers=["CPUExecutionProvider"]).run(["y"], {"x": x})[0]
+    got = open_session(path, 1).run(["y"], {"x": x})[0]
+    # both on the output's grid (step 0.5): re-quantised weights moved 45 % of the outputs
+    assert np.abs(got - want).max() <= 0.5 + 1e-6
+    assert np.mean(got != want) < 0.01
