@@ -3,7 +3,7 @@ whitening, per count, on real night images (Gardens Point).
 
 The night graph of ``--model`` at one side (``--side``, single scale) is quantised with the
 first k Convs in float for each k of ``--first`` (``QuantRecipe.fp32_first``), calibrated on
-night_right places 100..156 (every 4th, 16 images) and checked on places 170..199 (never
+night_right places 100..156 (every 4th, 15 images) and checked on places 170..199 (never
 calibrated on): mean ``1 - cosine`` of the int8 descriptor to fp32's after the model's
 whitening, and the share of the graph's multiply-adds the float layers hold. A screening of
 the recipe: R@1 and speed come from ``benchmarks/int8_recovery.py`` (recipes 14 and 15).
@@ -42,6 +42,7 @@ from benchmarks.common import (  # noqa: E402
 from benchmarks.int8_recovery import calibration, images, places  # noqa: E402
 from nightloc.export.onnx_graph import initializers, probe  # noqa: E402
 from nightloc.export.quantize import QuantRecipe, quantize_branch  # noqa: E402
+from nightloc.runtime.describe import load_whitening  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
 from nightloc.runtime.manifest import load_manifest  # noqa: E402
 from nightloc.runtime.preprocess import l2n, resize_max_side, to_input  # noqa: E402
@@ -98,7 +99,9 @@ def main(model_dir: Path, side: int, counts: str, bias_correction: str, n_cores:
     log(machine_line(info))
     m = load_manifest(model_dir)
     graph = model_dir / m.branches["night"].file
-    white = dict(np.load(model_dir / m.whitening["file"])) if m.whitening else None
+    white = None
+    if m.whitening:
+        white = load_whitening(model_dir / m.whitening["file"], m.pooled_dim, m.descriptor_dim)
     calib = calibration(images("night_right", places(100, 160, 4)), [side])
     test = [to_input(resize_max_side(read_image(p), side)) for p in images("night_right", places(170, 200))]
     ref = whitened(graph, test, white)

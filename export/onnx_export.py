@@ -26,7 +26,7 @@ from torch import nn
 from nightloc.runtime.errors import NightlocError
 from nightloc.runtime.io_utils import atomic_dir, sha256_file, write_json_atomic
 from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest
-from nightloc.runtime.session import keep_float_weights
+from nightloc.runtime.session import session_options
 from nightloc.train.checkpoint import checkpoint_parts, nightloc_version, read_checkpoint
 from nightloc.train.functional import l2n
 from nightloc.train.model import ConditionExpertNet
@@ -101,13 +101,9 @@ def export_graph(graph: nn.Module, path: str | os.PathLike, opset: int = DEFAULT
 
 
 def session(path: str | os.PathLike, threads: int = 2) -> ort.InferenceSession:
-    """A CPU onnxruntime session with ``threads`` intra-op threads."""
-    so = ort.SessionOptions()
-    so.intra_op_num_threads = threads
-    so.inter_op_num_threads = 1
-    so.log_severity_level = 3
-    keep_float_weights(so)
-    return ort.InferenceSession(str(path), so, providers=["CPUExecutionProvider"])
+    """A CPU onnxruntime session with ``threads`` intra-op threads, set up as the runtime's
+    (:func:`nightloc.runtime.session.session_options`), so export checks run what deploys."""
+    return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
 
 
 def cosine(a: np.ndarray, b: np.ndarray) -> np.ndarray:

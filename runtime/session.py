@@ -63,17 +63,12 @@ def arena_mode() -> str:
 DISABLED_OPTIMIZERS = ("WeightBiasQuantization",)
 
 
-def keep_float_weights(so: ort.SessionOptions) -> ort.SessionOptions:
-    """Turn off :data:`DISABLED_OPTIMIZERS` in ``so`` (an onnxruntime without them ignores the names)."""
-    so.add_session_config_entry("optimization.disable_specified_optimizers", ";".join(DISABLED_OPTIMIZERS))
-    return so
-
-
 def session_options(threads: int | None = None) -> ort.SessionOptions:
-    """CPU options: ``threads`` intra-op threads (default: all cores), sequential execution, and
-    activation memory by :func:`arena_mode`: ``shared`` = the process's one arena
-    (:func:`shared_arena`) without memory patterns (a pattern allocates one block per session and
-    input size, which fragments a shared arena); ``session`` = onnxruntime's default (an arena
+    """CPU options: ``threads`` intra-op threads (default: all cores), sequential execution, all
+    graph optimisations but :data:`DISABLED_OPTIMIZERS`, and activation memory by
+    :func:`arena_mode`: ``shared`` = the process's one arena (:func:`shared_arena`) without
+    memory patterns (a pattern allocates one block per session and input size, which fragments
+    a shared arena); ``session`` = onnxruntime's default (an arena
     per session, memory patterns); ``none`` = plain malloc. benchmarks/footprint.py measured
     ``shared`` at -28 % (ResNet-50) and -33 % (EfficientNet-Lite0) peak RSS of nightloc-run
     against ``session``, at equal p50 within 5 %."""
@@ -84,7 +79,8 @@ def session_options(threads: int | None = None) -> ort.SessionOptions:
     so.execution_mode = ort.ExecutionMode.ORT_SEQUENTIAL
     so.graph_optimization_level = ort.GraphOptimizationLevel.ORT_ENABLE_ALL
     so.log_severity_level = 3
-    keep_float_weights(so)
+    # an onnxruntime without these transformers ignores the names
+    so.add_session_config_entry("optimization.disable_specified_optimizers", ";".join(DISABLED_OPTIMIZERS))
     if mode == "shared":
         shared_arena()
         so.enable_mem_pattern = False
