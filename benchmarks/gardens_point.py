@@ -19,7 +19,8 @@ day<->night pairs (no SPED image is trained on) closes the table.
     .venv/bin/python benchmarks/gardens_point.py -o runs/gardens_point     # hours on 2 CPU cores
 
 Finished parts are kept in ``<out>`` and skipped when the command is run again; ``<out>/results.json``
-holds every number, the markdown tables are printed at the end (``--report`` prints them only).
+holds every number, the markdown tables are printed at the end (``--report`` prints them only;
+``--report --results benchmarks/results/gardens_point.json`` prints the stored tables of the README).
 """
 
 from __future__ import annotations
@@ -370,7 +371,9 @@ def markdown(results: dict) -> str:
     args = results["args"]
     dep = f"{args['deploy_side']}/fp32"
     lines = [
-        f"Deployed size {args['deploy_side']} px, scales 1, 0.7071, 0.5; R@1 / R@5 in % (mean ± std "
+        f"Trained at {args['train_side']} px (validation {args['val_side']} px, lr {args['lr']:g}, up to "
+        f"{args['epochs']} epochs); deployed size {args['deploy_side']} px, scales 1, 0.7071, 0.5; "
+        "R@1 / R@5 in % (mean ± std "
         f"over seeds {', '.join(map(str, args['seeds']))}), places 170..199, +-{TOLERANCE} frames; "
         "whitened = learned on the training places' pairs.",
         "",
@@ -497,6 +500,12 @@ def _setting(text: str) -> tuple[str, Any]:
 )
 @click.option("--report", is_flag=True, help="print the tables of an earlier run in --out")
 @click.option(
+    "--results",
+    "results_file",
+    type=click.Path(dir_okay=False),
+    help="with --report: a stored results JSON (default <out>/results.json), e.g. benchmarks/results/",
+)
+@click.option(
     "--cached-only",
     is_flag=True,
     help="tabulate only the models already evaluated in --out (train nothing new)",
@@ -504,8 +513,15 @@ def _setting(text: str) -> tuple[str, Any]:
 def main(**args: Any) -> None:
     """Off-the-shelf vs trained condition experts on Gardens Point night -> day (places 170..199)."""
     out = Path(args["out"])
+    results_file = args.pop("results_file")
     if args["report"]:
-        click.echo(markdown(json.loads((out / "results.json").read_text())))
+        stored = Path(results_file) if results_file else out / "results.json"
+        if not stored.is_file():
+            raise click.ClickException(f"{stored}: no results yet (run without --report first)")
+        try:
+            click.echo(markdown(json.loads(stored.read_text())))
+        except (json.JSONDecodeError, KeyError, TypeError) as e:
+            raise click.ClickException(f"{stored}: not a gardens_point results file ({e!r})") from None
         return
     t_start = time.time()
     args["seeds"] = [int(s) for s in str(args["seeds"]).split(",")]

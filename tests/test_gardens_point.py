@@ -1,0 +1,88 @@
+"""benchmarks/gardens_point.py: its recall, its seed aggregate, and the README's tables being
+exactly what ``--report`` prints from the stored results (no training here: that takes hours)."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT))
+
+from benchmarks.gardens_point import aggregate, markdown, recalls  # noqa: E402
+
+STORED = ROOT / "benchmarks" / "results"
+
+
+def test_recalls_counts_places_within_the_tolerance() -> None:
+    d = np.eye(6, dtype=np.float32)
+    dp = np.array([10, 11, 12, 13, 14, 15])
+    # query 0 looks like place 12 (its own place is 10: within +-2), query 1 like place 15
+    # (own 11: 4 frames off), query 2 like place 12 exactly
+    q = d[[2, 5, 2]]
+    qp = np.array([10, 11, 12])
+    r0 = recalls(q, d, qp, dp, 0)
+    r2 = recalls(q, d, qp, dp, 2)
+    assert r0["R@1"] == pytest.approx(1 / 3)
+    assert r2["R@1"] == pytest.approx(2 / 3)
+    assert r2["R@5"] == 1.0  # place 11's true neighbours 10..13 are all in query 1's top 5
+
+
+def test_aggregate_is_mean_and_sample_std_over_seeds() -> None:
+    runs = [
+        {"sides": {"1024/fp32": {"t/white": {"R@1": a, "R@5": 1.0}, "seconds": 3.0}}} for a in (0.6, 0.7, 0.8)
+    ]
+    agg = aggregate(runs)["1024/fp32"]
+    assert agg["t/white/R@1"] == pytest.approx((70.0, 10.0))
+    assert agg["t/white/R@5"] == pytest.approx((100.0, 0.0))
+    assert "seconds/R@1" not in agg
+    assert aggregate(runs[:1])["1024/fp32"]["t/white/R@1"] == pytest.approx((60.0, None))
+
+
+@pytest.mark.parametrize("name", ["gardens_point", "gardens_point_train512"])
+def test_stored_tables_are_what_report_prints(name: str) -> None:
+    proc = subprocess.run(
+        [
+            sys.executable,
+            str(ROOT / "benchmarks" / "gardens_point.py"),
+            "--report",
+            "--results",
+            str(STORED / f"{name}.json"),
+        ],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert proc.stdout.strip() == (STORED / f"{name}.md").read_text().strip()
+    doc = json.loads((STORED / f"{name}.json").read_text())
+    assert f"Trained at {doc['args']['train_side']} px" in proc.stdout
+
+
+def test_readme_tables_come_from_the_stored_results() -> None:
+    readme = (ROOT / "README.md").read_text()
+    for name in ("gardens_point", "gardens_point_train512"):
+        md = markdown(json.loads((STORED / f"{name}.json").read_text()))
+        rows = [line for line in md.splitlines() if line.startswith("| ") and "---" not in line]
+        missing = [line for line in rows if line not in readme]
+        assert rows and not missing, f"{name}: README lacks {missing[:3]}"
+
+
+def test_report_without_results_is_one_line_error(tmp_path: Path) -> None:
+    proc = subprocess.run(
+        [sys.executable, str(ROOT / "benchmarks" / "gardens_point.py"), "-o", str(tmp_path), "--report"],
+        cwd=ROOT,
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
+    assert proc.returncode != 0
+    assert proc.stderr.strip().splitlines() == [
+        f"Error: {tmp_path / 'results.json'}: no results yet (run without --report first)"
+    ]
