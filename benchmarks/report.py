@@ -44,6 +44,8 @@ TITLES = {
     "int8_recovery_first6a_ns1": "7n. int8, first 6 Convs in float + analytic bias corr. (GP N_S=1 seed 0)",
     "int8_recovery_first6a_ns0": "7o. int8, first 6 Convs in float + analytic bias corr. (GP N_S=0 seed 0)",
     "int8_recovery_first6a_ns2": "7p. int8, first 6 Convs in float + analytic bias corr. (GP N_S=2 seed 2)",
+    "int8_recovery_first6_ns0s1": "7q. int8 with the first 6 Convs in float (GP N_S=0 seed 1, a fresh model)",
+    "int8_recovery_first6_ns2s0": "7r. int8 with the first 6 Convs in float (GP N_S=2 seed 0, a fresh model)",
     "condition_auto": "8. `--condition auto`: condition classifiers",
 }
 ORDER = list(TITLES)

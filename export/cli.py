@@ -48,7 +48,8 @@ from nightloc.runtime.cli_common import friendly_errors, scales_option
     default=0,
     show_default=True,
     help="keep the first N Conv layers in float (the stem and first blocks: the most sensitive "
-    "to int8 on night images; each costs speed at its resolution)",
+    "to int8 on night images). EfficientNet-Lite0: 6 with --int8-bias-correction empirical was "
+    "level with fp32 R@1 over five trained models, at plain int8's speed (README)",
 )
 @click.option(
     "--max-side",
