@@ -45,8 +45,9 @@ from nightloc.export.quantize import QuantRecipe, quantize_branch  # noqa: E402
 from nightloc.runtime.describe import load_whitening  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
 from nightloc.runtime.manifest import load_manifest  # noqa: E402
-from nightloc.runtime.preprocess import l2n, resize_max_side, to_input  # noqa: E402
+from nightloc.runtime.preprocess import resize_max_side, to_input  # noqa: E402
 from nightloc.runtime.session import open_session  # noqa: E402
+from nightloc.train.whitening import apply_whitening  # noqa: E402
 
 
 def whitened(graph: Path, inputs: list[np.ndarray], white: dict | None) -> np.ndarray:
@@ -54,7 +55,7 @@ def whitened(graph: Path, inputs: list[np.ndarray], white: dict | None) -> np.nd
     sess = open_session(graph, cores())
     out = "pooled" if white is not None else "descriptor"
     x = np.asarray([sess.run([out], {"image": i})[0][0] for i in inputs], np.float32)
-    return l2n((x - white["mean"]) @ white["proj"].T) if white is not None else x
+    return apply_whitening(x, white) if white is not None else x
 
 
 def conv_macs(graph: Path, x: np.ndarray) -> np.ndarray:
