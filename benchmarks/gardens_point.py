@@ -14,13 +14,17 @@ each seed; ablations of N_S=1 without synthetic night and with frozen BatchNorm 
 model is described at each ``--test-sides`` (multi-scale 1, 1/sqrt2, 1/2 of it), its whitening
 learned at that side on the training places' positive pairs by the trainer's own procedure
 (``Trainer.fit_whitening``: balanced pairs, the configured shrinkage). A transfer test on SPED's
-day<->night pairs (no SPED image is trained on) closes the table.
+day<->night pairs (no SPED image is trained on) closes the table. Each run that left
+epoch 0 is also tested with whitening learned on the validation places, which no tuple is made
+of (``heldout_whitening``).
 
     .venv/bin/python benchmarks/gardens_point.py -o runs/gardens_point     # hours on 2 CPU cores
 
 Finished parts are kept in ``<out>`` and skipped when the command is run again; ``<out>/results.json``
 holds every number, the markdown tables are printed at the end (``--report`` prints them only;
-``--report --results benchmarks/results/gardens_point.json`` prints the stored tables of the README).
+``--report --results benchmarks/results/gardens_point.json`` prints the stored tables of the README;
+``--from-results benchmarks/results/gardens_point.json --variants V --seeds S`` trains only V x S
+and takes every other run from the stored file).
 """
 
 from __future__ import annotations
@@ -109,6 +113,20 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "N_S=2": {"ns": 2},
     "N_S=1 (no synthetic night)": {"ns": 1, "augment.synthetic_night": "off"},
     "N_S=1 (BN affine frozen)": {"ns": 1, "optim.train_bn_affine": False},
+    # the trainer's whitening hold-out, forced on: the last 20 % of the training places (145..155)
+    # make no tuples and give the whitening pairs (validation and export)
+    "N_S=1 (whitening on held-out places)": {
+        "ns": 1,
+        "whitening.holdout": 0.2,
+        "whitening.holdout_min_pairs": 1,
+    },
+    "N_S=0 (whitening on held-out places)": {
+        "ns": 0,
+        "whitening.holdout": 0.2,
+        "whitening.holdout_min_pairs": 1,
+    },
+    # early stopping with more patience: 4 of the 9 main runs stopped at epoch 3 on epoch 0
+    "N_S=1 (patience 6)": {"ns": 1, "optim.patience": 6},
 }
 
 
@@ -151,18 +169,29 @@ class Protocol:
         cfg = train_config(args, 0, 0, Path("unused"))
         split = split_dataset(self.train, cfg.data.val_fraction, cfg.data.val_split, 0, cfg.tuples.neg_min_m)
         miner = TupleMiner(split.train_db, split.train_queries, cfg.tuples, TOLERANCE)
+        self.val_miner = TupleMiner(split.val_db, split.val_queries, cfg.tuples, TOLERANCE)
         self.shrinkage = cfg.whitening.shrinkage
         self.pair_records = miner.records
         self.pairs_by_seed: dict[int, list[tuple[int, int]]] = {}
         self._miner, self._n_pairs, self._skip = miner, cfg.whitening.n_pairs, [SYNTHETIC_NIGHT]
         self.sped = self._sped()
 
-    def pairs(self, seed: int) -> list[tuple[int, int]]:
-        """The positive pairs the trainer learns its whitening on for this seed."""
+    def pairs(self, seed: int, n: int | None = None) -> list[tuple[int, int]]:
+        """The positive pairs the trainer learns its whitening on for this seed (``n``: at most
+        that many, drawn the same balanced way)."""
+        if n is not None:
+            rng = np.random.default_rng([seed, 104729])
+            return self._miner.pairs(rng, n, exclude_conditions=self._skip)
         if seed not in self.pairs_by_seed:
             rng = np.random.default_rng([seed, 104729])
             self.pairs_by_seed[seed] = self._miner.pairs(rng, self._n_pairs, exclude_conditions=self._skip)
         return self.pairs_by_seed[seed]
+
+    def val_pairs(self) -> list[tuple[int, int]]:
+        """Positive pairs of the validation places (156..169: early stopping looks at them, no
+        tuple is made of them), for a whitening learned on places the network was not fitted to."""
+        rng = np.random.default_rng([0, 104729])
+        return self.val_miner.pairs(rng, self._n_pairs, exclude_conditions=self._skip)
 
     def _sped(self) -> dict[str, Any] | None:
         """SPED day<->night pairs with the condition of each side (query or ref) from the visual labels."""
@@ -238,6 +267,51 @@ def evaluate(proto: Protocol, model_dir: Path, seed: int, int8: bool, sides: lis
     return res
 
 
+def _pair_whitening(model_dir: Path, records: list[ImageRecord], pairs, side: int, shrinkage, threads: int):
+    """Whitening learned at ``side`` on ``pairs`` (indices into ``records``) of a model's descriptors."""
+    from nightloc.train.whitening import learn_whitening
+
+    imgs = sorted({i for p in pairs for i in p})
+    pos = {i: k for k, i in enumerate(imgs)}
+    X = describe(model_dir, [records[i] for i in imgs], side, "fp32", threads)
+    qi = np.array([pos[a] for a, _ in pairs])
+    pi = np.array([pos[b] for _, b in pairs])
+    return learn_whitening(X, qi, pi, None, shrinkage)
+
+
+def heldout_whitening(proto: Protocol, model_dir: Path, seed: int) -> dict[str, Any]:
+    """Test R@1/5 at the deployed side (fp32) with whitening learned on the validation places'
+    pairs (no tuple was made of them) beside whitening learned, the same way, on the training
+    places' pairs: does a whitening fitted on the places the network was trained on stop
+    matching unseen places?"""
+    from nightloc.train.whitening import apply_whitening
+
+    side, th = proto.args["deploy_side"], proto.args["threads"]
+    vp = proto.val_pairs()
+    few = proto.pairs(seed, len(vp))
+    whites = {
+        "training places": _pair_whitening(
+            model_dir, proto.pair_records, proto.pairs(seed), side, proto.shrinkage, th
+        ),
+        "training places, as many pairs": _pair_whitening(
+            model_dir, proto.pair_records, few, side, proto.shrinkage, th
+        ),
+        "validation places": _pair_whitening(
+            model_dir, proto.val_miner.records, vp, side, proto.shrinkage, th
+        ),
+    }
+    places = {c: np.array([r.place for r in recs]) for c, recs in proto.test.items()}
+    desc = {c: describe(model_dir, recs, side, "fp32", th) for c, recs in proto.test.items()}
+    n_pairs = {"training places": len(proto.pairs(seed)), "as many": len(few), "validation places": len(vp)}
+    out: dict[str, Any] = {"side": side, "pairs": n_pairs}
+    for tag, w in whites.items():
+        out[f"{tag}/shrinkage"] = float(w["shrinkage"])
+        for task, (qc, dc) in TASKS.items():
+            q, d = apply_whitening(desc[qc], w), apply_whitening(desc[dc], w)
+            out[f"{task}/{tag}"] = recalls(q, d, places[qc], places[dc], TOLERANCE)
+    return out
+
+
 def _brief(row: dict[str, Any]) -> str:
     keys = [k for k in row if k.endswith("/white") or k.endswith("/raw")]
     return ", ".join(f"{k} {100 * row[k]['R@1']:.0f}" for k in keys)
@@ -262,7 +336,9 @@ def robotcar_demo(model_dir: Path, side: int) -> dict[str, Any] | None:
     ]
     X = describe(model_dir, recs, side)
     if own is not None:
-        X = l2n((X - own["mean"]) @ own["proj"].T)
+        from nightloc.train.whitening import apply_whitening
+
+        X = apply_whitening(X, own)
     db, q = X[: len(d.db)], X[len(d.db) :]
     names = [p.name for p in d.db]
     ranks = {}
@@ -320,6 +396,14 @@ def run_model(proto: Protocol, name: str, work: Path, seed: int, int8: bool, tra
         if "robotcar_demo" not in info:  # added after the first runs: computed from the export
             info["robotcar_demo"] = robotcar_demo(work / "onnx", proto.args["deploy_side"])
             write_json_atomic(cache, info)
+        # added later: needs the export (off-the-shelf: remade); a run that kept epoch 0 is the
+        # untrained network, which the off-the-shelf row stands for
+        if "heldout_whitening" not in info and info.get("kept_epoch") != 0:
+            if train is None and not (work / "onnx" / "manifest.json").is_file():
+                export(offtheshelf(work, proto.args["deploy_side"]), work / "onnx", False, work)
+            if (work / "onnx" / "manifest.json").is_file():
+                info["heldout_whitening"] = heldout_whitening(proto, work / "onnx", seed)
+                write_json_atomic(cache, info)
         return info
     t0 = time.time()
     info: dict[str, Any] = {"name": name, "seed": seed}
@@ -341,6 +425,8 @@ def run_model(proto: Protocol, name: str, work: Path, seed: int, int8: bool, tra
     info.update(evaluate(proto, model_dir, seed, int8, sides))
     info["int8_cosine"] = {b: br.int8_cosine for b, br in load_manifest(model_dir).branches.items()}
     info["robotcar_demo"] = robotcar_demo(model_dir, proto.args["deploy_side"])
+    if info.get("kept_epoch") != 0:
+        info["heldout_whitening"] = heldout_whitening(proto, model_dir, seed)
     write_json_atomic(cache, info)
     return info
 
@@ -413,7 +499,12 @@ def markdown(results: dict) -> str:
                 c += f" ({_cell(agg, f'{s}/fp32', 'night->day_left/raw/R@1')})"
             cells.append(c)
         lines.append(f"| {name} | " + " | ".join(cells) + " |")
-    lines += ["", f"Whitening shrinkage at {args['deploy_side']} px, night->day_left R@1:", ""]
+    lines += [
+        "",
+        f"Whitening shrinkage at {args['deploy_side']} px, night->day_left R@1 (auto: each model's own "
+        "exported whitening; 0 and 0.1: refit on the training places' pairs):",
+        "",
+    ]
     lines += ["| model | auto (Ledoit-Wolf) | 0 (exact Lw) | 0.1 | none |", "|---|---|---|---|---|"]
     for name, agg in results["aggregate"].items():
         cells = [
@@ -444,6 +535,7 @@ def markdown(results: dict) -> str:
                 f"| {name} | {r['seed']} | {hist[-1]['epoch']} | {kept} | {v0:.1f} | {vk:.1f} "
                 f"| {100 * test:.1f} |"
             )
+    lines += heldout_markdown(results)
     lines.append("")
     spent = sum(
         r.get("train_seconds", 0.0) + sum(v.get("seconds", 0.0) for v in r["sides"].values())
@@ -456,6 +548,64 @@ def markdown(results: dict) -> str:
         f"({results['machine'].get('logical_cpus', '?')} logical CPUs, 1 thread per run)."
     )
     return "\n".join(lines)
+
+
+def run_dir(out: Path, name: str, seed: int) -> Path:
+    """Where one run of a variant and seed lives (``off-the-shelf`` has no seed folder)."""
+    if name == "off-the-shelf":
+        return out / "offtheshelf"
+    return out / re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_") / f"seed{seed}"
+
+
+def seed_cache(stored: Path, out: Path, rerun: set[tuple[str, int]] = frozenset()) -> int:
+    """Write each run of a stored results JSON as its ``eval.json`` in ``out`` where none is there
+    yet, except the (variant, seed) runs in ``rerun``; returns how many were written."""
+    try:
+        runs = json.loads(stored.read_text())["runs"]
+        items = [(n, r) for n, rs in runs.items() for r in rs if (n, int(r["seed"])) not in rerun]
+        written = 0
+        for name, r in items:
+            cache = run_dir(out, name, int(r["seed"])) / "eval.json"
+            if not cache.is_file():
+                cache.parent.mkdir(parents=True, exist_ok=True)
+                write_json_atomic(cache, r)
+                written += 1
+    except (json.JSONDecodeError, AttributeError, KeyError, TypeError, ValueError) as e:
+        raise click.ClickException(f"{stored}: not a gardens_point results file ({e!r})") from None
+    click.echo(f"{stored}: {written} of {len(items)} runs taken as evaluated", err=True)
+    return written
+
+
+def heldout_markdown(results: dict) -> list[str]:
+    """Per run with ``heldout_whitening``: test R@1 with whitening learned on the training places
+    (all pairs, and as many pairs as the validation places give) and on the validation places."""
+    rows = [(n, r) for n, rs in results["runs"].items() for r in rs if "heldout_whitening" in r]
+    if not rows:
+        return []
+    h0 = rows[0][1]["heldout_whitening"]
+    tags = ["training places", "training places, as many pairs", "validation places"]
+    head = [
+        f"{t} ({h0['pairs'][k]} pairs)"
+        for t, k in zip(tags, ["training places", "as many", tags[2]], strict=True)
+    ]
+    lines = [
+        "",
+        f"Whitening learned on places the network was not trained on (validation places 156..169) "
+        f"against the training places, at {h0['side']} px, test R@1 night->day_left / night->day_right:",
+        "",
+        "| model | seed | " + " | ".join(head) + " |",
+        "|---|---|" + "---|" * len(tags),
+    ]
+    for name, r in rows:
+        h = r["heldout_whitening"]
+        cells = [
+            " / ".join(
+                f"{100 * h[f'{task}/{t}']['R@1']:.1f}" for task in ("night->day_left", "night->day_right")
+            )
+            for t in tags
+        ]
+        lines.append(f"| {name} | {r['seed']} | " + " | ".join(cells) + " |")
+    return lines
 
 
 def _setting(text: str) -> tuple[str, Any]:
@@ -506,6 +656,13 @@ def _setting(text: str) -> tuple[str, Any]:
     help="with --report: a stored results JSON (default <out>/results.json), e.g. benchmarks/results/",
 )
 @click.option(
+    "--from-results",
+    "from_results",
+    type=click.Path(dir_okay=False, exists=True),
+    help="take the runs of a stored results JSON, but those of --variants x --seeds, as already "
+    "evaluated (written as their eval.json in --out when missing): only the runs asked for train",
+)
+@click.option(
     "--cached-only",
     is_flag=True,
     help="tabulate only the models already evaluated in --out (train nothing new)",
@@ -534,13 +691,18 @@ def main(**args: Any) -> None:
         raise click.BadParameter(f"unknown variant(s) {unknown}; known: {list(VARIANTS)}")
     args["set"] = dict(_setting(s) for s in args.pop("settings"))
     args["out"] = out
+    from_results = args.pop("from_results")
+    if from_results:
+        seed_cache(Path(from_results), out, {(n, s) for n in names for s in args["seeds"]})
     proto = Protocol(args)
     runs: dict[str, list[dict]] = {
-        "off-the-shelf": [run_model(proto, "off-the-shelf", out / "offtheshelf", 0, args["int8"], None)]
+        "off-the-shelf": [
+            run_model(proto, "off-the-shelf", run_dir(out, "off-the-shelf", 0), 0, args["int8"], None)
+        ]
     }
     for name in names:
         for seed in args["seeds"]:
-            work = out / re.sub(r"[^A-Za-z0-9]+", "_", name).strip("_") / f"seed{seed}"
+            work = run_dir(out, name, seed)
             if args["cached_only"] and not (work / "eval.json").is_file():
                 click.echo(f"{name}, seed {seed}: not run (--cached-only)", err=True)
                 continue

@@ -86,3 +86,50 @@ def test_report_without_results_is_one_line_error(tmp_path: Path) -> None:
     assert proc.stderr.strip().splitlines() == [
         f"Error: {tmp_path / 'results.json'}: no results yet (run without --report first)"
     ]
+
+
+def test_from_results_takes_stored_runs_but_the_ones_asked_for(tmp_path: Path) -> None:
+    import click
+
+    from benchmarks.gardens_point import run_dir, seed_cache
+
+    stored = STORED / "gardens_point.json"
+    runs = json.loads(stored.read_text())["runs"]
+    total = sum(len(rs) for rs in runs.values())
+    assert seed_cache(stored, tmp_path, {("N_S=1", 0)}) == total - 1
+    assert not (run_dir(tmp_path, "N_S=1", 0) / "eval.json").exists()
+    for name, rs in runs.items():
+        for r in rs:
+            if (name, r["seed"]) != ("N_S=1", 0):
+                assert json.loads((run_dir(tmp_path, name, r["seed"]) / "eval.json").read_text()) == r
+    assert (tmp_path / "offtheshelf" / "eval.json").is_file()
+    assert (tmp_path / "N_S_1_BN_affine_frozen" / "seed0" / "eval.json").is_file()
+    assert seed_cache(stored, tmp_path) == 1  # only the one left out before; nothing is overwritten
+    bad = tmp_path / "bad.json"
+    bad.write_text('{"runs": [1, 2]}')
+    with pytest.raises(click.ClickException, match="not a gardens_point results file"):
+        seed_cache(bad, tmp_path / "other")
+
+
+def test_heldout_whitening_table_lists_each_run_that_has_it() -> None:
+    from benchmarks.gardens_point import heldout_markdown
+
+    def run(seed: int, left: float) -> dict:
+        h = {"side": 1024, "pairs": {"training places": 1149, "as many": 267, "validation places": 267}}
+        for t in ("training places", "training places, as many pairs", "validation places"):
+            h[f"night->day_left/{t}"] = {"R@1": left, "R@5": 1.0}
+            h[f"night->day_right/{t}"] = {"R@1": 0.5, "R@5": 1.0}
+        return {"seed": seed, "sides": {}, "heldout_whitening": h}
+
+    results = {"runs": {"off-the-shelf": [run(0, 0.6)], "N_S=1": [run(1, 0.7), {"seed": 2, "sides": {}}]}}
+    lines = heldout_markdown(results)
+    rows = [line for line in lines if line.startswith("| ") and "---" not in line]
+    assert rows[0] == (
+        "| model | seed | training places (1149 pairs) | training places, as many pairs (267 pairs) "
+        "| validation places (267 pairs) |"
+    )
+    assert rows[1:] == [
+        "| off-the-shelf | 0 | 60.0 / 50.0 | 60.0 / 50.0 | 60.0 / 50.0 |",
+        "| N_S=1 | 1 | 70.0 / 50.0 | 70.0 / 50.0 | 70.0 / 50.0 |",
+    ]
+    assert heldout_markdown({"runs": {"N_S=1": [{"seed": 2, "sides": {}}]}}) == []
