@@ -47,6 +47,22 @@ HOLD_OUT_EVERY = 5
 QUANTIZED_OPS = ("Conv", "Clip", "Relu")
 
 
+def cpu_needs_reduced_range(flags: set[str] | None = None) -> bool:
+    """True on x86 CPUs without VNNI (AVX2 or AVX-512 but no avx512_vnni, avx_vnni or amx_int8):
+    there onnxruntime's u8s8 int8 kernels add pairs of products in 16 bits with saturation, and
+    full 8-bit weights lose accuracy (plain int8 cosine error 0.115 instead of 0.027 with 7-bit
+    weights on EfficientNet-Lite0, 160 px, Gardens Point night). ``flags``: /proc/cpuinfo's."""
+    if flags is None:
+        flags = set()
+        with contextlib.suppress(OSError):
+            for line in Path("/proc/cpuinfo").read_text().splitlines():
+                if line.startswith("flags"):
+                    flags = set(line.split(":", 1)[1].split())
+                    break
+    x86 = bool(flags & {"avx2", "avx512f"})
+    return x86 and not flags & {"avx512_vnni", "avx_vnni", "amx_int8"}
+
+
 @dataclass(frozen=True)
 class QuantRecipe:
     """How a graph is quantised: the activation range estimator and the Conv layers kept in fp32."""
@@ -69,6 +85,9 @@ class QuantRecipe:
     #: ``""`` (nearest) | ``gptq``: Conv weights rounded with error compensation on the
     #: calibration inputs' second moments (:mod:`nightloc.export.weight_rounding`)
     weight_rounding: str = ""
+    #: Conv weights in 7 bits (onnxruntime's ``reduce_range``), against the saturation of int8
+    #: kernels on x86 CPUs without VNNI; default: on exactly when the exporting CPU is one
+    reduce_range: bool = field(default_factory=cpu_needs_reduced_range)
 
     def name(self) -> str:
         parts = [self.method + (f"{self.percentile:g}" if self.method == "percentile" else "")]
@@ -77,6 +96,7 @@ class QuantRecipe:
         parts += ["fp32-depthwise"] if self.fp32_depthwise else []
         parts += [f"round-{self.weight_rounding}"] if self.weight_rounding else []
         parts += [f"bias-{self.bias_correction}"] if self.bias_correction else []
+        parts += ["7bit-weights"] if self.reduce_range else []
         return "+".join(parts)
 
     def excluded(self, graph_path: str | os.PathLike) -> list[str]:
@@ -304,6 +324,7 @@ def quantize_branch(
                 activation_type=QuantType.QUInt8,
                 weight_type=QuantType.QInt8,
                 per_channel=True,
+                reduce_range=recipe.reduce_range,
                 op_types_to_quantize=list(QUANTIZED_OPS),
                 nodes_to_exclude=recipe.excluded(pre),
                 calibrate_method=_METHODS[recipe.method],

@@ -64,3 +64,36 @@ def test_depthwise_convs_in_float_are_no_worse_than_int8(float_layer_errors) -> 
     # measured 0.0075 against 0.0096; while onnxruntime re-quantised the float Convs fed by a
     # DequantizeLinear to one scale per tensor (runtime.session.DISABLED_OPTIMIZERS) it was 0.064
     assert float_layer_errors["depthwise"] < float_layer_errors["plain"]
+
+
+@pytest.mark.parametrize(
+    "flags, reduced",
+    [
+        ({"avx2", "fma", "avx512f", "avx512bw"}, True),  # AVX-512 without VNNI: u8s8 saturates
+        ({"avx2", "fma"}, True),
+        ({"avx2", "avx512f", "avx512_vnni"}, False),
+        ({"avx2", "avx_vnni"}, False),
+        ({"fp", "asimd", "asimddp"}, False),  # ARM: no x86 kernels
+    ],
+)
+def test_reduced_range_exactly_on_x86_without_vnni(flags: set[str], reduced: bool) -> None:
+    from nightloc.export.quantize import cpu_needs_reduced_range
+
+    assert cpu_needs_reduced_range(flags) is reduced
+
+
+@pytest.mark.parametrize("reduce_range, bound", [(True, 64), (False, 128)])
+def test_reduce_range_quantises_conv_weights_to_7_bits(offtheshelf_graph, tmp_path, reduce_range, bound):
+    from onnx import numpy_helper
+
+    calib = Calibration()
+    calib.calibrate = gp_night(range(100, 103), 96)
+    calib.held_out = calib.calibrate[:1]
+    out = tmp_path / "int8.onnx"
+    quantize_branch(offtheshelf_graph, out, calib, QuantRecipe(reduce_range=reduce_range))
+    inits = initializers(onnx.load(str(out)))
+    w8 = [numpy_helper.to_array(t) for t in inits.values() if t.data_type == onnx.TensorProto.INT8]
+    assert w8
+    top = max(int(abs(w.astype(int)).max()) for w in w8)
+    assert top <= bound and (reduce_range or top > 64)
+    assert ("7bit-weights" in QuantRecipe(reduce_range=reduce_range).name()) is reduce_range
