@@ -109,16 +109,10 @@ def _cpu_model() -> str:
 
 
 def _cpu_flags() -> list[str]:
-    try:
-        for line in Path("/proc/cpuinfo").read_text().splitlines():
-            if line.startswith("flags"):
-                have = set(line.split(":", 1)[1].split())
-                return [
-                    f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f in have
-                ]
-    except OSError:
-        pass
-    return []
+    from nightloc.runtime.session import cpu_flags
+
+    have = cpu_flags()
+    return [f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f in have]
 
 
 def _meminfo() -> dict[str, int]:

@@ -224,11 +224,7 @@ def evaluate(proto: Protocol, model_dir: Path, seed: int, int8: bool, sides: lis
     from nightloc.train.whitening import apply_whitening, learn_whitening
 
     args = proto.args
-    pairs = proto.pairs(seed)
-    imgs = sorted({i for p in pairs for i in p})
-    pos = {i: k for k, i in enumerate(imgs)}
-    qi = np.array([pos[a] for a, _ in pairs])
-    pi = np.array([pos[b] for _, b in pairs])
+    imgs, qi, pi = pair_rows(proto.pairs(seed))
     manifest = load_manifest(model_dir)
     own = None
     if manifest.whitening:
@@ -267,16 +263,12 @@ def evaluate(proto: Protocol, model_dir: Path, seed: int, int8: bool, sides: lis
     return res
 
 
-def _pair_whitening(model_dir: Path, records: list[ImageRecord], pairs, side: int, shrinkage, threads: int):
-    """Whitening learned at ``side`` on ``pairs`` (indices into ``records``) of a model's descriptors."""
-    from nightloc.train.whitening import learn_whitening
-
-    imgs = sorted({i for p in pairs for i in p})
-    pos = {i: k for k, i in enumerate(imgs)}
-    X = describe(model_dir, [records[i] for i in imgs], side, "fp32", threads)
-    qi = np.array([pos[a] for a, _ in pairs])
-    pi = np.array([pos[b] for _, b in pairs])
-    return learn_whitening(X, qi, pi, None, shrinkage)
+def pair_rows(pairs: list[tuple[int, int]], images: list[int] | None = None):
+    """``(images, anchor rows, positive rows)``: the sorted images of ``pairs`` (or ``images``,
+    a superset) and each pair's two rows in that list."""
+    imgs = images if images is not None else sorted({i for p in pairs for i in p})
+    row = {i: k for k, i in enumerate(imgs)}
+    return imgs, np.array([row[a] for a, _ in pairs]), np.array([row[b] for _, b in pairs])
 
 
 def heldout_whitening(proto: Protocol, model_dir: Path, seed: int) -> dict[str, Any]:
@@ -284,25 +276,25 @@ def heldout_whitening(proto: Protocol, model_dir: Path, seed: int) -> dict[str, 
     pairs (no tuple was made of them) beside whitening learned, the same way, on the training
     places' pairs: does a whitening fitted on the places the network was trained on stop
     matching unseen places?"""
-    from nightloc.train.whitening import apply_whitening
+    from nightloc.train.whitening import apply_whitening, learn_whitening
 
     side, th = proto.args["deploy_side"], proto.args["threads"]
-    vp = proto.val_pairs()
+    full, vp = proto.pairs(seed), proto.val_pairs()
     few = proto.pairs(seed, len(vp))
+    train_imgs = sorted({i for p in [*full, *few] for i in p})  # each training image described once
+    T = describe(model_dir, [proto.pair_records[i] for i in train_imgs], side, "fp32", th)
+    vimgs, vq, vpos = pair_rows(vp)
+    V = describe(model_dir, [proto.val_miner.records[i] for i in vimgs], side, "fp32", th)
     whites = {
-        "training places": _pair_whitening(
-            model_dir, proto.pair_records, proto.pairs(seed), side, proto.shrinkage, th
+        "training places": learn_whitening(T, *pair_rows(full, train_imgs)[1:], None, proto.shrinkage),
+        "training places, as many pairs": learn_whitening(
+            T, *pair_rows(few, train_imgs)[1:], None, proto.shrinkage
         ),
-        "training places, as many pairs": _pair_whitening(
-            model_dir, proto.pair_records, few, side, proto.shrinkage, th
-        ),
-        "validation places": _pair_whitening(
-            model_dir, proto.val_miner.records, vp, side, proto.shrinkage, th
-        ),
+        "validation places": learn_whitening(V, vq, vpos, None, proto.shrinkage),
     }
     places = {c: np.array([r.place for r in recs]) for c, recs in proto.test.items()}
     desc = {c: describe(model_dir, recs, side, "fp32", th) for c, recs in proto.test.items()}
-    n_pairs = {"training places": len(proto.pairs(seed)), "as many": len(few), "validation places": len(vp)}
+    n_pairs = {"training places": len(full), "as many": len(few), "validation places": len(vp)}
     out: dict[str, Any] = {"side": side, "pairs": n_pairs}
     for tag, w in whites.items():
         out[f"{tag}/shrinkage"] = float(w["shrinkage"])

@@ -31,6 +31,7 @@ from nightloc.runtime.conditions import BinTable
 from nightloc.runtime.errors import ImageError, NightlocError
 from nightloc.runtime.images import IMAGE_SUFFIXES, list_images, read_image
 from nightloc.runtime.preprocess import resize_max_side, scale_sides, to_input
+from nightloc.runtime.session import cpu_flags
 
 from .bias_correction import METHODS as BIAS_METHODS
 from .bias_correction import correct_bias_model
@@ -51,14 +52,9 @@ def cpu_needs_reduced_range(flags: set[str] | None = None) -> bool:
     """True on x86 CPUs without VNNI (AVX2 or AVX-512 but no avx512_vnni, avx_vnni or amx_int8):
     there onnxruntime's u8s8 int8 kernels add pairs of products in 16 bits with saturation, and
     full 8-bit weights lose accuracy (plain int8 cosine error 0.115 instead of 0.027 with 7-bit
-    weights on EfficientNet-Lite0, 160 px, Gardens Point night). ``flags``: /proc/cpuinfo's."""
+    weights on EfficientNet-Lite0, 160 px, Gardens Point night). ``flags``: default this CPU's."""
     if flags is None:
-        flags = set()
-        with contextlib.suppress(OSError):
-            for line in Path("/proc/cpuinfo").read_text().splitlines():
-                if line.startswith("flags"):
-                    flags = set(line.split(":", 1)[1].split())
-                    break
+        flags = cpu_flags()
     x86 = bool(flags & {"avx2", "avx512f"})
     return x86 and not flags & {"avx512_vnni", "avx_vnni", "amx_int8"}
 

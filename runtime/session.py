@@ -9,6 +9,8 @@ exist once, and each further branch adds about its own blocks.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import os
 import threading
 from pathlib import Path
@@ -25,6 +27,16 @@ PRECISIONS = ("fp32", "int8")
 ARENA_SAME_AS_REQUESTED = 1
 _ARENA_LOCK = threading.Lock()
 _arena_registered = False
+
+
+@functools.lru_cache(maxsize=1)
+def cpu_flags() -> frozenset[str]:
+    """The CPU feature flags of ``/proc/cpuinfo`` (empty where there is none), read once."""
+    with contextlib.suppress(OSError):
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("flags"):
+                return frozenset(line.split(":", 1)[1].split())
+    return frozenset()
 
 
 def shared_arena() -> None:
