@@ -289,6 +289,7 @@ def export_model(
             recipe = QuantRecipe(
                 bias_correction=bias_correction, weight_rounding=weight_rounding, fp32_first=fp32_first
             )
+            extra["int8"]["weight_bits"] = 7 if recipe.reduce_range else 8  # 7: x86 without VNNI
             done: dict[tuple[str, int], tuple[str, float]] = {}
             for b in names:
                 int8_name = f"{b}.int8.onnx"
