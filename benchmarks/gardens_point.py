@@ -24,7 +24,8 @@ Finished parts are kept in ``<out>`` and skipped when the command is run again; 
 holds every number, the markdown tables are printed at the end (``--report`` prints them only;
 ``--report --results benchmarks/results/gardens_point.json`` prints the stored tables of the README;
 ``--from-results benchmarks/results/gardens_point.json --variants V --seeds S`` trains only V x S
-and takes every other run from the stored file).
+and takes every other run from the stored file; ``--resume`` continues interrupted training runs
+from their ``train_state.pt``, exactly as if uninterrupted).
 """
 
 from __future__ import annotations
@@ -127,6 +128,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     },
     # early stopping with more patience: 4 of the 9 main runs stopped at epoch 3 on epoch 0
     "N_S=1 (patience 6)": {"ns": 1, "optim.patience": 6},
+    "N_S=0 (patience 6)": {"ns": 0, "optim.patience": 6},
 }
 
 
@@ -139,14 +141,15 @@ def describe(
     m = load_manifest(model_dir)
     sess = BranchSessions(model_dir, m, precision, threads=threads)
     sides = scale_sides(side, m.scales)
-    out = []
-    for r in records:
-        img = read_image(r.path)
-        b = BIN_OF.get(r.condition, "day")
-        pooled = [sess.run(b, to_input(resize_max_side(img, s)), ["pooled"])[0][0] for s in sides]
-        out.append(power_mean(pooled, float(m.gem_p)) if len(pooled) > 1 else l2n(pooled[0]))
+    out = [describe_image(sess, read_image(r.path), BIN_OF.get(r.condition, "day"), sides) for r in records]
     sess.close()
     return np.asarray(out, dtype=np.float32)
+
+
+def describe_image(sess: BranchSessions, img: np.ndarray, branch: str, sides: list[int]) -> np.ndarray:
+    """One image's unwhitened multi-scale descriptor through ``branch`` (power mean over ``sides``)."""
+    pooled = [sess.run(branch, to_input(resize_max_side(img, s)), ["pooled"])[0][0] for s in sides]
+    return power_mean(pooled, float(sess.manifest.gem_p)) if len(pooled) > 1 else l2n(pooled[0])
 
 
 def recalls(q: np.ndarray, d: np.ndarray, qp: np.ndarray, dp: np.ndarray, tol: int) -> dict[str, float]:
@@ -380,7 +383,7 @@ def run_model(proto: Protocol, name: str, work: Path, seed: int, int8: bool, tra
     """Train (unless off-the-shelf), export and evaluate one model; cached in ``work/eval.json``.
     Ablations (names with a bracket) are evaluated at the deployed size in fp32 only."""
     from nightloc.train.checkpoint import read_checkpoint
-    from nightloc.train.fit import fit
+    from nightloc.train.fit import STATE_NAME, fit
 
     cache = work / "eval.json"
     if cache.is_file():
@@ -404,7 +407,10 @@ def run_model(proto: Protocol, name: str, work: Path, seed: int, int8: bool, tra
     else:
         ns = train.pop("ns")
         cfg = train_config(proto.args, ns, seed, work / "train", **train)
-        ckpt = fit(cfg, dataset=proto.train, overwrite=True, show_progress=False)
+        # --resume: continue an interrupted run from its train_state.pt (exact: randomness is
+        # drawn from (seed, epoch)); otherwise any earlier run in the folder is replaced
+        resume = bool(proto.args.get("resume")) and (work / "train" / STATE_NAME).is_file()
+        ckpt = fit(cfg, resume=resume, dataset=proto.train, overwrite=not resume, show_progress=False)
         log = json.loads((ckpt.parent / "train_log.json").read_text())
         info["history"] = log["history"]
         info["kept_epoch"] = read_checkpoint(ckpt)["config"]["epoch"]
@@ -639,6 +645,11 @@ def _setting(text: str) -> tuple[str, Any]:
     "settings",
     multiple=True,
     help="a training config value for every trained model, e.g. --set optim.margin=1.0 (repeatable)",
+)
+@click.option(
+    "--resume",
+    is_flag=True,
+    help="continue interrupted training runs in --out from their saved state (same config)",
 )
 @click.option("--report", is_flag=True, help="print the tables of an earlier run in --out")
 @click.option(
