@@ -44,6 +44,7 @@ import json  # noqa: E402
 import os  # noqa: E402
 import re  # noqa: E402
 import time  # noqa: E402
+from collections.abc import Iterable  # noqa: E402
 from typing import Any  # noqa: E402
 
 import click  # noqa: E402
@@ -136,20 +137,33 @@ VARIANTS: dict[str, dict[str, Any]] = {
 def describe(
     model_dir: Path, records: list[ImageRecord], side: int, precision: str = "fp32", threads: int = 2
 ) -> np.ndarray:
-    """Unwhitened multi-scale descriptors through the exported graphs (the runtime's recipe:
-    one run per side of scale_sides, power mean of ``pooled`` with the GeM p, L2)."""
+    """Unwhitened multi-scale descriptors of ``records`` through the exported graphs, each with
+    its condition's branch (:func:`describe_images`)."""
+    images = ((read_image(r.path), BIN_OF.get(r.condition, "day")) for r in records)
+    return describe_images(model_dir, images, side, precision, threads)
+
+
+def describe_images(
+    model_dir: Path,
+    images: Iterable[tuple[np.ndarray, str]],
+    side: int,
+    precision: str = "fp32",
+    threads: int = 2,
+) -> np.ndarray:
+    """Unwhitened multi-scale descriptors of ``(RGB image, branch)`` items, read one at a time
+    (the runtime's recipe: one run per side of scale_sides, power mean of ``pooled`` with the
+    GeM p, L2)."""
     m = load_manifest(model_dir)
     sess = BranchSessions(model_dir, m, precision, threads=threads)
     sides = scale_sides(side, m.scales)
-    out = [describe_image(sess, read_image(r.path), BIN_OF.get(r.condition, "day"), sides) for r in records]
-    sess.close()
+    out = []
+    try:
+        for img, branch in images:
+            pooled = [sess.run(branch, to_input(resize_max_side(img, s)), ["pooled"])[0][0] for s in sides]
+            out.append(power_mean(pooled, float(m.gem_p)) if len(pooled) > 1 else l2n(pooled[0]))
+    finally:
+        sess.close()
     return np.asarray(out, dtype=np.float32)
-
-
-def describe_image(sess: BranchSessions, img: np.ndarray, branch: str, sides: list[int]) -> np.ndarray:
-    """One image's unwhitened multi-scale descriptor through ``branch`` (power mean over ``sides``)."""
-    pooled = [sess.run(branch, to_input(resize_max_side(img, s)), ["pooled"])[0][0] for s in sides]
-    return power_mean(pooled, float(sess.manifest.gem_p)) if len(pooled) > 1 else l2n(pooled[0])
 
 
 def recalls(q: np.ndarray, d: np.ndarray, qp: np.ndarray, dp: np.ndarray, tol: int) -> dict[str, float]:

@@ -35,40 +35,37 @@ from benchmarks import gardens_point as gp  # noqa: E402
 from benchmarks.common import machine_info, portable  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
 from nightloc.runtime.io_utils import write_json_atomic  # noqa: E402
-from nightloc.runtime.manifest import load_manifest  # noqa: E402
-from nightloc.runtime.preprocess import scale_sides  # noqa: E402
-from nightloc.runtime.session import BranchSessions  # noqa: E402
 
 #: extra pair sets: which augmented copies join the pairs
 SETS = {"base": (), "+night twins": ("night",), "+crops": ("crop",), "+both": ("night", "crop")}
 
 
 def augmented(model_dir: Path, records: list, copies: int, side: int, seed: int, threads: int):
-    """Descriptors of ``copies`` synthetic-night twins and crops of each day record, with the
-    row of the source record and the kind of each copy."""
+    """Descriptors of ``copies`` synthetic-night twins (night branch) and crops (day branch) of
+    each day record, with the row of the source record and the kind of each copy."""
     from nightloc.train.augment import synthetic_night
 
-    m = load_manifest(model_dir)
-    sess = BranchSessions(model_dir, m, "fp32", threads=threads)
-    sides = scale_sides(side, m.scales)
     rng = np.random.default_rng([seed, 7])
-    desc, src, kind = [], [], []
-    for j, r in enumerate(records):
-        if gp.BIN_OF.get(r.condition) == "night":
-            continue
-        img = read_image(r.path)
-        h, w = img.shape[:2]
-        for _ in range(copies):
-            desc.append(gp.describe_image(sess, synthetic_night(img, rng), "night", sides))
-            f = rng.uniform(0.7, 0.9)
-            ch, cw = int(h * f), int(w * f)
-            y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
-            crop = np.ascontiguousarray(img[y0 : y0 + ch, x0 : x0 + cw])
-            desc += [gp.describe_image(sess, crop, "day", sides)]
-            src += [j, j]
-            kind += ["night", "crop"]
-    sess.close()
-    return np.asarray(desc, np.float32), np.array(src), np.array(kind)
+    src: list[int] = []
+    kind: list[str] = []
+
+    def images():
+        for j, r in enumerate(records):
+            if gp.BIN_OF.get(r.condition) == "night":
+                continue
+            img = read_image(r.path)
+            h, w = img.shape[:2]
+            for _ in range(copies):
+                yield synthetic_night(img, rng), "night"
+                f = rng.uniform(0.7, 0.9)
+                ch, cw = int(h * f), int(w * f)
+                y0, x0 = int(rng.integers(0, h - ch + 1)), int(rng.integers(0, w - cw + 1))
+                yield np.ascontiguousarray(img[y0 : y0 + ch, x0 : x0 + cw]), "day"
+                src.extend([j, j])
+                kind.extend(["night", "crop"])
+
+    desc = gp.describe_images(model_dir, images(), side, "fp32", threads)
+    return desc, np.array(src), np.array(kind)
 
 
 def extra_pairs(places: np.ndarray, src: np.ndarray, kind: np.ndarray, kinds: tuple, n: int):
@@ -93,18 +90,19 @@ def run(proto: gp.Protocol, model_dir: Path, seed: int, copies: int) -> dict[str
     A, src, kind = augmented(model_dir, records, copies, side, seed, th)
     X = np.concatenate([T, A])
     places = np.array([r.place for r in records])
-    vrec = list(proto.val_miner.records)
-    sets = {"validation": (vrec, gp.describe(model_dir, vrec, side, "fp32", th))}
-    test = [r for recs in proto.test.values() for r in recs]
-    sets["test"] = (test, gp.describe(model_dir, test, side, "fp32", th))
+    sets = {}  # where: (conditions, places, descriptors)
+    for where, recs in [
+        ("validation", list(proto.val_miner.records)),
+        ("test", [r for group in proto.test.values() for r in group]),
+    ]:
+        cond, pl = np.array([r.condition for r in recs]), np.array([r.place for r in recs])
+        sets[where] = (cond, pl, gp.describe(model_dir, recs, side, "fp32", th))
     out: dict[str, Any] = {"model": str(model_dir), "seed": seed, "side": side, "copies": copies}
     for name, kinds in SETS.items():
         eq, ep = extra_pairs(places, src, kind, kinds, len(T))
         w = learn_whitening(X, np.concatenate([qi, eq]), np.concatenate([pi, ep]), None, proto.shrinkage)
         row: dict[str, Any] = {"pairs": len(qi) + len(eq), "shrinkage": float(w["shrinkage"])}
-        for where, (recs, D) in sets.items():
-            cond = np.array([r.condition for r in recs])
-            pl = np.array([r.place for r in recs])
+        for where, (cond, pl, D) in sets.items():
             Dw = apply_whitening(D, w)
             for task, (qc, dc) in gp.TASKS.items():
                 qm, dm = cond == qc, cond == dc
