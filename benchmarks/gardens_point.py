@@ -130,6 +130,24 @@ VARIANTS: dict[str, dict[str, Any]] = {
     # early stopping with more patience: 4 of the 9 main runs stopped at epoch 3 on epoch 0
     "N_S=1 (patience 6)": {"ns": 1, "optim.patience": 6},
     "N_S=0 (patience 6)": {"ns": 0, "optim.patience": 6},
+    # a night adapter: the day branch and the shared blocks stay the ImageNet network, only the
+    # night copy of the first N_S blocks trains (the day database descriptors never move)
+    "N_S=1 (night block only)": {"ns": 1, "optim.train_shared": False, "optim.frozen_bins": ["day"]},
+    "N_S=2 (night blocks only)": {"ns": 2, "optim.train_shared": False, "optim.frozen_bins": ["day"]},
+    # the same adapters with 10x the learning rate: at 1e-5 the 15,792 weights of the N_S=1
+    # night copy barely moved (training loss flat, validation +1 query)
+    "N_S=1 (night block only; lr 1e-4)": {
+        "ns": 1,
+        "optim.train_shared": False,
+        "optim.frozen_bins": ["day"],
+        "optim.lr": 1e-4,
+    },
+    "N_S=2 (night blocks only; lr 1e-4)": {
+        "ns": 2,
+        "optim.train_shared": False,
+        "optim.frozen_bins": ["day"],
+        "optim.lr": 1e-4,
+    },
 }
 
 

@@ -21,7 +21,7 @@ from nightloc.train.cli import main
 from nightloc.train.config import TrainConfig
 from nightloc.train.extract import ImageLoader, extract_descriptors
 from nightloc.train.fit import STATE_NAME, Trainer, best_epoch, fit, resolve_bins, tuple_loss
-from nightloc.train.model import build_model, freeze_batchnorm
+from nightloc.train.model import build_model, freeze_batchnorm, freeze_parts
 from nightloc.train.tuples import TupleMiner, split_dataset
 
 pytestmark = pytest.mark.slow
@@ -322,3 +322,40 @@ def test_bad_setup_writes_nothing_and_a_pickled_state_is_refused(world, tmp_path
     assert res.exit_code == 2, res.output
     assert "train_state.pt: refusing to load: it carries pickled code" in res.output
     assert not (tmp_path / "PWNED_BY_TRAIN_STATE").exists()
+
+
+def test_night_adapter_trains_only_the_night_copy(world, tmp_path):
+    """optim.train_shared = false and frozen_bins: the frozen parts end exactly as initialised,
+    the night copy moves; a bin name the model lacks is refused by name."""
+    cfg = small_config(world, tmp_path / "adapter", 1).override(
+        {
+            "model.bins": "day-night",
+            "optim.train_shared": False,
+            "optim.frozen_bins": ["day"],
+            "optim.lr": 1e-3,
+        }
+    )
+    model, _, _ = load_checkpoint(fit(cfg, show_progress=False))
+    got = model.state_dict()
+    init = build_model("efficientnet_lite0", 1, model.bins, True)
+    ref = init.state_dict()
+    day, night = init.bins.index_of("day"), init.bins.index_of("night")
+    moved = {k for k in ref if not torch.equal(ref[k], got[k])}
+    assert moved and all(k.startswith(f"specific.{night}.") for k in moved)
+    assert not any(k.startswith(("shared.", f"specific.{day}.", "gem.")) for k in moved)
+    bad = cfg.override({"optim.frozen_bins": ["dawn"], "output.dir": str(tmp_path / "bad")})
+    with pytest.raises(FormatError, match="dawn"):
+        fit(bad, show_progress=False)
+    assert not list((tmp_path / "bad").glob("*.pt"))
+    # a tuple of day images only reaches no trainable weight: a zero gradient, not an error
+    step = fit_module.TupleLoss(model)
+    freeze_parts(model, False, ["day"])
+    rng = np.random.default_rng(0)
+    images = [rng.integers(0, 255, (48, 64, 3), dtype=np.uint8) for _ in range(4)]
+    loss, _, _ = step(images, [day] * 4, 2, 0.7, torch.device("cpu"))
+    loss.backward()
+    grads = [p.grad for p in model.parameters() if p.requires_grad]
+    assert float(loss.detach()) > 0 and any(g is not None for g in grads)
+    assert all(g is None or not g.any() for g in grads)
+    with pytest.raises(FormatError, match="n_specific"):
+        cfg.override({"model.n_specific": 0, "optim.frozen_bins": []})

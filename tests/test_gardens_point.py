@@ -133,3 +133,17 @@ def test_heldout_whitening_table_lists_each_run_that_has_it() -> None:
         "| N_S=1 | 1 | 70.0 / 50.0 | 70.0 / 50.0 | 70.0 / 50.0 |",
     ]
     assert heldout_markdown({"runs": {"N_S=1": [{"seed": 2, "sides": {}}]}}) == []
+
+
+def test_every_variant_builds_a_valid_config_and_survives_the_variants_option(tmp_path: Path) -> None:
+    """A typo in a variant's config key, or a comma in its name (``--variants`` splits on
+    commas), would only show after hours of training otherwise."""
+    from benchmarks.gardens_point import VARIANTS, train_config
+
+    args = {"train_side": 256, "deploy_side": 1024, "val_side": 362, "n_pos": 4, "n_neg": 4}
+    args |= {"tuples": 120, "lr": 1e-5, "epochs": 10, "patience": 3, "device": "cpu", "threads": 1}
+    for name, spec in VARIANTS.items():
+        assert "," not in name, name
+        over = dict(spec)
+        cfg = train_config(args, over.pop("ns"), 0, tmp_path, **over)
+        assert all(cfg.to_dict()[k.split(".")[0]][k.split(".")[1]] == v for k, v in over.items()), name

@@ -157,6 +157,12 @@ class OptimConfig:
     keep: str = "best"
     #: stop after this many epochs without a better validation R@1 (0: run every epoch)
     patience: int = 0
+    #: False: the shared blocks and the GeM p keep their pretrained weights and only the
+    #: condition-specific copies train (one adapter per bin; needs model.n_specific >= 1)
+    train_shared: bool = True
+    #: bins whose condition-specific copy keeps its pretrained weights, e.g. ["day"]: the day
+    #: branch stays the ImageNet network and the night copy learns to map night images onto it
+    frozen_bins: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -277,6 +283,14 @@ class TrainConfig:
             (self.optim.gem_lr_mult > 0, "optim.gem_lr_mult must be > 0"),
             (self.optim.keep in ("best", "last"), "optim.keep must be 'best' or 'last'"),
             (self.optim.patience >= 0, "optim.patience must be >= 0"),
+            (
+                self.optim.train_shared or self.model.n_specific >= 1,
+                "optim.train_shared = false needs model.n_specific >= 1 (nothing else would train)",
+            ),
+            (
+                not self.optim.frozen_bins or self.model.n_specific >= 1,
+                "optim.frozen_bins needs model.n_specific >= 1 (there are no per-bin copies)",
+            ),
             (self.whitening.dim is None or self.whitening.dim >= 1, "whitening.dim must be >= 1"),
             (0.0 <= self.whitening.holdout < 1.0, "whitening.holdout must be in [0, 1)"),
             (
@@ -366,6 +380,7 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "str": (str,),
     "bool": (bool,),
     "list[float]": (list,),
+    "list[str]": (list,),
     "bool | str": (bool, str),
     "float | str": (int, float, str),
     "int | None": (int, type(None)),
@@ -387,6 +402,8 @@ def _section(cls: type, values: Any, where: str, source: object) -> Any:
         if tname == "list[float]" and not bad:
             bad = not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
             v = [float(x) for x in v] if not bad else v
+        if tname == "list[str]" and not bad:
+            bad = not all(isinstance(x, str) for x in v)
         if bad:
             raise FormatError(source, f"{where} {k} = {v!r}: expected {tname}")
         if tname in ("float", "float | str") and not isinstance(v, str):

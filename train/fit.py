@@ -59,7 +59,7 @@ from .config import TrainConfig, load_config
 from .distributed import Dist, from_env, shutdown
 from .extract import Extracted, ImageLoader, extract_descriptors, forward_images, progress
 from .loss import contrastive_loss, pair_distances
-from .model import ConditionExpertNet, build_model, freeze_batchnorm
+from .model import ConditionExpertNet, build_model, freeze_batchnorm, freeze_parts
 from .tuples import TrainTuple, TupleMiner, recall_at_k, retrieval_ground_truth, split_dataset
 from .whitening import apply_whitening, learn_whitening
 
@@ -192,7 +192,11 @@ class TupleLoss(nn.Module):
         margin: float,
         device: torch.device,
     ) -> tuple[torch.Tensor, float, float]:
-        return tuple_loss(self.model, images, bin_idx, n_pos, margin, device)
+        loss, dp, dn = tuple_loss(self.model, images, bin_idx, n_pos, margin, device)
+        if not loss.requires_grad:  # every image ran through frozen parts only: a zero gradient
+            trainable = next(p for p in self.model.parameters() if p.requires_grad)
+            loss = loss + 0.0 * trainable.sum()
+        return loss, dp, dn
 
 
 class Trainer:
@@ -233,6 +237,12 @@ class Trainer:
         torch.manual_seed(cfg.optim.seed)
         self.model = build_model(cfg.model.arch, cfg.model.n_specific, self.bins, cfg.backbone_weights)
         freeze_batchnorm(self.model, train_specific_affine=cfg.optim.train_bn_affine)
+        if not cfg.optim.train_shared or cfg.optim.frozen_bins:
+            try:
+                n = freeze_parts(self.model, cfg.optim.train_shared, cfg.optim.frozen_bins)
+            except ValueError as e:
+                raise FormatError("config", str(e)) from None
+            self.log(f"training {n:,} of {sum(p.numel() for p in self.model.parameters()):,} parameters")
         self.model.to(self.device)
         self.step_module: nn.Module = TupleLoss(self.model)
         if self.dist.enabled:
@@ -252,7 +262,7 @@ class Trainer:
                     f"note: optim.batch_tuples {cfg.optim.batch_tuples} < {self.dist.world} processes: "
                     "the ranks without a tuple in a step compute a zero-weight stand-in"
                 )
-        gem = [self.model.gem.p]
+        gem = [self.model.gem.p] if self.model.gem.p.requires_grad else []
         rest = [p for p in self.model.parameters() if p.requires_grad and p is not self.model.gem.p]
         self.opt = torch.optim.Adam(
             [
