@@ -109,6 +109,12 @@ def train_config(args: dict[str, Any], ns: int, seed: int, out: Path, **override
     return cfg.override({**args.get("set", {}), **override})
 
 
+def _night_adapter(ns: int, lr: float | None = None) -> dict[str, Any]:
+    """A variant that trains only the night copy of the first ``ns`` blocks."""
+    spec: dict[str, Any] = {"ns": ns, "optim.train_shared": False, "optim.frozen_bins": ["day"]}
+    return spec if lr is None else {**spec, "optim.lr": lr}
+
+
 VARIANTS: dict[str, dict[str, Any]] = {
     "N_S=0": {"ns": 0},
     "N_S=1": {"ns": 1},
@@ -131,23 +137,12 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "N_S=1 (patience 6)": {"ns": 1, "optim.patience": 6},
     "N_S=0 (patience 6)": {"ns": 0, "optim.patience": 6},
     # a night adapter: the day branch and the shared blocks stay the ImageNet network, only the
-    # night copy of the first N_S blocks trains (the day database descriptors never move)
-    "N_S=1 (night block only)": {"ns": 1, "optim.train_shared": False, "optim.frozen_bins": ["day"]},
-    "N_S=2 (night blocks only)": {"ns": 2, "optim.train_shared": False, "optim.frozen_bins": ["day"]},
-    # the same adapters with 10x the learning rate: at 1e-5 the 15,792 weights of the N_S=1
-    # night copy barely moved (training loss flat, validation +1 query)
-    "N_S=1 (night block only; lr 1e-4)": {
-        "ns": 1,
-        "optim.train_shared": False,
-        "optim.frozen_bins": ["day"],
-        "optim.lr": 1e-4,
-    },
-    "N_S=2 (night blocks only; lr 1e-4)": {
-        "ns": 2,
-        "optim.train_shared": False,
-        "optim.frozen_bins": ["day"],
-        "optim.lr": 1e-4,
-    },
+    # night copy of the first N_S blocks trains (the day database descriptors never move); at
+    # 1e-5 the 15,792 weights of the N_S=1 copy barely moved, hence the 10x rows
+    "N_S=1 (night block only)": _night_adapter(1),
+    "N_S=2 (night blocks only)": _night_adapter(2),
+    "N_S=1 (night block only; lr 1e-4)": _night_adapter(1, lr=1e-4),
+    "N_S=2 (night blocks only; lr 1e-4)": _night_adapter(2, lr=1e-4),
 }
 
 

@@ -146,7 +146,7 @@ def freeze_parts(
         if name not in model.bins.names:
             known = ", ".join(model.bins.names)
             raise ValueError(f"optim.frozen_bins: {name!r} is not a bin of this model ({known})")
-        frozen.append(model.specific[model.bins.names.index(name)])
+        frozen.append(model.specific[model.bins.index_of(name)])
     for part in frozen:
         for p in part.parameters():
             p.requires_grad_(False)
