@@ -55,7 +55,7 @@ except ModuleNotFoundError:  # Python 3.10
     import tomli as tomllib
 import numpy as np  # noqa: E402
 
-from benchmarks.common import DATA, machine_info, portable  # noqa: E402
+from benchmarks.common import DATA, cpu_model, machine_info, portable  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
 from nightloc.runtime.io_utils import write_json_atomic  # noqa: E402
 from nightloc.runtime.manifest import load_manifest  # noqa: E402
@@ -143,6 +143,13 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "N_S=2 (night blocks only)": _night_adapter(2),
     "N_S=1 (night block only; lr 1e-4)": _night_adapter(1, lr=1e-4),
     "N_S=2 (night blocks only; lr 1e-4)": _night_adapter(2, lr=1e-4),
+    # a wider contrastive margin: at epoch 1 the mined negatives sit at the 0.7 margin (d- 0.69-0.70,
+    # d+ 0.64) so they exert almost no push, and both distances shrink (d+ 0.30, d- 0.40 by epoch 7)
+    "N_S=1 (margin 1.0)": {"ns": 1, "optim.margin": 1.0},
+    "N_S=1 (margin 1.2)": {"ns": 1, "optim.margin": 1.2},
+    "N_S=0 (margin 1.0)": {"ns": 0, "optim.margin": 1.0},
+    # multi-scale training: trained at 256 px, the unwhitened 1024-px descriptors collapse
+    "N_S=1 (multi-scale training)": {"ns": 1, "model.train_sides": [256, 362, 512]},
 }
 
 
@@ -428,7 +435,7 @@ def run_model(proto: Protocol, name: str, work: Path, seed: int, int8: bool, tra
                 write_json_atomic(cache, info)
         return info
     t0 = time.time()
-    info: dict[str, Any] = {"name": name, "seed": seed}
+    info: dict[str, Any] = {"name": name, "seed": seed, "cpu": cpu_model()}
     if train is None:
         ckpt = offtheshelf(work, proto.args["deploy_side"])
     else:
@@ -569,10 +576,24 @@ def markdown(results: dict) -> str:
     )
     lines.append(
         f"Training and evaluation {spent / 3600:.1f} h in all (each run's own time, summed) on "
-        f"{results['machine'].get('cpu_model', 'this machine')} "
-        f"({results['machine'].get('logical_cpus', '?')} logical CPUs, 1 thread per run)."
+        f"{run_machines(results)} ({results['machine'].get('logical_cpus', '?')} logical CPUs, "
+        "1 thread per run)."
     )
     return "\n".join(lines)
+
+
+def run_machines(results: dict) -> str:
+    """The CPUs the runs ran on, with counts (a run without its own ``cpu`` is counted as the
+    results file's machine)."""
+    default = results["machine"].get("cpu_model", "this machine")
+    counts: dict[str, int] = {}
+    for rs in results["runs"].values():
+        for r in rs:
+            counts[r.get("cpu", default)] = counts.get(r.get("cpu", default), 0) + 1
+    if len(counts) == 1:
+        return next(iter(counts))
+    order = sorted(counts.items(), key=lambda kv: -kv[1])
+    return ", ".join(f"{c} ({n} run{'' if n == 1 else 's'})" for c, n in order)
 
 
 def run_dir(out: Path, name: str, seed: int) -> Path:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -359,3 +360,34 @@ def test_night_adapter_trains_only_the_night_copy(world, tmp_path):
     assert all(g is None or not g.any() for g in grads)
     with pytest.raises(FormatError, match="n_specific"):
         cfg.override({"model.n_specific": 0, "optim.frozen_bins": []})
+
+
+def test_multi_scale_training_loads_each_tuple_at_a_drawn_side(world, tmp_path, monkeypatch):
+    """model.train_sides: every training tuple's images come at one side drawn from the list,
+    the same for (seed, epoch, anchor) on every call; without it every tuple is at max_side."""
+    cfg = small_config(world, tmp_path / "ms", 2).override({"model.train_sides": [40, 72]})
+    loads: list[tuple[str, int]] = []
+    orig = ImageLoader.load
+
+    def spy(self, record, side):
+        loads.append((record.name, side))
+        return orig(self, record, side)
+
+    tuple_sides: list[int] = []
+    orig_side = Trainer.tuple_side
+
+    def side_spy(self, t):
+        tuple_sides.append(s := orig_side(self, t))
+        assert orig_side(self, t) == s  # drawn, not random per call
+        return s
+
+    monkeypatch.setattr(ImageLoader, "load", spy)
+    monkeypatch.setattr(Trainer, "tuple_side", side_spy)
+    fit(cfg, show_progress=False)
+    assert set(tuple_sides) == {40, 72}
+    assert {s for _, s in loads} >= {40, 72, cfg.model.max_side}  # mining stays at max_side
+    plain = SimpleNamespace(cfg=small_config(world, tmp_path / "p", 1), epoch=0)
+    assert orig_side(plain, fit_module.TrainTuple(0, [1], [2])) == plain.cfg.model.max_side
+    for bad in ([8], [64.0], ["256"]):
+        with pytest.raises(FormatError, match="train_sides"):
+            TrainConfig.from_dict({"model": {"train_sides": bad}})

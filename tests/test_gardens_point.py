@@ -147,3 +147,15 @@ def test_every_variant_builds_a_valid_config_and_survives_the_variants_option(tm
         over = dict(spec)
         cfg = train_config(args, over.pop("ns"), 0, tmp_path, **over)
         assert all(cfg.to_dict()[k.split(".")[0]][k.split(".")[1]] == v for k, v in over.items()), name
+
+
+def test_report_names_the_cpu_each_run_ran_on() -> None:
+    """Runs that record their CPU are counted by it; a run without one counts as the file's."""
+    from benchmarks.gardens_point import run_machines
+
+    results = {
+        "machine": {"cpu_model": "Xeon"},
+        "runs": {"a": [{"cpu": "EPYC"}, {}], "b": [{"cpu": "EPYC"}, {"cpu": "EPYC"}]},
+    }
+    assert run_machines(results) == "EPYC (3 runs), Xeon (1 run)"
+    assert run_machines({"machine": {"cpu_model": "Xeon"}, "runs": {"a": [{}, {"cpu": "Xeon"}]}}) == "Xeon"

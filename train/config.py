@@ -76,6 +76,9 @@ class ModelConfig:
     weights: str = ""
     #: longest image side of the training images (the deployed size is ``[test] max_side``)
     max_side: int = 362
+    #: multi-scale training: each tuple's images at a longest side drawn from these (per seed,
+    #: epoch and anchor); empty: every tuple at ``max_side``, which mining always uses
+    train_sides: list[int] = field(default_factory=list)
 
 
 @dataclass
@@ -264,6 +267,7 @@ class TrainConfig:
             (self.data.missing in ("error", "skip"), "data.missing must be 'error' or 'skip'"),
             (0 <= self.model.n_specific <= 4, "model.n_specific must be 0..4"),
             (self.model.max_side >= 16, "model.max_side must be >= 16"),
+            (all(v >= 16 for v in self.model.train_sides), "model.train_sides must all be >= 16"),
             (self.test.max_side >= 16, "test.max_side must be >= 16"),
             (
                 len(self.test.scales) > 0 and all(s > 0 for s in self.test.scales),
@@ -379,6 +383,7 @@ _TYPES: dict[str, tuple[type, ...]] = {
     "float": (int, float),
     "str": (str,),
     "bool": (bool,),
+    "list[int]": (list,),
     "list[float]": (list,),
     "list[str]": (list,),
     "bool | str": (bool, str),
@@ -402,6 +407,8 @@ def _section(cls: type, values: Any, where: str, source: object) -> Any:
         if tname == "list[float]" and not bad:
             bad = not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
             v = [float(x) for x in v] if not bad else v
+        if tname == "list[int]" and not bad:
+            bad = not all(isinstance(x, int) and not isinstance(x, bool) for x in v)
         if tname == "list[str]" and not bad:
             bad = not all(isinstance(x, str) for x in v)
         if bad:

@@ -436,12 +436,22 @@ class Trainer:
     def _load(self, t: TrainTuple) -> tuple[list[np.ndarray], list[int]] | None:
         """The images and branches of a tuple, or None (with a warning) when one cannot be read."""
         recs = [self.miner.records[i] for i in t.indices]
+        side = self.tuple_side(t)
         try:
-            images = [self.loader.load(r, self.cfg.model.max_side) for r in recs]
+            images = [self.loader.load(r, side) for r in recs]
         except ImageError as e:
             click.echo(f"Warning: tuple skipped: {e}", err=True)
             return None
         return images, [self.bin_of(r) for r in recs]
+
+    def tuple_side(self, t: TrainTuple) -> int:
+        """The longest side of a tuple's images: ``model.max_side``, or one of ``model.train_sides``
+        drawn from (seed, epoch, anchor), so a resumed or a distributed run draws the same."""
+        sides = self.cfg.model.train_sides
+        if not sides:
+            return self.cfg.model.max_side
+        rng = np.random.default_rng([abs(self.cfg.optim.seed), self.epoch, int(t.anchor)])
+        return int(sides[int(rng.integers(len(sides)))])
 
     def train_step(self, batch: Sequence[TrainTuple], stats: dict[str, list[float]]) -> int:
         """One optimiser step on ``batch`` (this rank's share of it); the number of tuples skipped.
