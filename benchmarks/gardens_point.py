@@ -144,7 +144,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "N_S=1 (night block only; lr 1e-4)": _night_adapter(1, lr=1e-4),
     "N_S=2 (night blocks only; lr 1e-4)": _night_adapter(2, lr=1e-4),
     # a wider contrastive margin: at epoch 1 the mined negatives sit at the 0.7 margin (d- 0.69-0.70,
-    # d+ 0.64) so they exert almost no push, and both distances shrink (d+ 0.30, d- 0.40 by epoch 7)
+    # d+ 0.64) so they exert almost no push, and both distances shrink (d+ 0.30, d- 0.43 by epoch 7)
     "N_S=1 (margin 1.0)": {"ns": 1, "optim.margin": 1.0},
     "N_S=1 (margin 1.2)": {"ns": 1, "optim.margin": 1.2},
     "N_S=0 (margin 1.0)": {"ns": 0, "optim.margin": 1.0},
