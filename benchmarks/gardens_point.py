@@ -44,6 +44,7 @@ import json  # noqa: E402
 import os  # noqa: E402
 import re  # noqa: E402
 import time  # noqa: E402
+from collections import Counter  # noqa: E402
 from collections.abc import Iterable  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -586,14 +587,10 @@ def run_machines(results: dict) -> str:
     """The CPUs the runs ran on, with counts (a run without its own ``cpu`` is counted as the
     results file's machine)."""
     default = results["machine"].get("cpu_model", "this machine")
-    counts: dict[str, int] = {}
-    for rs in results["runs"].values():
-        for r in rs:
-            counts[r.get("cpu", default)] = counts.get(r.get("cpu", default), 0) + 1
+    counts = Counter(r.get("cpu", default) for rs in results["runs"].values() for r in rs)
     if len(counts) == 1:
         return next(iter(counts))
-    order = sorted(counts.items(), key=lambda kv: -kv[1])
-    return ", ".join(f"{c} ({n} run{'' if n == 1 else 's'})" for c, n in order)
+    return ", ".join(f"{c} ({n} run{'' if n == 1 else 's'})" for c, n in counts.most_common())
 
 
 def run_dir(out: Path, name: str, seed: int) -> Path:

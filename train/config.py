@@ -392,6 +392,14 @@ _TYPES: dict[str, tuple[type, ...]] = {
 }
 
 
+#: the element types of the list-valued fields (bools are never numbers here)
+_ITEM_TYPES: dict[str, tuple[type, ...]] = {
+    "list[int]": (int,),
+    "list[float]": (int, float),
+    "list[str]": (str,),
+}
+
+
 def _section(cls: type, values: Any, where: str, source: object) -> Any:
     if not isinstance(values, dict):
         raise FormatError(source, f"{where} must be a table")
@@ -404,13 +412,11 @@ def _section(cls: type, values: Any, where: str, source: object) -> Any:
         tname = str(known[k].type)
         ok = _TYPES.get(tname, (object,))
         bad = not isinstance(v, ok) or (isinstance(v, bool) and bool not in ok)
+        item = _ITEM_TYPES.get(tname)
+        if item is not None and not bad:
+            bad = not all(isinstance(x, item) and not isinstance(x, bool) for x in v)
         if tname == "list[float]" and not bad:
-            bad = not all(isinstance(x, (int, float)) and not isinstance(x, bool) for x in v)
-            v = [float(x) for x in v] if not bad else v
-        if tname == "list[int]" and not bad:
-            bad = not all(isinstance(x, int) and not isinstance(x, bool) for x in v)
-        if tname == "list[str]" and not bad:
-            bad = not all(isinstance(x, str) for x in v)
+            v = [float(x) for x in v]
         if bad:
             raise FormatError(source, f"{where} {k} = {v!r}: expected {tname}")
         if tname in ("float", "float | str") and not isinstance(v, str):

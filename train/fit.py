@@ -450,7 +450,7 @@ class Trainer:
         sides = self.cfg.model.train_sides
         if not sides:
             return self.cfg.model.max_side
-        rng = np.random.default_rng([abs(self.cfg.optim.seed), self.epoch, int(t.anchor)])
+        rng = np.random.default_rng([self.cfg.optim.seed, self.epoch, int(t.anchor)])
         return int(sides[int(rng.integers(len(sides)))])
 
     def train_step(self, batch: Sequence[TrainTuple], stats: dict[str, list[float]]) -> int:
