@@ -151,6 +151,14 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "N_S=0 (margin 1.0)": {"ns": 0, "optim.margin": 1.0},
     # multi-scale training: trained at 256 px, the unwhitened 1024-px descriptors collapse
     "N_S=1 (multi-scale training)": {"ns": 1, "model.train_sides": [256, 362, 512]},
+    # the loss on whitened descriptors (the deployed space): at epoch 0 the Lw of the mining
+    # pass separates positives from hard negatives far better (d+ 1.03 / d- 1.32 against
+    # 0.76 / 0.80 unwhitened), while the trained unwhitened 1024-px descriptors collapse
+    "N_S=1 (whitened loss)": {"ns": 1, "optim.loss_whitening": True},
+    "N_S=0 (whitened loss)": {"ns": 0, "optim.loss_whitening": True},
+    # whitened distances are larger: at margin 0.7 no mined negative pushed (d- 1.09-1.16 in
+    # every epoch), the loss only pulled positives; 1.2 is a margin above the whitened d-
+    "N_S=1 (whitened loss; margin 1.2)": {"ns": 1, "optim.loss_whitening": True, "optim.margin": 1.2},
 }
 
 

@@ -24,6 +24,7 @@ from nightloc.train.extract import ImageLoader, extract_descriptors
 from nightloc.train.fit import STATE_NAME, Trainer, best_epoch, fit, resolve_bins, tuple_loss
 from nightloc.train.model import build_model, freeze_batchnorm, freeze_parts
 from nightloc.train.tuples import TupleMiner, split_dataset
+from nightloc.train.whitening import apply_whitening
 
 pytestmark = pytest.mark.slow
 
@@ -391,3 +392,59 @@ def test_multi_scale_training_loads_each_tuple_at_a_drawn_side(world, tmp_path, 
     for bad in ([8], [64.0], ["256"]):
         with pytest.raises(FormatError, match="train_sides"):
             TrainConfig.from_dict({"model": {"train_sides": bad}})
+
+
+def test_loss_whitening_mines_and_trains_in_the_whitened_space(world, tmp_path, monkeypatch):
+    """optim.loss_whitening: each epoch's mining fits a whitening on training pairs' mining
+    descriptors, mines the negatives among the whitened descriptors and trains the loss on
+    whitened descriptors; the epoch's anchors, positives and pool are those of a run without it."""
+    base = train_config(world, tmp_path / "a")
+    ds = open_dataset(world)
+    plain = Trainer(base, ds, tmp_path / "a", lambda s: None, False)
+    tr = Trainer(base.override({"optim.loss_whitening": True}), ds, tmp_path / "b", lambda s: None, False)
+    seen: list[tuple] = []
+    orig = TupleMiner.tuples
+
+    def spy(self, anchors, positives, anchor_desc, pool, pool_desc, rng):
+        seen.append((anchors, positives, anchor_desc, pool, pool_desc))
+        return orig(self, anchors, positives, anchor_desc, pool, pool_desc, rng)
+
+    monkeypatch.setattr(TupleMiner, "tuples", spy)
+    plain.mine(np.random.default_rng(0))
+    tuples = tr.mine(np.random.default_rng(0))
+    assert plain.loss_white is None and tr.loss_white is not None
+    (a0, p0, ad0, pool0, pd0), (a1, p1, ad1, pool1, pd1) = seen
+    assert a0 == a1 and p0 == p1 and np.array_equal(pool0, pool1)
+    mean, proj = tr.loss_white
+    white = {"mean": mean.numpy(), "proj": proj.numpy()}
+    np.testing.assert_allclose(ad1, apply_whitening(ad0, white), atol=1e-4)
+    np.testing.assert_allclose(pd1, apply_whitening(pd0, white), atol=1e-4)
+    assert ad0.shape[1] == 1280 and ad1.shape[1] == base.whitening.dim  # the whitening's own space
+    # the loss of a tuple is the contrastive loss of the whitened descriptors
+    t = tuples[0]
+    recs = [tr.miner.records[i] for i in t.indices]
+    imgs = [tr.loader.load(r, base.model.max_side) for r in recs]
+    bidx = [tr.bin_of(r) for r in recs]
+    tr.model.eval()
+    with torch.no_grad():
+        d = fit_module.forward_images(tr.model, imgs, bidx, "cpu")
+        w = fit_module.l2n((d - mean) @ proj.T)
+        n = 1 + len(t.positives)
+        want = fit_module.contrastive_loss(w[0], w[1:n], w[n:], base.optim.margin)
+        args = (tr.model, imgs, bidx, len(t.positives), base.optim.margin, "cpu")
+        got, _, _ = tuple_loss(*args, tr.loss_white)
+        raw, _, _ = tuple_loss(*args)
+    assert float(got) == pytest.approx(float(want), rel=1e-5) and float(got) != pytest.approx(float(raw))
+    # and the training step hands the epoch's whitening to the loss
+    given = []
+    real_loss = fit_module.tuple_loss
+
+    def loss_spy(*args):
+        given.append(args[-1])
+        return real_loss(*args)
+
+    monkeypatch.setattr(fit_module, "tuple_loss", loss_spy)
+    tr.train_epoch(tuples[:2])
+    assert given and all(g is tr.loss_white for g in given)
+    with pytest.raises(FormatError, match="loss_whitening"):
+        TrainConfig.from_dict({"optim": {"loss_whitening": True}, "whitening": {"enable": False}}).validate()

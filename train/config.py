@@ -166,6 +166,10 @@ class OptimConfig:
     #: bins whose condition-specific copy keeps its pretrained weights, e.g. ["day"]: the day
     #: branch stays the ImageNet network and the night copy learns to map night images onto it
     frozen_bins: list[str] = field(default_factory=list)
+    #: True: each epoch fits a learned whitening on the training pairs' descriptors of the
+    #: mining pass (training side, one scale) and mines negatives and computes the loss on the
+    #: whitened descriptors (the space that is deployed); the final whitening is fitted as usual
+    loss_whitening: bool = False
 
 
 @dataclass
@@ -296,6 +300,10 @@ class TrainConfig:
                 "optim.frozen_bins needs model.n_specific >= 1 (there are no per-bin copies)",
             ),
             (self.whitening.dim is None or self.whitening.dim >= 1, "whitening.dim must be >= 1"),
+            (
+                not self.optim.loss_whitening or self.whitening.enable,
+                "optim.loss_whitening needs whitening.enable = true",
+            ),
             (0.0 <= self.whitening.holdout < 1.0, "whitening.holdout must be in [0, 1)"),
             (
                 self.augment.synthetic_night in ("auto", "on", "off"),

@@ -6,7 +6,8 @@ condition that has them; embed the anchors and a fresh negative pool in eval mod
 ``n_neg`` hard negatives per anchor (one per place, no visual overlap); then train on the
 tuples in a shuffled order with the contrastive loss, Adam (GeM p in its own group: 10x lr,
 no weight decay) and frozen BatchNorm statistics, one optimiser step per ``batch_tuples``
-tuples; decay the learning rate exponentially.
+tuples; decay the learning rate exponentially. With ``optim.loss_whitening`` the mining and
+the loss work on descriptors whitened by a whitening fitted each epoch on the mining pass.
 
 Validation measures the descriptor that is deployed: the ``[test]`` recipe (multi-scale,
 ``test.val_max_side`` or ``test.max_side``) with whitening learned on training pairs by the
@@ -58,6 +59,7 @@ from .checkpoint import load_checkpoint, load_tensors, save_checkpoint
 from .config import TrainConfig, load_config
 from .distributed import Dist, from_env, shutdown
 from .extract import Extracted, ImageLoader, extract_descriptors, forward_images, progress
+from .functional import l2n
 from .loss import contrastive_loss, pair_distances
 from .model import ConditionExpertNet, build_model, freeze_batchnorm, freeze_parts
 from .tuples import TrainTuple, TupleMiner, recall_at_k, retrieval_ground_truth, split_dataset
@@ -165,9 +167,13 @@ def tuple_loss(
     n_pos: int,
     margin: float,
     device: torch.device,
+    white: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, float, float]:
-    """Contrastive loss of one tuple (anchor, n_pos positives, negatives), with mean d+ and d-."""
+    """Contrastive loss of one tuple (anchor, n_pos positives, negatives), with mean d+ and d-;
+    with ``white`` = (mean, proj), on the whitened descriptors ``l2n((d - mean) @ proj^T)``."""
     d = forward_images(model, images, bin_idx, device)
+    if white is not None:
+        d = l2n((d - white[0]) @ white[1].T)
     a, pos, neg = d[0], d[1 : 1 + n_pos], d[1 + n_pos :]
     loss = contrastive_loss(a, pos, neg, margin)
     with torch.no_grad():
@@ -191,8 +197,9 @@ class TupleLoss(nn.Module):
         n_pos: int,
         margin: float,
         device: torch.device,
+        white: tuple[torch.Tensor, torch.Tensor] | None = None,
     ) -> tuple[torch.Tensor, float, float]:
-        loss, dp, dn = tuple_loss(self.model, images, bin_idx, n_pos, margin, device)
+        loss, dp, dn = tuple_loss(self.model, images, bin_idx, n_pos, margin, device, white)
         if not loss.requires_grad:  # every image ran through frozen parts only: a zero gradient
             trainable = next(p for p in self.model.parameters() if p.requires_grad)
             loss = loss + 0.0 * trainable.sum()
@@ -272,6 +279,8 @@ class Trainer:
         )
         self.sched = torch.optim.lr_scheduler.ExponentialLR(self.opt, gamma=math.exp(-cfg.optim.lr_decay))
         self.epoch = 0
+        #: (mean, proj) of this epoch's loss whitening (``optim.loss_whitening``), else None
+        self.loss_white: tuple[torch.Tensor, torch.Tensor] | None = None
         self.history: list[dict[str, Any]] = []
         self._val = self._validation_set()
 
@@ -407,7 +416,18 @@ class Trainer:
         anchors = m.sample_anchors(rng)
         positives = [m.sample_positives(a, rng) for a in anchors]
         pool = m.sample_pool(rng)
-        need = sorted(set(anchors) | set(pool.tolist()))
+        # the loss whitening's pairs come from a generator of their own: the epoch's stream of
+        # anchors, positives and negatives is the same with and without it
+        wpairs = (
+            m.pairs(
+                np.random.default_rng([self.cfg.optim.seed, self.epoch, 104729]),
+                self.cfg.whitening.n_pairs,
+                exclude_conditions=[SYNTHETIC_NIGHT],
+            )
+            if self.cfg.optim.loss_whitening
+            else []
+        )
+        need = sorted(set(anchors) | set(pool.tolist()) | {i for p in wpairs for i in p})
         ex = self.extract(
             [m.records[i] for i in need],
             self.cfg.model.max_side,
@@ -420,10 +440,13 @@ class Trainer:
             bin_of=self.bin_of,
         )
         row = {need[k]: j for j, k in enumerate(ex.index)}
+        desc = ex.descriptors
+        if self.cfg.optim.loss_whitening:
+            desc = self._fit_loss_whitening(desc, row, wpairs)
         ok = [k for k, a in enumerate(anchors) if a in row]
         pool_ok = np.array([i for i in pool.tolist() if i in row], dtype=np.int64)
-        pool_desc = ex.descriptors[[row[i] for i in pool_ok]] if len(pool_ok) else None
-        anchor_desc = ex.descriptors[[row[anchors[k]] for k in ok]]
+        pool_desc = desc[[row[i] for i in pool_ok]] if len(pool_ok) else None
+        anchor_desc = desc[[row[anchors[k]] for k in ok]]
         return m.tuples(
             [anchors[k] for k in ok],
             [positives[k] for k in ok],
@@ -432,6 +455,39 @@ class Trainer:
             pool_desc,
             rng,
         )
+
+    def _fit_loss_whitening(
+        self, desc: np.ndarray, row: dict[int, int], pairs: Sequence[tuple[int, int]]
+    ) -> np.ndarray:
+        """Fit this epoch's loss whitening on the mining descriptors ``desc`` of ``pairs`` (rows
+        by record in ``row``) and return ``desc`` whitened; without a readable pair, none."""
+        white = self._learn_on_pairs(desc, row, pairs)[0]
+        if white is None:
+            self.loss_white = None
+            self.log("loss whitening skipped this epoch: no readable positive pair")
+            return desc
+        self.loss_white = (
+            torch.as_tensor(np.asarray(white["mean"], np.float32), device=self.device),
+            torch.as_tensor(np.asarray(white["proj"], np.float32), device=self.device),
+        )
+        return apply_whitening(desc, white)
+
+    def _learn_on_pairs(
+        self, desc: np.ndarray, row: dict[int, int], pairs: Sequence[tuple[int, int]]
+    ) -> tuple[dict | None, list[tuple[int, int]]]:
+        """Learned whitening of the ``pairs`` whose both records have a descriptor (``desc`` rows
+        by record in ``row``), fitted on rank 0 and broadcast; None without such a pair. Also
+        the pairs it used."""
+        wc = self.cfg.whitening
+        pairs = [(a, b) for a, b in pairs if a in row and b in row]
+        if not pairs:
+            return None, pairs
+        q = np.array([row[a] for a, _ in pairs])
+        p = np.array([row[b] for _, b in pairs])
+        white = self.dist.broadcast(
+            learn_whitening(desc, q, p, wc.dim, wc.shrinkage) if self.dist.is_main else None
+        )
+        return white, pairs
 
     def _load(self, t: TrainTuple) -> tuple[list[np.ndarray], list[int]] | None:
         """The images and branches of a tuple, or None (with a warning) when one cannot be read."""
@@ -474,7 +530,9 @@ class Trainer:
         for j, (t, (images, bidx)) in enumerate(work):
             sync = j == len(work) - 1 or not self.dist.enabled
             with nullcontext() if sync else self.step_module.no_sync():
-                loss, dp, dn = self.step_module(images, bidx, len(t.positives), cfg.optim.margin, self.device)
+                loss, dp, dn = self.step_module(
+                    images, bidx, len(t.positives), cfg.optim.margin, self.device, self.loss_white
+                )
                 (loss * (weight * world)).backward()
             if weight:
                 stats["loss"].append(float(loss.detach()))
@@ -618,17 +676,12 @@ class Trainer:
             show_progress=self.show,
             label="whitening",
         )
+        # fitted once, on rank 0, from the descriptors every rank described a share of
         row = {images[k]: j for j, k in enumerate(ex.index)}
-        pairs = [(a, b) for a, b in pairs if a in row and b in row]
-        if not pairs:
+        white, pairs = self._learn_on_pairs(ex.descriptors, row, pairs)
+        if white is None:
             self.log("whitening skipped: no readable positive pair")
             return None
-        q = np.array([row[a] for a, _ in pairs])
-        p = np.array([row[b] for _, b in pairs])
-        # fitted once, on rank 0, from the descriptors every rank described a share of
-        white = self.dist.broadcast(
-            learn_whitening(ex.descriptors, q, p, wc.dim, wc.shrinkage) if self.dist.is_main else None
-        )
         if not quiet:
             kinds = Counter(
                 "-".join(sorted((miner.records[a].condition, miner.records[b].condition))) for a, b in pairs
