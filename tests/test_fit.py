@@ -22,6 +22,7 @@ from nightloc.train.cli import main
 from nightloc.train.config import TrainConfig
 from nightloc.train.extract import ImageLoader, extract_descriptors
 from nightloc.train.fit import STATE_NAME, Trainer, best_epoch, fit, resolve_bins, tuple_loss
+from nightloc.train.functional import l2n
 from nightloc.train.model import build_model, freeze_batchnorm, freeze_parts
 from nightloc.train.tuples import TupleMiner, split_dataset
 from nightloc.train.whitening import apply_whitening
@@ -428,7 +429,7 @@ def test_loss_whitening_mines_and_trains_in_the_whitened_space(world, tmp_path, 
     tr.model.eval()
     with torch.no_grad():
         d = fit_module.forward_images(tr.model, imgs, bidx, "cpu")
-        w = fit_module.l2n((d - mean) @ proj.T)
+        w = l2n((d - mean) @ proj.T)
         n = 1 + len(t.positives)
         want = fit_module.contrastive_loss(w[0], w[1:n], w[n:], base.optim.margin)
         args = (tr.model, imgs, bidx, len(t.positives), base.optim.margin, "cpu")

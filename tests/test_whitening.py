@@ -138,3 +138,19 @@ def test_ledoit_wolf_shrinkage_vanishes_with_many_pairs_and_rescues_few():
     assert recall1(apply_whitening(Xt, few), pt, 300) > recall1(Xt, pt, 300)
     with pytest.raises(ValueError, match="auto"):
         learn_whitening(X, q, p, shrinkage="lots")
+
+
+def test_torch_whiten_equals_apply_whitening():
+    """train.functional.whiten (the loss's whitening, in torch) is apply_whitening exactly."""
+    import torch
+
+    from nightloc.train.functional import whiten
+
+    rng = np.random.default_rng(3)
+    x = l2n(rng.random((40, 16)).astype(np.float32))
+    pairs = np.arange(20)
+    w = learn_whitening(x, pairs, pairs + 20, dim=8)
+    mean, proj = (torch.as_tensor(np.asarray(w[k], np.float32)) for k in ("mean", "proj"))
+    got = whiten(torch.from_numpy(x), mean, proj)
+    assert got.shape == (40, 8)
+    np.testing.assert_allclose(got.numpy(), apply_whitening(x, w), atol=1e-5)

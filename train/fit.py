@@ -59,7 +59,7 @@ from .checkpoint import load_checkpoint, load_tensors, save_checkpoint
 from .config import TrainConfig, load_config
 from .distributed import Dist, from_env, shutdown
 from .extract import Extracted, ImageLoader, extract_descriptors, forward_images, progress
-from .functional import l2n
+from .functional import whiten
 from .loss import contrastive_loss, pair_distances
 from .model import ConditionExpertNet, build_model, freeze_batchnorm, freeze_parts
 from .tuples import TrainTuple, TupleMiner, recall_at_k, retrieval_ground_truth, split_dataset
@@ -173,7 +173,7 @@ def tuple_loss(
     with ``white`` = (mean, proj), on the whitened descriptors ``l2n((d - mean) @ proj^T)``."""
     d = forward_images(model, images, bin_idx, device)
     if white is not None:
-        d = l2n((d - white[0]) @ white[1].T)
+        d = whiten(d, *white)
     a, pos, neg = d[0], d[1 : 1 + n_pos], d[1 + n_pos :]
     loss = contrastive_loss(a, pos, neg, margin)
     with torch.no_grad():
@@ -425,9 +425,9 @@ class Trainer:
                 exclude_conditions=[SYNTHETIC_NIGHT],
             )
             if self.cfg.optim.loss_whitening
-            else []
+            else None
         )
-        need = sorted(set(anchors) | set(pool.tolist()) | {i for p in wpairs for i in p})
+        need = sorted(set(anchors) | set(pool.tolist()) | {i for p in wpairs or () for i in p})
         ex = self.extract(
             [m.records[i] for i in need],
             self.cfg.model.max_side,
@@ -440,9 +440,7 @@ class Trainer:
             bin_of=self.bin_of,
         )
         row = {need[k]: j for j, k in enumerate(ex.index)}
-        desc = ex.descriptors
-        if self.cfg.optim.loss_whitening:
-            desc = self._fit_loss_whitening(desc, row, wpairs)
+        desc = ex.descriptors if wpairs is None else self._fit_loss_whitening(ex.descriptors, row, wpairs)
         ok = [k for k, a in enumerate(anchors) if a in row]
         pool_ok = np.array([i for i in pool.tolist() if i in row], dtype=np.int64)
         pool_desc = desc[[row[i] for i in pool_ok]] if len(pool_ok) else None

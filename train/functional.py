@@ -15,6 +15,12 @@ def l2n(x: torch.Tensor, eps: float = 1e-6) -> torch.Tensor:
     return x / (torch.linalg.vector_norm(x, dim=-1, keepdim=True) + eps)
 
 
+def whiten(x: torch.Tensor, mean: torch.Tensor, proj: torch.Tensor) -> torch.Tensor:
+    """Learned whitening of descriptors ``(..., D) -> (..., d)``: ``l2n((x - mean) @ proj^T)``
+    (the torch form of train.whitening.apply_whitening)."""
+    return l2n((x - mean) @ proj.T)
+
+
 def power_mean(descs: list[torch.Tensor], p: torch.Tensor | float) -> torch.Tensor:
     """Combine L2-normalised non-negative descriptors of several scales, then L2 again."""
     stacked = torch.stack([d.clamp(min=0).pow(p) for d in descs]).mean(0)
