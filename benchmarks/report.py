@@ -707,6 +707,22 @@ def section_condition_auto(doc: dict[str, Any]) -> str:
     return "\n".join(lines)
 
 
+def section_train_speed(doc: dict[str, Any]) -> str:
+    """Training step speed: weight layout x forward passes, ms per image side by side."""
+    p = doc["params"]
+    rows = []
+    for name, r in doc["results"].items():
+        speed = next(v for k, v in r.items() if k.startswith("speedup_vs_"))
+        per = r["per_image"]
+        rows.append([name, fmt(per["p50_ms"], 1), fmt(per["p95_ms"], 1), f"{speed:.2f}x"])
+    head = (
+        f"{p['arch']} N_S={p['n_specific']}, {p['side']} px, {p['batch_tuples']} tuple(s) of "
+        f"{p['tuple_images']} images per optimiser step, {p['steps']} steps per way, {p['cores']} cores: "
+        "ms per image of forward + backward (p50, p95) and the speed against the first row.\n\n"
+    )
+    return head + table(["weights, passes", "p50 ms/image", "p95 ms/image", "speed"], rows)
+
+
 def section_sequence(doc: dict[str, Any]) -> str:
     """Sequences and rigs: single vs online vs offline (place sets), + rig (synthetic world), cost."""
     res = doc["results"]
@@ -978,6 +994,8 @@ DOC_SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {
     "footprint_peak": section_footprint_peak,
     "index_scale_faiss": section_index_scale_faiss,
     "sequence": section_sequence,
+    "train_speed": section_train_speed,
+    "train_speed_362": section_train_speed,
 }
 #: ``<!-- generated: NAME -->`` ... ``<!-- /generated -->`` in a docs page: NAME's tables
 DOC_BLOCK = re.compile(r"(<!-- generated: ([A-Za-z0-9_]+) -->\n)(.*?)(<!-- /generated -->)", re.S)

@@ -74,18 +74,33 @@ def graph_cosines(a_path: Path, b_path: Path, inputs: list):
     return np.asarray(out)
 
 
+#: int8_cosines' results by (fp32 graph, recipe): the int8 twin's path and its cosines
+_INT8_RUNS: dict[tuple[Path, object], tuple[Path, object]] = {}
+
+
 def int8_cosines(graph: Path, recipes: dict, out_dir: Path) -> dict:
     """Per recipe name, the cosines to ``graph`` of its int8 twin (``QuantRecipe``) calibrated on
-    Gardens Point night places 100..115, on night places 170..199 (unseen), at 160 px."""
+    Gardens Point night places 100..115, on night places 170..199 (unseen), at 160 px; each
+    twin is written to ``out_dir/int8-<name or plain>.onnx``. A recipe already quantised from the
+    same graph in this session (plain int8 serves three test files) is copied, not redone."""
+    import shutil
+
     from nightloc.export.quantize import Calibration, quantize_branch
 
-    calib = Calibration()
-    calib.calibrate = gp_night(range(100, 116), 160)
-    calib.held_out = calib.calibrate[:1]
-    test = gp_night(range(170, 200), 160)
+    calib, test = Calibration(), []
     cos = {}
     for name, recipe in recipes.items():
         out = out_dir / f"int8-{name or 'plain'}.onnx"
+        done = _INT8_RUNS.get((graph, recipe))
+        if done is not None:
+            shutil.copyfile(done[0], out)
+            cos[name] = done[1]
+            continue
+        if not calib.calibrate:
+            calib.calibrate = gp_night(range(100, 116), 160)
+            calib.held_out = calib.calibrate[:1]
+            test = gp_night(range(170, 200), 160)
         quantize_branch(graph, out, calib, recipe)
         cos[name] = graph_cosines(graph, out, test)
+        _INT8_RUNS[(graph, recipe)] = (out, cos[name])
     return cos

@@ -234,3 +234,22 @@ def test_report_renders_the_int8_float_layers_sweep(tmp_path: Path) -> None:
     for bias in {r["bias_correction"] for r in doc["results"]}:
         errs = [r["cosine_error"] for r in doc["results"] if r["bias_correction"] == bias]
         assert errs == sorted(errs, reverse=True)
+
+
+def test_train_speed_times_the_four_ways_side_by_side(tmp_path: Path) -> None:
+    out = tmp_path / "train_speed.json"
+    cmd = [sys.executable, str(ROOT / "benchmarks" / "train_speed.py"), "--side", "32", "--tuple-images", "3"]
+    cmd += ["--steps", "1", "--json", str(out)]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    doc = json.loads(out.read_text())
+    assert doc["benchmark"] == "train_speed" and doc["params"]["side"] == 32
+    rows = doc["results"]
+    assert list(rows) == [
+        "nchw, a pass per tuple",
+        "nchw, a pass per step",
+        "nhwc, a pass per tuple",
+        "nhwc, a pass per step",
+    ]
+    assert all(r["per_image"]["p50_ms"] > 0 and r["per_image"]["n"] == 1 for r in rows.values())
+    assert rows["nchw, a pass per tuple"]["speedup_vs_nchw_a_pass_per_tuple"] == 1.0

@@ -61,6 +61,7 @@ def config(world, out: Path, epochs: int = 1) -> dict:
         # 13 tuples, 3 per step: 5 steps, the last with one tuple (rank 1 runs the zero-weight stand-in)
         "optim": {"lr": LR, "epochs": epochs, "batch_tuples": 3, "seed": 0, "device": "cpu", "threads": 1},
         "whitening": {"dim": 32},
+        "classifier": {"enable": False},  # fitted on rank 0 after training: nothing distributed to test
         "output": {"dir": str(out)},
     }
 

@@ -163,6 +163,7 @@ def small_config(world, out, epochs: int) -> TrainConfig:
             "tuples.n_query_per_epoch": 2,
             "tuples.neg_pool_size": 20,
             "whitening.enable": False,
+            "classifier.enable": False,  # fitted after training, never resumed: the trained fixture tests it
         }
     )
 
@@ -232,6 +233,9 @@ def test_trainer_recipe(world, tmp_path, monkeypatch):
     assert [id(p) for p in g1["params"]] == [id(tr.model.gem.p)]
     assert g1["lr"] == pytest.approx(10 * cfg.optim.lr) and g1["weight_decay"] == 0.0
     assert g0["weight_decay"] == cfg.optim.weight_decay
+    # on a CPU the weights are channels-last (NHWC: oneDNN trains it faster)
+    convs = [m for m in tr.model.modules() if isinstance(m, torch.nn.Conv2d)]
+    assert convs and all(m.weight.is_contiguous(memory_format=torch.channels_last) for m in convs)
     spec_bn = [m for m in tr.model.specific.modules() if isinstance(m, torch.nn.BatchNorm2d)]
     assert all(m.weight.requires_grad for m in spec_bn)
     assert not any(
@@ -276,7 +280,9 @@ def test_best_epoch_and_early_stop(world, tmp_path):
     # a learning rate that wrecks the network: validation never beats epoch 0, training stops
     # after `patience` epochs and the untrained network is kept
     cfg = train_config(world, tmp_path / "es", lr=0.05, epochs=6, patience=2)
-    cfg = cfg.override({"tuples.n_ref_per_epoch": 6, "tuples.n_query_per_epoch": 6})
+    cfg = cfg.override(
+        {"tuples.n_ref_per_epoch": 6, "tuples.n_query_per_epoch": 6, "classifier.enable": False}
+    )
     lines = []
     path = fit(cfg, show_progress=False, log=lines.append)
     hist = json.loads((path.parent / "train_log.json").read_text())["history"]

@@ -132,6 +132,11 @@ def test_check_prints_the_plan_and_trains_nothing(world, r50_weights, tmp_path) 
     assert res.exit_code == 0, res.output
     assert "resnet50, N_S=2, weights" in res.output and "GeM p 3 fixed" in res.output
     assert "exact Lw (no shrinkage)" in res.output and "20 epochs at 512 px" in res.output
+    # the paper's other N_S from the same recipe
+    res = CliRunner().invoke(main, [*args, "--n-specific", "3"])
+    assert res.exit_code == 0 and "resnet50, N_S=3, weights" in res.output, res.output
+    res = CliRunner().invoke(main, [*args, "--n-specific", "5"])
+    assert res.exit_code == 2 and "--n-specific" in res.output
 
 
 def test_check_refuses_data_that_cannot_train(tmp_path) -> None:

@@ -245,6 +245,8 @@ class Trainer:
         self.model.gem.p.requires_grad_(cfg.model.gem_learnable)
         freeze_batchnorm(self.model, train_specific_affine=cfg.optim.train_bn_affine)
         self.model.to(self.device)
+        if self.device.type == "cpu":  # oneDNN convolutions train 1.3-1.5x faster on NHWC weights
+            self.model.to(memory_format=torch.channels_last)  # (benchmarks/train_speed.py)
         self.step_module: nn.Module = TupleLoss(self.model)
         if self.dist.enabled:
             # branches a tuple does not use get no gradient: find_unused_parameters
@@ -529,7 +531,7 @@ class Trainer:
             "epoch": self.epoch,
             "config": json.dumps(cfg.to_dict()),
             "history": json.dumps(self.history),
-            "model": {k: v.detach().cpu() for k, v in self.model.state_dict().items()},
+            "model": {k: v.detach().cpu().contiguous() for k, v in self.model.state_dict().items()},
             "optimizer": self.opt.state_dict(),
             "scheduler": self.sched.state_dict(),
         }
@@ -837,6 +839,11 @@ def train_run(
     "epoch, whitening pairs); train nothing",
 )
 @click.option("--resume", is_flag=True, help="continue the run in the output folder")
+@click.option(
+    "--n-specific",
+    type=click.IntRange(0, 4),
+    help="override [model] n_specific: N_S, the condition-specific blocks (the paper compares 0, 2, 3, 4)",
+)
 @click.option("--epochs", type=int, help="override [optim] epochs")
 @click.option("--lr", type=float, help="override [optim] lr")
 @click.option("--seed", type=int, help="override [optim] seed")
@@ -851,6 +858,7 @@ def fit_command(
     weights: str | None,
     check: bool,
     resume: bool,
+    n_specific: int | None,
     epochs: int | None,
     lr: float | None,
     seed: int | None,
@@ -866,6 +874,7 @@ def fit_command(
     overrides = {
         "data.path": data_path,
         "model.weights": weights,
+        "model.n_specific": n_specific,
         "optim.epochs": epochs,
         "optim.lr": lr,
         "optim.seed": seed,
