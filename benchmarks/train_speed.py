@@ -23,6 +23,7 @@ from benchmarks.common import limit_cores_from_argv  # noqa: E402
 
 limit_cores_from_argv()
 
+import copy  # noqa: E402
 import time  # noqa: E402
 from typing import Any  # noqa: E402
 
@@ -97,14 +98,9 @@ def main(
     bins = BinTable.paper()
     torch.manual_seed(seed)
     base = build_model(arch, n_specific, bins, arch == "efficientnet_lite0")
-    models = {}
-    for layout in ("nchw", "nhwc"):
-        m = build_model(arch, n_specific, bins, False)
-        m.load_state_dict(base.state_dict())
-        freeze_batchnorm(m, train_specific_affine=True).train()
-        if layout == "nhwc":
-            m.to(memory_format=torch.channels_last)
-        models[layout] = m
+    freeze_batchnorm(base, train_specific_affine=True).train()
+    # the same weights twice: as built (NCHW) and channels-last, as fit holds them on a CPU
+    models = {"nchw": base, "nhwc": copy.deepcopy(base).to(memory_format=torch.channels_last)}
 
     def runner(layout: str, per_step: bool):
         model = models[layout]
