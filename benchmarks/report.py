@@ -10,7 +10,6 @@ from __future__ import annotations
 import json
 import math
 import re
-import statistics
 import sys
 from collections.abc import Callable, Sequence
 from pathlib import Path
@@ -724,99 +723,114 @@ def section_train_speed(doc: dict[str, Any]) -> str:
 
 
 def section_sequence(doc: dict[str, Any]) -> str:
-    """Sequences and rigs: single vs online vs offline (place sets), + rig (synthetic world), cost."""
+    """Sequences and rigs: the route matrix on place sets, the synthetic world's routes, cost, sizes."""
     res = doc["results"]
     out = []
 
     def runs(part: str) -> list[dict[str, Any]]:
         return (res.get(part) or {}).get("runs", [])
 
-    modes = ("single", "online", "offline")
-    for run in runs("gardens_point"):
-        gp = run["rows"]
-        rows = []
-        for db in dict.fromkeys(r["db"] for r in gp):
-            for stride in dict.fromkeys(r["db_stride"] for r in gp if r["db"] == db):
-                mine = [r for r in gp if r["db"] == db and r["db_stride"] == stride]
-                whole = next(r for r in mine if r["drop_seed"] is None)
-                drops = [r for r in mine if r["drop_seed"] is not None]
-                cells = [fmt(whole[f"{m}_r1_pm2"], 1) for m in modes]
-                for m in modes:
-                    v = [r[f"{m}_r1_pm2"] for r in drops]
-                    cells.append(
-                        f"{statistics.mean(v):.1f} ± {statistics.stdev(v):.1f}" if len(v) > 1 else "–"
-                    )
-                rows.append([f"night_right -> {db}", f"every {stride}", whole["queries"], *cells])
-        out.append(
-            f"Gardens Point, {run['model']}: R@1 (%) within ±2 frames, all queries, and with 20 % of the "
-            f"frames dropped at random (seeds 0, 1, 2: mean ± sd). Command: `{run['command']}`\n\n"
-            + table(
-                [
-                    "pair",
-                    "database",
-                    "queries",
-                    "single",
-                    "online",
-                    "offline",
-                    "drops: single",
-                    "online",
-                    "offline",
-                ],
-                rows,
-            )
-        )
-    for run in runs("nordland"):
-        rows = [
-            [
-                f"every {r['db_stride']}",
-                r["queries"],
-                *(fmt(r[f"{m}_r1_pm{t}"], 1) for m in modes for t in (1, 2)),
-            ]
-            for r in run["rows"]
+    def matrix(rows: list[dict[str, Any]], tol: int) -> str:
+        strides = list(dict.fromkeys(r["db_stride"] for r in rows))
+        head = ["route"] + [f"every {s}: {m}" for s in strides for m in ("single", "online", "offline")]
+        body = []
+        for route in dict.fromkeys(r["route"] for r in rows):
+            cells: list[Any] = [route]
+            for s in strides:
+                r = next(x for x in rows if x["route"] == route and x["db_stride"] == s)
+                cells += [fmt(r[f"{m}_r1_pm{tol}"], 1) for m in ("single", "online", "offline")]
+            body.append(cells)
+        return table(head, body)
+
+    def worst(rows: list[dict[str, Any]], tol: int) -> str:
+        gaps = [
+            (r[f"{m}_r1_pm{tol}"] - r[f"single_r1_pm{tol}"], r["route"], r["db_stride"], m)
+            for r in rows
+            for m in ("online", "offline")
         ]
+        g, route, stride, m = min(gaps)
+        return f"lowest against one image: {g:+.1f} points ({route}, database every {stride}, {m})"
+
+    for run in runs("gardens_point"):
+        for db in dict.fromkeys(r["db"] for r in run["rows"]):
+            mine = [r for r in run["rows"] if r["db"] == db]
+            out.append(
+                f"Gardens Point night_right -> {db}, {run['model']}: R@1 (%) within ±2 frames, per route "
+                f"(queries: {mine[0]['queries']} on the forward walk; the detour's off-map frames are not "
+                f"counted); {worst(mine, 2)}. Command: `{run['command']}`\n\n" + matrix(mine, 2)
+            )
+    for run in runs("nordland"):
         out.append(
-            f"Nordland winter -> summer, places 1788..2287, {run['model']}: R@1 (%) within ±1 / ±2 frames. "
-            f"Command: `{run['command']}`\n\n"
-            + table(["database", "queries", "single ±1", "±2", "online ±1", "±2", "offline ±1", "±2"], rows)
+            f"Nordland winter -> summer, places 1788..2287, {run['model']}: R@1 (%) within ±2 frames "
+            f"(±1 in the JSON), per route; {worst(run['rows'], 2)}. Command: `{run['command']}`\n\n"
+            + matrix(run["rows"], 2)
         )
     for run in runs("synthetic"):
         syn = run["rows"]
-        rows = [
-            [
-                r["queries"],
-                r["variant"],
-                *("/".join(f"{x:.0f}" for x in r[c]) for c in ("left", "rear", "right")),
+        for route in dict.fromkeys(r.get("route", "drive") for r in syn):
+            mine = [r for r in syn if r.get("route", "drive") == route]
+            rows = [
+                [
+                    r["queries"],
+                    r["variant"],
+                    *("/".join(f"{x:.0f}" for x in r[c]) for c in ("left", "rear", "right")),
+                ]
+                for r in mine
             ]
-            for r in syn
-        ]
-        n = {(r["queries"], c): r[f"{c}_n"] for r in syn for c in ("left",)}
-        counts = ", ".join(f"{q}: {k} per camera" for (q, _), k in n.items())
-        out.append(
-            f"Synthetic world (seed 0), {run['model']}: % localized at (0.25 m, 2°) / (0.5 m, 5°) "
-            f"/ (5 m, 10°) "
-            f"per camera ({counts}). Command: `{run['command']}`\n\n"
-            + table(["queries", "variant", "left", "rear", "right"], rows)
-        )
+            counts = ", ".join(f"{r['queries']}: {r['left_n']}" for r in mine if r["variant"] == "single")
+            out.append(
+                f"Synthetic world (seed 0, `--route {route}`), {run['model']}: % localized at (0.25 m, 2°) / "
+                f"(0.5 m, 5°) / (5 m, 10°) per camera ({counts} per camera). Command: `{run['command']}`\n\n"
+                + table(["queries", "variant", "left", "rear", "right"], rows)
+            )
     for run in runs("cost"):
         c = run["rows"][0]
         rows = [
             [
                 f"{r['n']:,}",
                 r["graph"],
+                r.get("evidence", "lost"),
                 fmt(r["online_ms"]["p50_ms"], 3),
                 fmt(r["online_ms"]["p95_ms"], 3),
                 fmt(r["offline_extra_ms_per_frame"], 3),
             ]
             for r in c["filter"]
         ]
-        search = ", ".join(
-            f"{x['n']:,} x {x['dim']} ef={x['ef']}: {x['p50_ms']} ms"
-            for x in c.get("hnsw_search_from_index_scale", [])
-        )
         out.append(
-            f"Cost of the sequence model per query (ms; top-50 candidates). Command: `{run['command']}`\n\n"
-            + table(["database", "graph", "online p50", "online p95", "offline extra per frame"], rows)
-            + (f"\n\nThe HNSW search it adds to (p50, from `index_scale.json`): {search}." if search else "")
+            f"Cost of the sequence model per query (ms; top-50 candidates; online: the filter and the "
+            f"fallback; offline: smoothing and the fallback, per frame). Command: `{run['command']}`\n\n"
+            + table(
+                ["database", "chart", "evidence", "online p50", "online p95", "offline extra per frame"], rows
+            )
+        )
+    for run in runs("sizes"):
+        rows = [
+            [
+                r["side"],
+                r["precision"],
+                fmt(r["describe_ms"], 1),
+                fmt(r["fps"], 1),
+                *(fmt(r[f"{db}_{m}"], 1) for db in ("day_left", "day_right") for m in ("single", "online")),
+            ]
+            for r in run["rows"]
+        ]
+        out.append(
+            f"Deployment sizes for a stream, {run['model']}: describe time per frame (ms, 2 cores, three "
+            f"scales) and Gardens Point R@1 (%) within ±2 frames on the forward walk, database every frame. "
+            f"Command: `{run['command']}`\n\n"
+            + table(
+                [
+                    "side",
+                    "precision",
+                    "ms/frame",
+                    "frames/s",
+                    "day_left single",
+                    "online",
+                    "day_right single",
+                    "online",
+                ],
+                rows,
+            )
         )
     return "\n\n".join(out)
 

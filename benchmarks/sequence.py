@@ -1,19 +1,23 @@
-"""Sequences and camera rigs: one image vs ``--sequence online|offline`` vs ``--rig`` vs both.
+"""Sequences and camera rigs: one image vs ``--sequence online|offline`` vs ``--rig``, on every route.
 
-(a) Gardens Point 100..199 (``../shared/data``): night_right queries against day_left and
-    day_right, database at every 1, 2 and 3 frames, queries whole and with random frame drops
-    (20 %, three seeds); R@1 within +-2 frames.
-(b) Nordland: winter queries against the summer database on places 1788..2287 (outside the
-    project's training places), R@1 within +-1 and +-2 frames.
-(c) The synthetic world: night and day query sequences of all three cameras, % localized at
-    (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg), per camera.
-(d) The filter's cost per query at 1k, 20k and 1M database entries, beside the HNSW search it
-    adds to (``benchmarks/results/index_scale.json``).
+(a) Gardens Point 100..199 (``../shared/data``): night_right walks against day_left and day_right,
+    the database at every 1, 2 and 3 frames, on a route matrix (:func:`routes`): forward,
+    reverse, 0.5x / 2x / 3x speed, stop-and-go, 30 % random drops, a mid-route start, a
+    teleport, a detour off the database and a loop; R@1 within +-2 frames.
+(b) Nordland: winter walks against the summer database on places 1788..2287 (outside the
+    project's training places), the same matrix, R@1 within +-1 and +-2 frames.
+(c) The synthetic world, each query route of ``nightloc-synth --route`` (drive, reverse,
+    stop-and-go, scattered): night and day sequences of all three cameras, % localized at
+    (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg), single camera and rig.
+(d) The filter's cost per query at 1k, 20k and 1M database entries.
+(e) Deployment sizes for streams: Gardens Point R@1 (single, online) against describe time per
+    frame at 160 / 240 / 320 / 512 / 1024 px, fp32 and int8.
 
 Descriptors come from the exported model (``--model``, or the off-the-shelf ImageNet
-EfficientNet-Lite0 exported at ``--side``); each database is searched exactly in memory
-(what the HNSW index approximates) so that one set of descriptors serves every variant, and the
-sequence model is the product's own (:class:`~nightloc.runtime.sequence_run.SequenceRunner`).
+EfficientNet-Lite0 exported at ``--side``); each database is searched exactly in memory (what
+the HNSW index approximates) so that one set of descriptors serves every route, and the
+sequence model and its fallback are the product's own
+(:class:`~nightloc.runtime.sequence_run.SequenceRunner`).
 
     .venv/bin/python benchmarks/sequence.py --json benchmarks/results/sequence.json
 """
@@ -31,7 +35,7 @@ _CORES = limit_cores_from_argv()
 import argparse  # noqa: E402
 import copy  # noqa: E402
 import json  # noqa: E402
-import re  # noqa: E402
+import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
 from types import SimpleNamespace  # noqa: E402
@@ -41,7 +45,6 @@ import numpy as np  # noqa: E402
 
 from benchmarks.common import (  # noqa: E402
     DATA,
-    ROOT,
     command_line,
     log,
     machine_info,
@@ -56,12 +59,13 @@ from nightloc.runtime.pose import localized, pose_errors  # noqa: E402
 from nightloc.runtime.records import ImageRecord  # noqa: E402
 from nightloc.runtime.rig import Rig  # noqa: E402
 from nightloc.runtime.run import Localization  # noqa: E402
-from nightloc.runtime.sequence import Observation, SequenceFilter, SequenceParams, Step, smooth  # noqa: E402
-from nightloc.runtime.sequence_graph import OrderGraph, PoseGraph  # noqa: E402
-from nightloc.runtime.sequence_run import SequenceOptions, SequenceRunner  # noqa: E402
+from nightloc.runtime.sequence import Observation, SequenceFilter, SequenceParams, Step  # noqa: E402
+from nightloc.runtime.sequence_graph import OrderChart, PoseChart  # noqa: E402
+from nightloc.runtime.sequence_run import SequenceOptions, SequenceRunner, decide  # noqa: E402
 
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 K = 10
+SIDES = (160, 240, 320, 512, 1024)
 
 
 class MemoryIndex:
@@ -107,65 +111,101 @@ def localizations(index: MemoryIndex, names: list[str], descs: np.ndarray, topk:
 
 
 def answers(
-    index: MemoryIndex, names: list[str], locs: list[Localization], options: SequenceOptions | None
+    index: MemoryIndex,
+    names: list[str],
+    locs: list[Localization],
+    options: SequenceOptions | None,
+    listed: bool = False,
 ) -> list[Localization]:
     if options is None:
         return locs
     locs = copy.deepcopy(locs)
-    SequenceRunner(SimpleNamespace(index=index, k=K), options).apply(names, locs)  # type: ignore[arg-type]
+    SequenceRunner(SimpleNamespace(index=index, k=K), options).apply(names, locs, listed=listed)  # type: ignore[arg-type]
     return locs
 
 
-def _num(s: str) -> int:
-    return int(re.findall(r"\d+", s)[-1])
+# -- the route matrix ----------------------------------------------------------------------------
+#: route classes of a walk of n frames
+ROUTES = (
+    "forward",
+    "reverse",
+    "0.5x",
+    "2x",
+    "3x",
+    "stop-and-go",
+    "drops 30%",
+    "mid-route start",
+    "teleport",
+    "detour",
+    "loop",
+)
 
 
-# -- (a) Gardens Point, (b) Nordland -------------------------------------------------------------
+def routes(n: int, seed: int = 0) -> dict[str, tuple[list[int], set[int]]]:
+    """Each route class: (the walk's frame indices in order, frames whose place the database
+    leaves out). 0.5x shows every frame twice; stop-and-go waits 3-8 frames every 12; the
+    teleport skips from 40 % to 70 % of the walk; the detour's 40-60 % stretch is not in the
+    database (a street the map does not have); the loop walks there and back."""
+    rng = np.random.default_rng(seed)
+    walk = list(range(n))
+    stop: list[int] = []
+    for i in walk:
+        stop += [i] * (1 + (int(rng.integers(3, 9)) if i % 12 == 6 else 0))
+    drops = sorted(rng.choice(n, int(round(0.7 * n)), replace=False).tolist())
+    a, b, c = int(0.4 * n), int(0.6 * n), int(0.7 * n)
+    return {
+        "forward": (walk, set()),
+        "reverse": (walk[::-1], set()),
+        "0.5x": ([i for i in walk for _ in range(2)], set()),
+        "2x": (walk[::2], set()),
+        "3x": (walk[::3], set()),
+        "stop-and-go": (stop, set()),
+        "drops 30%": (drops, set()),
+        "mid-route start": (walk[a:], set()),
+        "teleport": (walk[:a] + walk[c:], set()),
+        "detour": (walk, set(range(a, b))),
+        "loop": (walk + walk[-2::-1], set()),
+    }
+
+
 def place_set(
-    describer: Describer,
-    root: Path,
+    db_desc: np.ndarray,
+    q_desc: np.ndarray,
     db: str,
     query: str,
     files: list[str],
     strides: tuple[int, ...],
-    drop: float,
-    seeds: tuple[int, ...],
     tolerances: tuple[int, ...],
     params: SequenceParams,
 ) -> list[dict[str, Any]]:
-    dbp = [root / db / f for f in files]
-    qp = [root / query / f for f in files]
-    t0 = time.perf_counter()
-    dd = describe(describer, dbp, "overcast-reference")
-    qd = describe(describer, qp, "night" if "night" in query else "overcast-winter")
-    log(f"  {root.name}: described {len(dbp)} + {len(qp)} images in {time.perf_counter() - t0:.0f} s")
+    """The route matrix on one place set (descriptors of ``files`` in both folders)."""
     rows = []
     for stride in strides:
-        keep = list(range(0, len(files), stride))
-        recs = [ImageRecord(f"{db}/{files[i]}", dbp[i], "overcast-reference", place=i) for i in keep]
-        index = MemoryIndex(recs, dd[keep])
-        for drop_seed in (None, *seeds) if drop > 0 else (None,):
-            qi = list(range(len(files)))
-            if drop_seed is not None:
-                rng = np.random.default_rng(drop_seed)
-                qi = sorted(
-                    rng.choice(len(files), int(round(len(files) * (1 - drop))), replace=False).tolist()
-                )
-            names = [f"{query}/{files[i]}" for i in qi]
-            locs = localizations(index, names, qd[qi], params.topk)
+        for route, (walk, off) in routes(len(files)).items():
+            keep = [i for i in range(0, len(files), stride) if i not in off]
+            recs = [
+                ImageRecord(f"{db}/{files[i]}", Path(files[i]), "overcast-reference", place=i) for i in keep
+            ]
+            index = MemoryIndex(recs, db_desc[keep])
+            # unique names in walk order (a frame shown twice is two frames); the list gives the order
+            names = [f"{query}/f{k:04d}_{files[i]}" for k, i in enumerate(walk)]
+            locs = localizations(index, names, q_desc[walk], params.topk)
+            on_map = [k for k, i in enumerate(walk) if i not in off]
             row: dict[str, Any] = {
                 "db": db,
                 "query": query,
                 "db_stride": stride,
-                "drop_seed": drop_seed,
-                "queries": len(qi),
+                "route": route,
+                "queries": len(on_map),
             }
             for mode in ("single", "online", "offline"):
                 opts = None if mode == "single" else SequenceOptions(mode, params, None)
-                got = answers(index, names, locs, opts)
+                got = answers(index, names, locs, opts, listed=True)
                 for tol in tolerances:
-                    hits = [abs(_num(q.name) - _num(q.topk_names[0])) <= tol for q in got]
+                    hits = [abs(walk[k] - recs[got[k].topk_ids[0]].place) <= tol for k in on_map]
                     row[f"{mode}_r1_pm{tol}"] = round(100 * float(np.mean(hits)), 1)
+                if mode != "single":
+                    row[f"{mode}_fallbacks"] = sum(g.sequence.get("fallback") is not None for g in got)
             rows.append(row)
             log("  " + json.dumps(row))
     return rows
@@ -173,27 +213,33 @@ def place_set(
 
 def gardens_point(describer: Describer, params: SequenceParams, places: range) -> list[dict[str, Any]]:
     root = DATA / "gardens-point-100-199"
-    names = [f"Image{p:03d}.jpg" for p in places]
+    files = [f"Image{p:03d}.jpg" for p in places]
+    q = describe(describer, [root / "night_right" / f for f in files], "night")
     out = []
     for db in ("day_left", "day_right"):
-        out += place_set(describer, root, db, "night_right", names, (1, 2, 3), 0.2, (0, 1, 2), (2,), params)
+        d = describe(describer, [root / db / f for f in files], "overcast-reference")
+        out += place_set(d, q, db, "night_right", files, (1, 2, 3), (2,), params)
     return out
 
 
 def nordland(describer: Describer, params: SequenceParams) -> list[dict[str, Any]]:
     root = DATA / "nordland-64x32"
     files = sorted(p.name for p in (root / "summer").iterdir())[1788:2288]
-    return place_set(describer, root, "summer", "winter", files, (1, 2), 0.0, (), (1, 2), params)
+    d = describe(describer, [root / "summer" / f for f in files], "overcast-reference")
+    q = describe(describer, [root / "winter" / f for f in files], "overcast-winter")
+    return place_set(d, q, "summer", "winter", files, (1, 2), (1, 2), params)
 
 
 # -- (c) the synthetic world ---------------------------------------------------------------------
-def synthetic(describer: Describer, params: SequenceParams, seed: int) -> list[dict[str, Any]]:
+def synthetic(
+    describer: Describer, params: SequenceParams, seed: int, route: str = "drive"
+) -> list[dict[str, Any]]:
     from nightloc.runtime.readers import open_ground_truth
     from nightloc.synth import synthesize
 
     with tempfile.TemporaryDirectory() as tmp:
         world = Path(tmp) / "world"
-        synthesize(world, seed=seed)
+        synthesize(world, seed=seed, route=route)
         ds = open_ground_truth(world)
         db = ds.database
         index = MemoryIndex(db, describe(describer, [r.path for r in db], "overcast-reference"))
@@ -220,7 +266,7 @@ def synthetic(describer: Describer, params: SequenceParams, seed: int) -> list[d
             }
             for name, opts in variants.items():
                 got = answers(index, names, locs, opts)
-                row: dict[str, Any] = {"queries": group, "variant": name}
+                row: dict[str, Any] = {"route": route, "queries": group, "variant": name}
                 for cam in ("left", "rear", "right"):
                     mine = [
                         (loc, q)
@@ -239,51 +285,92 @@ def synthetic(describer: Describer, params: SequenceParams, seed: int) -> list[d
 
 # -- (d) cost ------------------------------------------------------------------------------------
 def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dict[str, Any]]:
+    """Filter + fallback cost per frame on a walk 1 m apart through a database of ``n``, two
+    kinds of evidence: ``tracking`` (the walk's place scores above a clutter of candidates
+    anywhere, as in a night walk the sequence follows) and ``lost`` (random scores: the
+    newborn states never settle, the most states a frame can hold)."""
     rng = np.random.default_rng(0)
     rows = []
     for n in sizes:
-        # a posed database: a road of n frames 1 m apart (3 cameras' worth of clutter), plus the order graph
         x = np.arange(n, dtype=np.float64)
         centres = np.stack([x, rng.normal(0, 0.3, n), np.zeros(n)], axis=1)
         axes = np.tile([1.0, 0.0, 0.0], (n, 1))
-        for kind, graph in (
-            ("order", OrderGraph(np.arange(n), params)),
-            ("pose", PoseGraph(centres, axes, params)),
-        ):
-            filt = SequenceFilter(graph, params)
-            true = 100
-            online, offline, results = [], [], []
-            for _ in range(steps):
-                true = min(n - 1, true + int(rng.integers(0, 3)))
-                near = np.clip(true + rng.integers(-3, 4, 10), 0, n - 1)
-                ids = np.unique(np.concatenate([near, rng.integers(0, n, params.topk)]))[: params.topk]
-                obs = Observation(ids, np.sort(rng.uniform(0.5, 0.9, len(ids)))[::-1])
+        t0 = time.perf_counter()
+        charts = (("order", OrderChart(np.arange(n))), ("pose", PoseChart(centres, axes)))
+        built = time.perf_counter() - t0
+        for kind, chart in charts:
+            for evidence in ("tracking", "lost"):
+                filt = SequenceFilter(chart, params)
+                true = 100
+                online, results, observations = [], [], []
+                for _ in range(steps):
+                    true = min(n - 1, true + 1)
+                    near = np.clip(true + rng.integers(-3, 4, 10), 0, n - 1)
+                    ids = np.unique(np.concatenate([near, rng.integers(0, n, params.topk)]))[: params.topk]
+                    scores = rng.normal(0.5, 0.03, n)
+                    if evidence == "tracking":
+                        scores[true] += 0.1
+                    order = np.argsort(-scores[ids], kind="stable")
+                    obs = Observation(ids[order], scores[ids][order], lambda j, s=scores: s[j])
+                    t0 = time.perf_counter()
+                    results.append(filt.step(obs, Step(1, 1.0 if kind == "pose" else None)))
+                    online.append(time.perf_counter() - t0)
+                    observations.append(obs)
                 t0 = time.perf_counter()
-                results.append(filt.step(obs, Step(1, 1.0 if kind == "pose" else None)))
-                online.append(time.perf_counter() - t0)
-            t0 = time.perf_counter()
-            smooth(results)
-            offline.append((time.perf_counter() - t0) / steps)
-            rows.append(
-                {
-                    "n": n,
-                    "graph": kind,
-                    "online_ms": summarize(online),
-                    "offline_extra_ms_per_frame": round(1000 * offline[0], 4),
-                }
+                decide(chart, params, results, observations, "offline")
+                offline = (time.perf_counter() - t0) / steps
+                rows.append(
+                    {
+                        "n": n,
+                        "graph": kind,
+                        "evidence": evidence,
+                        "online_ms": summarize(online),
+                        "offline_extra_ms_per_frame": round(1000 * offline, 4),
+                        "charts_built_s": round(built, 2),
+                    }
+                )
+                log(f"  cost n={n} {kind} {evidence}: online p50 {rows[-1]['online_ms']['p50_ms']:.3f} ms")
+    return [{"filter": rows}]
+
+
+# -- (e) deployment sizes --------------------------------------------------------------------------
+def sizes(tmp: Path, params: SequenceParams, cores: int) -> list[dict[str, Any]]:
+    """R@1 (single, online; forward walk, database every frame) and describe time per frame at
+    each side, fp32 and int8 (calibrated on ../shared's unpaired RobotCar day/night frames)."""
+    root = DATA / "gardens-point-100-199"
+    files = [f"Image{p:03d}.jpg" for p in range(100, 200)]
+    calib = _calibration(tmp / "calibration", DATA / "robotcar-day-night-unpaired")
+    rows = []
+    for side in SIDES:
+        for precision in ("fp32", "int8"):
+            model = _offtheshelf(
+                tmp / f"{side}-{precision}", side, int8_calibration=calib if precision == "int8" else None
             )
-            log(f"  cost n={n} {kind}: online p50 {rows[-1]['online_ms']['p50_ms']:.3f} ms")
-    try:
-        idx = json.loads((ROOT / "benchmarks" / "results" / "index_scale.json").read_text())
-        search = [
-            {"n": r["n"], "dim": r["dim"], "ef": h["ef"], "p50_ms": round(h["latency"]["p50_ms"], 3)}
-            for r in idx["results"]
-            for h in r["hnsw"]
-            if h["ef"] in (64, 256)
-        ]
-    except (OSError, KeyError, ValueError):
-        search = []
-    return [{"filter": rows, "hnsw_search_from_index_scale": search}]
+            d = Describer(model, precision=precision, threads=cores)
+            t0 = time.perf_counter()
+            q = describe(d, [root / "night_right" / f for f in files], "night")
+            ms = 1000 * (time.perf_counter() - t0) / len(files)
+            row: dict[str, Any] = {"side": side, "precision": precision, "describe_ms": round(ms, 1)}
+            row["fps"] = round(1000 / ms, 1)
+            for db in ("day_left", "day_right"):
+                dd = describe(d, [root / db / f for f in files], "overcast-reference")
+                got = place_set(dd, q, db, "night_right", files, (1,), (2,), params)
+                fwd = next(r for r in got if r["route"] == "forward")
+                row[f"{db}_single"] = fwd["single_r1_pm2"]
+                row[f"{db}_online"] = fwd["online_r1_pm2"]
+                row[f"{db}_offline"] = fwd["offline_r1_pm2"]
+            rows.append(row)
+            log("  " + json.dumps(row))
+    return rows
+
+
+def _calibration(out: Path, src: Path) -> Path:
+    """A calibration folder named by condition: the unpaired RobotCar day and night frames."""
+    for sub, cond in (("day", "overcast-reference"), ("night", "night")):
+        (out / cond).mkdir(parents=True, exist_ok=True)
+        for f in sorted((src / sub).iterdir()):
+            (out / cond / f.name).symlink_to(f)
+    return out
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -291,13 +378,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, default=None, help="exported model dir [default: off-the-shelf]")
     ap.add_argument("--label", default=None, help="the model's name in the tables [default: its folder]")
     ap.add_argument("--side", type=int, default=320, help="max side of the off-the-shelf export")
-    ap.add_argument("--parts", default="gardens_point,nordland,synthetic,cost")
+    ap.add_argument("--parts", default="gardens_point,nordland,synthetic,cost,sizes")
     ap.add_argument(
         "--gp-places", default="100-199", help="Gardens Point places (a trained model: the held-out 170-199)"
     )
     ap.add_argument("--sizes", default="1000,20000,1000000")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--seed", type=int, default=0, help="synthetic world seed")
+    ap.add_argument("--routes", default="drive,reverse,stop-and-go,scattered", help="synthetic query routes")
     ap.add_argument("--cores", type=int, default=2)
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument(
@@ -311,7 +399,6 @@ def main(argv: list[str] | None = None) -> int:
     parts = a.parts.split(",")
     lo, hi = (int(x) for x in a.gp_places.split("-"))
     results: dict[str, Any] = {}
-    model_dir = a.model
     label = a.label or (
         a.model.name if a.model else f"off-the-shelf EfficientNet-Lite0, {a.side} px, 3 scales"
     )
@@ -321,8 +408,9 @@ def main(argv: list[str] | None = None) -> int:
         results[part] = {"runs": [{"model": model, "command": cmd, "rows": rows}]}
 
     with tempfile.TemporaryDirectory() as tmp:
-        if model_dir is None and set(parts) - {"cost"}:
-            model_dir = _offtheshelf(Path(tmp), a.side)
+        model_dir = a.model
+        if model_dir is None and set(parts) & {"gardens_point", "nordland", "synthetic"}:
+            model_dir = _offtheshelf(Path(tmp) / "m", a.side)
         describer = Describer(model_dir, threads=a.cores) if model_dir is not None else None
         if "gardens_point" in parts:
             store("gardens_point", gardens_point(describer, params, range(lo, hi + 1)), label)  # type: ignore[arg-type]
@@ -333,9 +421,16 @@ def main(argv: list[str] | None = None) -> int:
             if a.model is None:
                 syn = Describer(_offtheshelf(Path(tmp) / "s", 160, scales="1"), threads=a.cores)
                 syn_label = "off-the-shelf EfficientNet-Lite0, 160 px"
-            store("synthetic", synthetic(syn, params, a.seed), syn_label)  # type: ignore[arg-type]
+            rows = [r for route in a.routes.split(",") for r in synthetic(syn, params, a.seed, route)]  # type: ignore[arg-type]
+            store("synthetic", rows, syn_label)
         if "cost" in parts:
             store("cost", cost(tuple(int(s) for s in a.sizes.split(",")), a.steps, params), "-")
+        if "sizes" in parts:
+            store(
+                "sizes",
+                sizes(Path(tmp) / "sizes", params, a.cores),
+                "off-the-shelf EfficientNet-Lite0, 3 scales",
+            )
     if a.merge and a.json and a.json.is_file():
         results = merge(json.loads(a.json.read_text()).get("results", {}), results)
     doc = result_doc("sequence", {"sequence_params": params.__dict__}, results, started, machine)
@@ -355,41 +450,21 @@ def merge(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:
     return out
 
 
-def _offtheshelf(tmp: Path, side: int, scales: str = "1,0.7071,0.5") -> Path:
+def _offtheshelf(
+    tmp: Path, side: int, scales: str = "1,0.7071,0.5", int8_calibration: Path | None = None
+) -> Path:
     """The off-the-shelf ImageNet EfficientNet-Lite0 (N_S=0) exported at ``side`` px."""
-    import subprocess
-
     tmp.mkdir(parents=True, exist_ok=True)
     bindir = Path(sys.executable).parent
-    subprocess.run(
-        [
-            str(bindir / "nightloc-train"),
-            "init",
-            "--arch",
-            "efficientnet_lite0",
-            "--n-specific",
-            "0",
-            "-o",
-            str(tmp / "m.pt"),
-        ],
-        check=True,
-        capture_output=True,
-    )
+    ckpt = tmp / "m.pt"
+    init = [str(bindir / "nightloc-train"), "init", "--arch", "efficientnet_lite0", "--n-specific", "0"]
+    subprocess.run([*init, "-o", str(ckpt)], check=True, capture_output=True)
     out = tmp / "onnx"
-    subprocess.run(
-        [
-            str(bindir / "nightloc-export"),
-            str(tmp / "m.pt"),
-            "-o",
-            str(out),
-            "--max-side",
-            str(side),
-            "--scales",
-            scales,
-        ],
-        check=True,
-        capture_output=True,
-    )
+    export = [str(bindir / "nightloc-export"), str(ckpt), "-o", str(out), "--max-side", str(side)]
+    export += ["--scales", scales]
+    if int8_calibration is not None:
+        export += ["--int8", "--calibration", str(int8_calibration)]
+    subprocess.run(export, check=True, capture_output=True)
     return out
 
 

@@ -83,8 +83,12 @@ class Localizer:
         name: str | None = None,
         k: int | None = None,
         fuse_topk: int | None = None,
+        candidates: int | None = None,
     ) -> Localization:
         """Localize one image (an RGB uint8 array, or a path decoded with OpenCV).
+
+        ``candidates``: index candidates kept in ``cand_ids`` for a sequence model (default
+        the localizer's ``candidates``, at least ``k``).
 
         An array must be ``(H, W)``, ``(H, W, 1|3|4)`` uint8 or uint16 with ``H, W >= 1`` and at
         most ``NIGHTLOC_MAX_PIXELS`` pixels (ImageError otherwise, also a ValueError).
@@ -97,7 +101,7 @@ class Localizer:
         else:
             img = _as_rgb(image, name or "<array>")
         decode = time.perf_counter() - t0
-        return self._localize(img, name or "<array>", condition, bin_name, decode, k, fuse_topk)
+        return self._localize(img, name or "<array>", condition, bin_name, decode, k, fuse_topk, candidates)
 
     def _localize(
         self,
@@ -108,8 +112,10 @@ class Localizer:
         decode_s: float,
         k: int | None = None,
         fuse_topk: int | None = None,
+        candidates: int | None = None,
     ) -> Localization:
         k = k or self.k
+        cands = self.candidates if candidates is None else candidates
         fuse = fuse_topk or self.fuse_topk
         t = {"decode": decode_s}
         choice = None
@@ -124,7 +130,7 @@ class Localizer:
             t0 = time.perf_counter()
             d = self.describer.describe_bin(img, b)
             t1 = time.perf_counter()
-            i, sc = self.index.search(d, max(k, fuse, self.candidates))
+            i, sc = self.index.search(d, max(k, fuse, cands))
             t["describe"] += t1 - t0
             t["search"] += time.perf_counter() - t1
             if best is None or float(sc[0][0]) > best[0]:
@@ -166,9 +172,14 @@ class Localizer:
         return [("--model", self.describer.model_dir), ("--index", self.index.path)]
 
     def localize_paths(
-        self, items: list[QueryItem], conditions: list[str], queue_size: int = 8
+        self,
+        items: list[QueryItem],
+        conditions: list[str],
+        queue_size: int = 8,
+        candidates: int | None = None,
     ) -> Iterator[tuple[QueryItem, Localization | None, ImageError | None]]:
-        """Localize many files, decoding ahead in a background thread (bounded queue)."""
+        """Localize many files, decoding ahead in a background thread (bounded queue);
+        ``candidates``: as in :meth:`localize`."""
         bins = [self._bin(c) for c in conditions]
         for d in prefetch_images(range(len(items)), lambda i: items[i].path, maxsize=queue_size):
             it = items[d.item]
@@ -176,7 +187,9 @@ class Localizer:
                 yield it, None, d.error
                 continue
             try:  # a descriptor the index refuses (NaN) fails this image alone
-                loc = self._localize(d.image, it.name, conditions[d.item], bins[d.item], d.seconds)
+                loc = self._localize(
+                    d.image, it.name, conditions[d.item], bins[d.item], d.seconds, candidates=candidates
+                )
             except ImageError as e:
                 yield it, None, ImageError(f"{it.path}: {e}")
                 continue

@@ -9,6 +9,7 @@ both are checked before any work (never an input, never replaced without ``--ove
 
 from __future__ import annotations
 
+import math
 import os
 import sys
 import time
@@ -125,7 +126,6 @@ def run_queries(
     runner = SequenceRunner(localizer, sequence) if sequence is not None else None  # checks the database
     if runner is not None:  # and the order of the frames, before any work
         frames = runner.split([it.name for it in keep], listed=any(it.source for it in keep))
-        localizer.candidates = max(localizer.candidates, runner.options.candidates)
     # a failure at any step (e.g. writing --pairs) leaves none of the outputs behind
     with outputs_or_none([out, h5, pairs, report, kapture]), atomic_open(jsonl, "w", encoding="utf-8") as fj:
         for it, why in bad:
@@ -138,7 +138,8 @@ def run_queries(
         done: list[tuple[QueryItem, Localization]] = []
         locs: list[Localization | None] = []
         with progress_bar(len(keep), "localizing", progress) as bar:
-            for it, loc, err in localizer.localize_paths(keep, keep_conds, queue_size):
+            cands = runner.options.candidates if runner is not None else None
+            for it, loc, err in localizer.localize_paths(keep, keep_conds, queue_size, cands):
                 bar.update(1)
                 locs.append(loc)
                 if err is not None:
@@ -282,31 +283,23 @@ def run_queries(
 @click.option(
     "--max-gap",
     type=float,
-    default=SequenceOptions.max_gap,
-    show_default=True,
-    help="seconds between two frames that start a new sequence",
+    default=None,
+    help=f"seconds between two frames that start a new sequence [default: {SequenceOptions.max_gap:g}]",
 )
 @click.option(
     "--max-step",
     type=float,
-    default=SequenceParams.max_step,
-    show_default=True,
-    help="how far one sequence step may go: database frames for a place set, metres for a posed "
-    "database without timestamps (with timestamps: --max-speed x the time gap)",
-)
-@click.option(
-    "--max-speed",
-    type=float,
-    default=SequenceParams.max_speed,
-    show_default=True,
-    help="metres per second a posed sequence may move between timestamped frames",
+    default=None,
+    help="the fastest motion the sequence model considers, in database spacings per frame "
+    "(place set: database frames; posed database: its median image spacing), either direction "
+    f"[default: {SequenceParams.max_step:g}]",
 )
 @click.option(
     "--seq-topk",
     type=int,
-    default=SequenceParams.topk,
-    show_default=True,
-    help="database candidates per frame for the sequence model (states outside get a floor)",
+    default=None,
+    help="database candidates per frame for the sequence model (states outside get a floor) "
+    f"[default: {SequenceParams.topk}]",
 )
 @click.option(
     "--precision",
@@ -345,10 +338,9 @@ def cli(
     fuse_topk: int,
     sequence_mode: str | None,
     rig: bool,
-    max_gap: float,
-    max_step: float,
-    max_speed: float,
-    seq_topk: int,
+    max_gap: float | None,
+    max_step: float | None,
+    seq_topk: int | None,
     precision: str,
     threads: int | None,
     ef: int | None,
@@ -399,7 +391,7 @@ def cli(
     for line in notes:
         click.echo(line, err=True)
     check_unique(items)
-    seq = _sequence_options(sequence_mode, rig, max_gap, max_step, max_speed, seq_topk, items, dataset)
+    seq = _sequence_options(sequence_mode, rig, max_gap, max_step, seq_topk, items, dataset)
     s = run_queries(
         loc,
         items,
@@ -445,23 +437,35 @@ def cli(
 def _sequence_options(
     mode: str | None,
     rig: bool,
-    max_gap: float,
-    max_step: float,
-    max_speed: float,
-    topk: int,
+    max_gap: float | None,
+    max_step: float | None,
+    topk: int | None,
     items: list[QueryItem],
     dataset: Path | None,
 ) -> SequenceOptions | None:
     """``--sequence``/``--rig`` as options (None: every image alone); the rig's extrinsics
-    from ``--dataset`` or the RobotCar Seasons root above the first query."""
-    if mode is None and not rig:
-        return None
-    try:
-        params = SequenceParams(topk=topk, max_step=max_step, max_speed=max_speed)
-    except ValueError as e:
-        raise NightlocError(f"--sequence: {e}") from None
-    if max_gap <= 0:
+    from ``--dataset`` or the RobotCar Seasons root above the first query. The sequence
+    options are checked whether or not they are used, and need ``--sequence`` or ``--rig``."""
+    given = {"--max-gap": max_gap, "--max-step": max_step, "--seq-topk": topk}
+    for flag, value in given.items():
+        if value is not None and not (isinstance(value, int) or math.isfinite(value)):
+            raise NightlocError(f"{flag} must be a finite number, got {value}")
+    if max_gap is not None and max_gap <= 0:
         raise NightlocError(f"--max-gap must be > 0 seconds, got {max_gap}")
+    if max_step is not None and not 0 < max_step <= 1000:
+        raise NightlocError(f"--max-step must be in (0, 1000] database spacings per frame, got {max_step}")
+    if topk is not None and topk < 1:
+        raise NightlocError(f"--seq-topk must be >= 1, got {topk}")
+    if mode is None and not rig:
+        used = [flag for flag, value in given.items() if value is not None]
+        if used:
+            raise NightlocError(f"{', '.join(used)} go(es) with --sequence or --rig")
+        return None
+    defaults = SequenceParams()
+    params = SequenceParams(
+        topk=topk if topk is not None else defaults.topk,
+        max_step=max_step if max_step is not None else defaults.max_step,
+    )
     the_rig = None
     if rig:
         root = dataset
@@ -474,7 +478,8 @@ def _sequence_options(
                 "extrinsics/<camera>_extrinsics.txt), or query images inside such a root"
             )
         the_rig = Rig.from_dataset(root)
-    return SequenceOptions(mode, params, max_gap, the_rig)
+    gap = SequenceOptions.max_gap if max_gap is None else max_gap
+    return SequenceOptions(mode, params, gap, the_rig)
 
 
 def _cli_inputs(

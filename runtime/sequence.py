@@ -1,21 +1,26 @@
-"""Sequence localization: a hidden Markov model whose states are the database images.
+"""Sequence localization: a hidden Markov model over (database image, motion) states.
 
-Each query frame is an observation: the index's top-K database images and their scores
-(cosine similarity, or a camera rig's summed support, :mod:`.rig`). The model is
+A state is a database image *and* how the camera moves along the database: a signed speed in
+database spacings per frame (forward or backward along the route, from ``max_step / 16`` to
+``max_step``, bins a factor sqrt(2) apart) and whether the camera is stopped (it keeps its speed
+while it waits). The motion is estimated from the frames themselves:
 
-* **emission** ``exp(score / temperature)`` for the top-K and for the successors the model
-  predicts (their true similarity when the index can give it), and a floor
-  ``exp(score_K / temperature)`` for every other state (their score is at most the K-th);
-* **transitions** from the database's own geometry (:mod:`.sequence_graph`): uniform over the
-  states a step can reach (database order: 0..``max_step`` frames ahead; poses: within a
-  radius and a heading change), with a small probability of a jump anywhere.
+* **transitions** move a state ``speed x frames`` spacings along its route direction (the
+  chart, :mod:`.sequence_graph`, knows the database's geometry), with Gaussian position noise
+  ``sigma`` per frame; the speed persists (a neighbouring bin with ``speed_change`` per frame,
+  the other direction with ``reverse``), a moving camera stops with ``stop`` and a stopped one
+  waits with ``stay``; a step jumps anywhere with ``jump``;
+* **newborn states** (position known, motion not yet) are born at the frame's top-K and at the
+  predicted positions, from the jump and "elsewhere" mass; a jump keeps the pace the sequence
+  has shown (a robot that skipped frames still drives at its speed);
+* **emission** ``exp((score - top) / (temperature x spread))`` over the index's top-K and the
+  predicted states (their true similarity), a floor for every other state.
 
-The belief lives on a small support per frame (the top-K plus the predicted successors of the
-most likely states) and one lumped "elsewhere" state for the other ``N - n`` states, so a
-step costs ``O(K^2)`` whatever the database size: no dense ``N``-vector per query.
-
-:class:`SequenceFilter` is the online form (forward filtering: each answer uses only the
-frames before it); :func:`smooth` the offline one (forward-backward posteriors).
+The belief lives on a small support (at most ``max_states`` tracked and ``newborn`` newborn
+states) plus one lumped "elsewhere" state, so a step costs the same whatever the database size.
+:class:`SequenceFilter` is the online form (forward filtering), :func:`smooth` the offline one
+(forward-backward posteriors). Which answer to trust (the sequence's or the single image's) is
+decided by :mod:`.sequence_run`.
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from __future__ import annotations
 import math
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from functools import lru_cache
 
 import numpy as np
 
@@ -32,51 +38,96 @@ MODES = ("online", "offline")
 
 @dataclass(frozen=True)
 class SequenceParams:
-    """The sequence model's settings (see the module docstring)."""
+    """The sequence model's settings (see the module docstring); lengths in database spacings."""
 
     #: database candidates per frame taken from the index
     topk: int = 50
     #: emission ``exp(score / (temperature * spread))``, spread = the standard deviation of the
     #: frame's top-K scores (so one setting fits whitened and plain descriptors alike)
     temperature: float = 2.0
-    #: database order: frames a step may go ahead; poses: metres a step may go (no timestamps)
-    max_step: float = 3.0
-    #: database order: frames a step may go back
-    back_steps: int = 0
-    #: database order: relative chance of a step of 0, 1, 2, ... database frames (the last
-    #: repeats up to ``max_step``; a step back weighs as much as the first); peaked at one frame
-    step_weights: tuple[float, ...] = (0.7, 1.0, 0.7, 0.35)
-    #: poses with timestamps: a step may go ``max_speed * gap`` metres (at least ``min_radius``)
-    max_speed: float = 20.0
-    min_radius: float = 2.0
-    #: poses: largest heading change (degrees) of one step
-    max_turn: float = 45.0
-    #: probability that a step jumps anywhere in the database
+    #: the fastest motion, in database spacings per frame
+    max_step: float = 4.0
+    #: speed bins per direction, from ``max_step`` down by factors of sqrt(2)
+    speeds: int = 9
+    #: position noise per frame (spacings), and its share that grows with the speed (a speed
+    #: between two bins)
+    sigma: float = 0.5
+    speed_noise: float = 0.0
+    #: per frame: chance that the speed moves to a neighbouring bin / reverses direction
+    speed_change: float = 0.005
+    reverse: float = 1e-3
+    #: per frame: chance that a moving camera stops, and that a stopped one stays stopped
+    stop: float = 0.01
+    stay: float = 0.8
+    #: per frame: chance of a jump anywhere in the database
     jump: float = 1e-3
-    #: sources whose successors join the next frame's support
-    spread_sources: int = 10
-    #: successors taken from each source (nearest first)
-    spread: int = 32
+    #: posed databases: largest heading change (degrees) between a state and its successor
+    max_turn: float = 45.0
+    #: support kept per frame: tracked states and newborn states
+    max_states: int = 256
+    newborn: int = 64
+    #: newborn states that start stopped
+    born_stopped: float = 0.0
+    #: fallback (:mod:`.sequence_run`): frames over which the sequence answer must be confirmed
+    #: by retrieval (within ``agree`` spacings of one of the frame's top-10), and the share of
+    #: them needed online and offline; below it the single-image answer stands
+    window: int = 10
+    confirm_online: float = 0.9
+    confirm_offline: float = 0.7
+    agree: float = 1.5
+    #: candidates that can confirm, the posterior the sequence's answer needs, and how near
+    #: (spacings) a candidate must be for the answer to move to it (the best-scoring one)
+    confirm_top: int = 10
+    min_posterior: float = 0.0
+    snap: float = 0.5
+    #: the sequence's answer may score at most this many spreads (of the frame's top-K scores)
+    #: below the single-image top-1
+    max_deficit: float = 3.0
+    #: the mean evidence (log predictive ratio against a uniform guess) over the window that
+    #: the sequence's answer needs
+    min_evidence: float = -1e9
 
     def __post_init__(self) -> None:
         checks = {
             "topk": self.topk >= 1,
-            "temperature": self.temperature > 0,
-            "max_step": self.max_step > 0,
-            "back_steps": self.back_steps >= 0,
-            "max_speed": self.max_speed > 0,
-            "min_radius": self.min_radius >= 0,
-            "max_turn": 0 < self.max_turn <= 180,
+            "temperature": _finite(self.temperature) and self.temperature > 0,
+            "max_step": _finite(self.max_step) and 0 < self.max_step <= 1000,
+            "speeds": 1 <= self.speeds <= 32,
+            "sigma": _finite(self.sigma) and self.sigma > 0,
+            "speed_noise": _finite(self.speed_noise) and 0 <= self.speed_noise < 1,
+            "speed_change": 0 <= self.speed_change < 0.5,
+            "reverse": 0 <= self.reverse < 0.5,
+            "stop": 0 <= self.stop < 1,
+            "stay": 0 <= self.stay < 1,
             "jump": 0 < self.jump < 1,
-            "spread_sources": self.spread_sources >= 0,
-            "spread": self.spread >= 1,
-            "step_weights": len(self.step_weights) > 0 and all(w > 0 for w in self.step_weights),
+            "max_turn": 0 < self.max_turn <= 180,
+            "max_states": self.max_states >= 1,
+            "newborn": self.newborn >= 1,
+            "born_stopped": 0 <= self.born_stopped < 1,
+            "window": self.window >= 1,
+            "confirm_online": 0 <= self.confirm_online <= 1,
+            "confirm_offline": 0 <= self.confirm_offline <= 1,
+            "agree": _finite(self.agree) and self.agree > 0,
+            "confirm_top": self.confirm_top >= 1,
+            "min_posterior": 0 <= self.min_posterior <= 1,
+            "snap": _finite(self.snap) and self.snap >= 0,
+            "max_deficit": self.max_deficit > 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
             raise ValueError(
                 f"invalid sequence setting(s): {', '.join(f'{k}={getattr(self, k)}' for k in bad)}"
             )
+
+    @property
+    def velocities(self) -> np.ndarray:
+        """The signed speed bins (spacings per frame), ascending: backward then forward."""
+        s = self.max_step * 2.0 ** (-np.arange(self.speeds)[::-1] / 2)
+        return np.concatenate([-s[::-1], s])
+
+
+def _finite(x: float) -> bool:
+    return isinstance(x, (int, float)) and math.isfinite(x)
 
 
 @dataclass(frozen=True)
@@ -121,139 +172,382 @@ class Observation:
         return float(self.scores.min())
 
 
-class Graph:
-    """Transitions between database states (see :mod:`.sequence_graph` for the two kinds)."""
+@dataclass
+class Neighbours:
+    """Database states near sources (pairs): ``owner`` indexes the sources, ``dst`` the
+    database; ``along`` is the offset along the source's route direction and ``lateral2`` the
+    squared offset across it (spacings); ``flip``: the destination's direction is opposite."""
 
+    owner: np.ndarray
+    dst: np.ndarray
+    along: np.ndarray
+    lateral2: np.ndarray
+    flip: np.ndarray
+
+
+class Chart:
+    """The database's geometry for the motion model (see :mod:`.sequence_graph`)."""
+
+    #: database states
     n: int
+    #: the length of one database spacing in the chart's own unit (place numbers, metres)
+    unit: float
+    #: whether states are metric poses (the answer is a pose: where sequence and retrieval
+    #: agree on the place, the best-matching image gives it) or places in an order
+    metric: bool = False
 
-    def transition(self, src: np.ndarray, dst: np.ndarray, step: Step) -> np.ndarray:
-        """``(len(src), len(dst))`` probabilities of a step from each source to each
-        destination; a row sums to the source's mass that lands among ``dst``."""
+    def neighbours(self, src: np.ndarray, reach: float) -> Neighbours:
+        """Every state within ``reach`` spacings of each source (itself included)."""
         raise NotImplementedError
 
-    def successors(self, src: np.ndarray, step: Step, limit: int) -> np.ndarray:
-        """States one step from each of ``src`` (at most ``limit`` each, nearest first)."""
+    def close(self, a: np.ndarray, b: np.ndarray, spacings: float) -> np.ndarray:
+        """Whether states ``a[i]`` and ``b[i]`` are within ``spacings`` of each other (and, for
+        posed states, look the same way)."""
         raise NotImplementedError
+
+    def same_way(self, state: int) -> int:
+        """How many states a sequence through ``state`` can be at (posed: those looking about
+        the same way; else all)."""
+        return self.n
 
 
 @dataclass
 class StepResult:
     """The support of one frame and what the model made of it."""
 
-    support: np.ndarray  # (n,) database ids
-    emission: np.ndarray  # (n + 1,) relative emission, last = elsewhere
-    matrix: np.ndarray  # (m + 1, n + 1) transition from the previous support (+ elsewhere)
+    pos: np.ndarray  # (n,) database ids of the support states
+    code: np.ndarray  # (n,) motion code: speed bin (+ bins when stopped), -1 = newborn
     posterior: np.ndarray  # (n + 1,) filtered posterior, last = elsewhere
+    emission: np.ndarray  # (n + 1,) relative emission, last = elsewhere
     scores: np.ndarray  # (n,) the score each support state was given
+    #: transitions from the previous frame's support (COO): source row, destination row, weight
+    src: np.ndarray
+    dst: np.ndarray
+    weight: np.ndarray
+    jump: float  # the step's jump probability
+    n_all: int  # database size
+    #: log of how much better the motion model predicted this frame than a uniform guess
+    evidence: float = 0.0
 
-    def best(self) -> tuple[int, float, float]:
-        """(database id, filtered posterior, score) of the most likely state."""
-        j = int(np.argmax(self.posterior[:-1]))
-        return int(self.support[j]), float(self.posterior[j]), float(self.scores[j])
+    def marginal(self, posterior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """(database ids, probability) of each position in the support, summed over motion."""
+        post = self.posterior if posterior is None else posterior
+        ids, inv = np.unique(self.pos, return_inverse=True)
+        return ids, np.bincount(inv, post[:-1], minlength=len(ids))
+
+    def best(self, posterior: np.ndarray | None = None) -> tuple[int, float, float]:
+        """(database id, probability, score) of the most likely position."""
+        ids, m = self.marginal(posterior)
+        j = int(np.argmax(m))
+        score = float(self.scores[np.flatnonzero(self.pos == ids[j])[0]])
+        return int(ids[j]), float(m[j]), score
+
+    def speed(self, db_id: int, velocities: np.ndarray, posterior: np.ndarray | None = None) -> float | None:
+        """The most likely signed speed (spacings per frame; 0 when stopped) at ``db_id``, or
+        None when its states are all newborn."""
+        post = self.posterior if posterior is None else posterior
+        mine = np.flatnonzero((self.pos == db_id) & (self.code >= 0))
+        if len(mine) == 0:
+            return None
+        c = int(self.code[mine[np.argmax(post[mine])]])
+        return 0.0 if c >= len(velocities) else float(velocities[c])
+
+
+class Motion:
+    """The motion codes' Markov chain: moving bins ``0..B-1``, stopped ``B..2B-1`` (same speed)."""
+
+    def __init__(self, params: SequenceParams) -> None:
+        self.params = params
+        self.v = params.velocities
+        self.bins = len(self.v)
+        self.codes = 2 * self.bins
+        self.base_born = np.concatenate(
+            [
+                np.full(self.bins, (1 - params.born_stopped) / self.bins),
+                np.full(self.bins, params.born_stopped / self.bins),
+            ]
+        )
+
+    def matrix(self, frames: int) -> np.ndarray:
+        """``(codes, codes)`` transition probabilities over ``frames`` frames."""
+        return _code_matrix(self.params, max(1, int(frames)))
+
+    def transitions(
+        self, codes: np.ndarray, frames: int, born: np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """(state row, next code, probability) of every likely transition of states with
+        ``codes`` (-1: newborn, moving as ``born`` says) over ``frames`` frames."""
+        start, count, to, prob = _code_rows(self.params, max(1, int(frames)))
+        rows = np.where(codes < 0, self.codes, codes)
+        born_to = np.flatnonzero(born > 1e-4)
+        count = np.append(count, len(born_to))
+        start = np.append(start, len(to))
+        to, prob = np.concatenate([to, born_to]), np.concatenate([prob, born[born_to]])
+        row, at = _expand(start[rows], count[rows])
+        return row, to[at], prob[at]
+
+    def column(self, codes: np.ndarray) -> np.ndarray:
+        """The displacement column of each code: its speed bin, or ``bins`` (none) when stopped."""
+        return np.where(codes < self.bins, codes, self.bins)
+
+    def mirror(self, codes: np.ndarray) -> np.ndarray:
+        """The same motion seen from a state whose route direction is the other way."""
+        b = self.bins
+        return np.where(codes < b, b - 1 - codes, 3 * b - 1 - codes)
+
+
+@lru_cache(maxsize=64)
+def _code_rows(p: SequenceParams, frames: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """The code matrix's likely entries (> 1e-4) as rows: start, count, next code, probability."""
+    m = _code_matrix(p, frames)
+    row, to = np.nonzero(m > 1e-4)
+    count = np.bincount(row, minlength=len(m))
+    return np.cumsum(count) - count, count, to, m[row, to]
+
+
+@lru_cache(maxsize=64)
+def _code_matrix(p: SequenceParams, frames: int) -> np.ndarray:
+    b = len(p.velocities)
+    half = b // 2
+    m = np.zeros((b, b))
+    for i in range(b):
+        side = [j for j in (i - 1, i + 1) if 0 <= j < b and (j < half) == (i < half)]
+        m[i, i] = 1.0 - p.speed_change - p.reverse
+        for j in side:
+            m[i, j] += p.speed_change / len(side)
+        if len(side) < 2:
+            m[i, i] += p.speed_change / 2
+        m[i, b - 1 - i] += p.reverse
+    c = np.zeros((2 * b, 2 * b))
+    c[:b, :b] = (1 - p.stop) * m
+    idx = np.arange(b)
+    c[idx, b + idx] = p.stop
+    c[b + idx, b + idx] = p.stay
+    c[b + idx, idx] = 1 - p.stay
+    c /= c.sum(axis=1, keepdims=True)
+    out = np.linalg.matrix_power(c, frames)
+    out.setflags(write=False)
+    return out
 
 
 @dataclass
 class SequenceFilter:
     """Forward filtering over one sequence (online: feed frames in order with :meth:`step`)."""
 
-    graph: Graph
+    chart: Chart
     params: SequenceParams = field(default_factory=SequenceParams)
-    support: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
-    #: posterior over ``support`` + elsewhere; all mass elsewhere = the uniform prior
-    belief: np.ndarray = field(default_factory=lambda: np.ones(1))
+
+    def __post_init__(self) -> None:
+        self.motion = Motion(self.params)
+        self.reset()
 
     def reset(self) -> None:
         """Start a new sequence (uniform prior)."""
-        self.support = np.zeros(0, np.int64)
-        self.belief = np.ones(1)
+        self.pos = np.zeros(0, np.int64)
+        self.code = np.zeros(0, np.int64)
+        self.belief = np.ones(1)  # all mass elsewhere = the uniform prior
+        self.born = self.motion.base_born
+        self._gaps: list[float] = []
+
+    def frames_of(self, step: Step) -> float:
+        """The step in frames: its positions, or with timestamps its gap over the sequence's
+        typical frame interval (the median of the gaps so far)."""
+        if step.seconds is None or not math.isfinite(step.seconds) or step.seconds <= 0:
+            return float(max(1, step.frames))
+        self._gaps.append(float(step.seconds))
+        tau = float(np.median(self._gaps[-64:]))
+        return float(np.clip(step.seconds / tau, 0.25, 64.0))
 
     def step(self, obs: Observation, step: Step | None = None) -> StepResult:
         """Fold one frame into the belief; returns the frame's support and posterior."""
-        res = forward_step(self.graph, self.params, self.support, self.belief, obs, step or Step())
-        self.support, self.belief = res.support, res.posterior
+        res = forward_step(self, obs, self.frames_of(step or Step()))
+        self.pos, self.code, self.belief = res.pos, res.code, res.posterior
+        self.born = _born_distribution(self.motion, res)
         return res
 
 
-def forward_step(
-    graph: Graph,
-    params: SequenceParams,
-    support: np.ndarray,
-    belief: np.ndarray,
-    obs: Observation,
-    step: Step,
-) -> StepResult:
-    """One step of the lumped forward recursion (see the module docstring)."""
-    m = len(support)
-    dest = obs.ids
-    if m and params.spread_sources:
-        top = support[np.argsort(-belief[:-1], kind="stable")[: params.spread_sources]]
-        succ = graph.successors(top, step, params.spread)
-        extra = np.setdiff1d(succ, dest, assume_unique=False)
-        dest = np.concatenate([dest, extra])
-    n = len(dest)
-    scores = np.full(n, obs.floor)
-    scores[: len(obs.ids)] = obs.scores
-    if n > len(obs.ids) and obs.score_of is not None:
-        scores[len(obs.ids) :] = np.minimum(obs.score_of(dest[len(obs.ids) :]), obs.scores.max())
-    top_score = float(obs.scores.max())
-    temp = params.temperature * obs.spread
-    emission = np.empty(n + 1)
-    emission[:n] = np.exp((scores - top_score) / temp)
-    emission[n] = math.exp((obs.floor - top_score) / temp)
-    matrix = transition_matrix(graph, params, support, dest, step)
-    prior = belief @ matrix
-    post = prior * emission
-    total = post.sum()
-    post = post / total if total > 0 and np.isfinite(total) else np.append(np.zeros(n), 1.0)
-    return StepResult(dest, emission, matrix, post, scores)
+def _born_distribution(motion: Motion, res: StepResult) -> np.ndarray:
+    """Motion of the next newborn states: a jump keeps the sequence's pace (the tracked speeds,
+    a stopped state's too, as moving), mass from elsewhere starts with any motion."""
+    tracked = res.code >= 0
+    post = res.posterior
+    vm = np.bincount(res.code[tracked], post[:-1][tracked], minlength=motion.codes)
+    vm[: motion.bins] += vm[motion.bins :]
+    vm[motion.bins :] = 0.0
+    jumped = res.jump * (1.0 - post[-1])
+    if vm.sum() <= 0 or jumped <= 0:
+        return motion.base_born
+    mix = jumped * vm / vm.sum() + post[-1] * motion.base_born
+    return mix / mix.sum()
 
 
-def transition_matrix(
-    graph: Graph, params: SequenceParams, support: np.ndarray, dest: np.ndarray, step: Step
-) -> np.ndarray:
-    """``(m + 1, n + 1)`` transitions from ``support`` + elsewhere to ``dest`` + elsewhere."""
-    n_all, m, n = graph.n, len(support), len(dest)
-    eps = params.jump
-    out = np.empty((m + 1, n + 1))
-    if m:
-        t = graph.transition(support, dest, step)
-        out[:m, :n] = (1 - eps) * t + eps / n_all
-        out[:m, n] = (1 - eps) * np.clip(1.0 - t.sum(axis=1), 0.0, 1.0) + eps * (n_all - n) / n_all
-    # elsewhere is spread evenly over the other states, and stays even after a step
-    out[m, :n] = 1.0 / n_all
-    out[m, n] = max(n_all - n, 0) / n_all
-    return out
+def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult:
+    """One step of the lumped forward recursion over ``k`` frames (see the module docstring).
+
+    The destination support is laid out densely over (position, code) for the positions the
+    moves reach and the frame's candidates: a newborn state at each of those positions, and
+    every (position, code) that a move reaches."""
+    p, chart, motion = filt.params, filt.chart, filt.motion
+    n_all = chart.n
+    eps = 1.0 - (1.0 - p.jump) ** k
+    elsewhere = float(filt.belief[-1])
+    src_row, dst_local, dst_code, w, positions = _moves(filt, k, obs.ids)
+    nc1 = motion.codes + 1
+    flat = dst_local * nc1 + dst_code
+    weights = (1 - eps) * w * filt.belief[:-1][src_row]
+    mass = np.bincount(flat, weights, minlength=len(positions) * nc1).astype(np.float64, copy=False)
+    reached = np.bincount(flat, minlength=len(positions) * nc1) > 0
+    born_flat = np.arange(len(positions)) * nc1 + motion.codes
+    reached[born_flat] = True
+    mass[born_flat] += (eps * (1 - elsewhere) + elsewhere) / n_all
+    states = np.flatnonzero(reached)  # sorted by position, newborn last within a position
+    n = len(states)
+    pos_local, code = np.divmod(states, nc1)
+    newborn = code == motion.codes
+    code[newborn] = -1
+    prior = mass[states]
+    prior_else = max(1.0 - float(prior.sum()), 0.0)
+    sc_pos, e_pos, e_else = _emission(p, obs, positions)
+    e_state = e_pos[pos_local]
+    post = np.append(prior * e_state, prior_else * e_else)
+    total = float(post.sum())
+    uniform = (float(e_pos.sum()) + e_else * max(n_all - len(positions), 0)) / n_all
+    evidence = math.log(max(total, 1e-300)) - math.log(max(uniform, 1e-300))
+    post = post / total if total > 0 and math.isfinite(total) else np.append(np.zeros(n), 1.0)
+    keep = _prune(p, post[:-1], newborn)
+    lost = float(post[:-1].sum() - post[:-1][keep].sum())
+    index = np.full(len(positions) * nc1, -1)
+    index[states[keep]] = np.arange(len(keep))
+    moved = index[flat]
+    kept = moved >= 0
+    return StepResult(
+        pos=positions[pos_local[keep]],
+        code=code[keep],
+        posterior=np.append(post[:-1][keep], post[-1] + lost),
+        emission=np.append(e_state[keep], e_else),
+        scores=sc_pos[pos_local[keep]],
+        src=src_row[kept],
+        dst=moved[kept],
+        weight=(1 - eps) * w[kept],
+        jump=eps,
+        n_all=n_all,
+        evidence=evidence,
+    )
 
 
-@dataclass
-class Smoothed:
-    """Offline answers of one sequence: per frame the most likely state given every frame."""
-
-    ids: list[int]
-    posteriors: list[float]
-    scores: list[float]
+def _expand(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(row, index) for every index in ``start[row] .. start[row] + count[row] - 1``."""
+    row = np.repeat(np.arange(len(count)), count)
+    return row, start[row] + (np.arange(len(row)) - np.repeat(np.cumsum(count) - count, count))
 
 
-def smooth(steps: list[StepResult]) -> Smoothed:
-    """Forward-backward smoothing over the frames' supports: each frame's answer is the
-    support state of highest posterior given the whole sequence.
+def _runs(sorted_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(distinct values, index of each element's value) of a sorted array."""
+    first = np.empty(len(sorted_ids), bool)
+    first[:1] = True
+    np.not_equal(sorted_ids[1:], sorted_ids[:-1], out=first[1:])
+    return sorted_ids[first], np.cumsum(first) - 1
 
-    (A Viterbi path over the same model localized fewer Gardens Point night frames: its single
+
+def _moves(
+    filt: SequenceFilter, k: float, extra: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Every move of the support's states over ``k`` frames (code transitions joined with the
+    chart's kernel): source row, destination (an index into the returned positions),
+    destination code, probability; and the positions: every destination the chart offered,
+    and ``extra``, sorted."""
+    empty = np.zeros(0, np.int64)
+    if len(filt.pos) == 0:
+        return empty, empty, empty, np.zeros(0), np.unique(extra)
+    p, motion = filt.params, filt.motion
+    sig = p.sigma * math.sqrt(k)
+    upos, src_u = _runs(filt.pos)  # the support is sorted by position
+    disp = np.append(motion.v * k, 0.0)  # per column: moving bins, then stopped
+    reach = float(np.abs(disp).max() + 3 * math.hypot(sig, p.speed_noise * np.abs(disp).max()))
+    nb = filt.chart.neighbours(upos, reach)
+    positions = np.unique(np.concatenate([nb.dst, extra]))
+    # kernel over (column, pair), normalised per (source, column) over the whole database;
+    # column-major nonzeros are sorted by (column, source): pairs come sorted by source
+    ncol, nsrc = len(disp), len(upos)
+    sigc = np.sqrt(sig * sig + (p.speed_noise * disp) ** 2)  # per column: speeds between bins
+    diff = disp[:, None] - nb.along[None, :]
+    col, pr = np.nonzero(np.abs(diff) <= 3 * sigc[:, None])
+    kkey = col * nsrc + nb.owner[pr]
+    kern = np.exp((diff[col, pr] ** 2 + nb.lateral2[pr]) * (-0.5 / (sigc[col] * sigc[col])))
+    count = np.bincount(kkey, minlength=ncol * nsrc)
+    # normalised over the states reached, but never by less than a route with a state every
+    # spacing would give: a move off the database's end (or into a gap) is mostly lost to
+    # "elsewhere" instead of piling up on the last state
+    z = np.maximum(
+        np.bincount(kkey, kern, minlength=ncol * nsrc), 0.9 * math.sqrt(2 * math.pi) * np.repeat(sigc, nsrc)
+    )
+    kern /= z[kkey]
+    start = np.cumsum(count) - count
+    # code transitions of each support state (newborn: the born distribution)
+    s_idx, c2, prob = motion.transitions(filt.code, int(round(k)), filt.born)
+    want = motion.column(c2) * nsrc + src_u[s_idx]
+    rep, at = _expand(start[want], count[want])
+    pair = pr[at]
+    c2 = c2[rep]
+    dcode = np.where(nb.flip[pair], motion.mirror(c2), c2)
+    local = np.searchsorted(positions, nb.dst)
+    return s_idx[rep], local[pair], dcode, prob[rep] * kern[at], positions
+
+
+def _emission(
+    p: SequenceParams, obs: Observation, positions: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, float]:
+    """(score, relative emission) of each of the sorted ``positions`` (which hold the frame's
+    candidates) and the emission of elsewhere."""
+    sc = np.full(len(positions), obs.floor)
+    at = np.searchsorted(positions, obs.ids)
+    sc[at] = obs.scores
+    missing = np.ones(len(positions), bool)
+    missing[at] = False
+    top = float(obs.scores.max())
+    if obs.score_of is not None and missing.any():
+        sc[missing] = np.minimum(np.asarray(obs.score_of(positions[missing]), np.float64), top)
+    temp = p.temperature * obs.spread
+    return sc, np.exp((sc - top) / temp), math.exp((obs.floor - top) / temp)
+
+
+def _prune(p: SequenceParams, post: np.ndarray, newborn: np.ndarray) -> np.ndarray:
+    """Rows kept: the ``max_states`` most likely tracked states and ``newborn`` newborn ones."""
+    if len(post) <= min(p.max_states, p.newborn):
+        return np.arange(len(post))
+    out = []
+    for rows, cap in ((np.flatnonzero(~newborn), p.max_states), (np.flatnonzero(newborn), p.newborn)):
+        if len(rows) > cap:
+            rows = rows[np.argpartition(-post[rows], cap - 1)[:cap]]
+        out.append(rows)
+    return np.sort(np.concatenate(out))
+
+
+def smooth(steps: list[StepResult]) -> list[np.ndarray]:
+    """Forward-backward smoothing: each frame's posterior over its support (+ elsewhere) given
+    the whole sequence.
+
+    (A Viterbi path localized fewer Gardens Point night frames than these marginals: its single
     best path sticks to a wrong stretch where the similarities are flat; docs/sequences.md.)
     """
-    ids: list[int] = []
-    posts: list[float] = []
-    scores: list[float] = []
-    beta = np.ones(len(steps[-1].support) + 1) if steps else np.ones(1)
+    out: list[np.ndarray] = [np.zeros(0)] * len(steps)
+    if not steps:
+        return out
+    beta = np.ones(len(steps[-1].pos) + 1)
     for t in range(len(steps) - 1, -1, -1):
         s = steps[t]
         g = s.posterior * beta
-        g = g / g.sum() if g.sum() > 0 else s.posterior
-        j = int(np.argmax(g[:-1]))
-        ids.append(int(s.support[j]))
-        posts.append(float(g[j]))
-        scores.append(float(s.scores[j]))
-        if t:
-            b = s.matrix @ (s.emission * beta)
-            beta = b / b.max() if b.max() > 0 else np.ones_like(b)
-    return Smoothed(ids[::-1], posts[::-1], scores[::-1])
+        out[t] = g / g.sum() if g.sum() > 0 else s.posterior
+        if t == 0:
+            break
+        eb = s.emission * beta
+        newborn = s.code < 0
+        # a jump (or elsewhere) lands on any of the N positions: newborn here, else elsewhere
+        uniform = (eb[:-1][newborn].sum() + eb[-1] * (s.n_all - newborn.sum())) / s.n_all
+        m = len(steps[t - 1].pos)
+        moved = np.bincount(s.src, s.weight * eb[:-1][s.dst], minlength=m)
+        wsum = np.bincount(s.src, s.weight, minlength=m)
+        b = moved + np.maximum((1 - s.jump) - wsum, 0.0) * eb[-1] + s.jump * uniform
+        beta = np.append(b, uniform)
+        beta = beta / beta.max() if beta.max() > 0 else np.ones_like(beta)
+    return out

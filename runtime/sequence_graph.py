@@ -1,97 +1,99 @@
-"""Transitions between database images, from the database's own geometry.
+"""The database's geometry for the sequence model: where a state moves to.
 
-* :class:`OrderGraph`: a place set without poses (Gardens Point, Nordland): the database is
-  one traversal in order, and a step goes 0..``max_step`` frames ahead (``back_steps`` back),
-  one frame most likely (``step_weights``).
-* :class:`PoseGraph`: a posed database (RobotCar Seasons, CMU, Aachen, poses.csv): a step goes
-  to a database image whose camera centre is within a radius (``max_step`` metres per frame,
-  or ``max_speed`` x the time gap) and whose viewing direction turns by at most ``max_turn``.
+* :class:`OrderChart`: a database in order (a place set such as Gardens Point or Nordland, or
+  a folder of one traversal in name order): a state moves along the order; one spacing is the
+  median gap between consecutive places.
+* :class:`PoseChart`: a posed database (RobotCar Seasons, CMU, Aachen, poses.csv): a state
+  moves along its local route direction (the principal axis of the camera centres around it),
+  to states whose viewing direction turns by at most ``max_turn``; one spacing is the median
+  distance between a state and its nearest neighbour looking the same way.
 
-Each source's row is normalised over every state it can reach in the whole database (the
-pose graph is uniform over them).
+Both give, for source states and a reach, their neighbours with the offset along the source's
+direction and across it (:class:`~.sequence.Neighbours`), which the motion model turns into
+transition kernels.
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from pathlib import PurePosixPath
 
 import numpy as np
 
-from .errors import NightlocError
+from .frames import natural_key
 from .records import ImageRecord
-from .sequence import Graph, SequenceParams, Step
+from .sequence import Chart, Neighbours, SequenceParams
 
 
-class OrderGraph(Graph):
-    """States in database order (``order[i]``: place number, or position in the traversal)."""
+class OrderChart(Chart):
+    """States at positions ``order`` (place numbers, or ranks in a traversal)."""
 
-    def __init__(self, order: Sequence[int] | np.ndarray, params: SequenceParams) -> None:
-        self.order = np.asarray(order, np.int64)
+    def __init__(self, order: Sequence[float] | np.ndarray) -> None:
+        self.order = np.asarray(order, np.float64)
         self.n = len(self.order)
-        self.params = params
         self._sort = np.argsort(self.order, kind="stable")
         self._sorted = self.order[self._sort]
+        gaps = np.diff(self._sorted)
+        gaps = gaps[gaps > 0]
+        self.unit = float(np.median(gaps)) if len(gaps) else 1.0
 
-    def _window(self, step: Step) -> tuple[int, int]:
-        k = max(1, step.frames)
-        return -self.params.back_steps * k, int(math.ceil(self.params.max_step * k))
-
-    def _reach(self, src: np.ndarray, step: Step) -> tuple[np.ndarray, np.ndarray]:
-        lo, hi = self._window(step)
+    def neighbours(self, src: np.ndarray, reach: float) -> Neighbours:
         o = self.order[src]
-        return (
-            np.searchsorted(self._sorted, o + lo, side="left"),
-            np.searchsorted(self._sorted, o + hi, side="right"),
-        )
+        r = reach * self.unit
+        lo = np.searchsorted(self._sorted, o - r, side="left")
+        hi = np.searchsorted(self._sorted, o + r, side="right")
+        cnt = hi - lo
+        owner = np.repeat(np.arange(len(src)), cnt)
+        at = lo[owner] + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        along = (self._sorted[at] - o[owner]) / self.unit
+        return Neighbours(owner, self._sort[at], along, np.zeros(len(at)), np.zeros(len(at), bool))
 
-    def _weights(self, diff: np.ndarray, step: Step) -> np.ndarray:
-        """The step weight of each offset (0 outside the window); a step over ``k`` frames
-        stretches the weights ``k`` times."""
-        lo, hi = self._window(step)
-        w = np.asarray(self.params.step_weights, np.float64)
-        k = max(1, step.frames)
-        out = np.interp(diff / k, np.arange(len(w)), w)
-        return np.where((diff >= lo) & (diff <= hi), out, 0.0)
-
-    def transition(self, src: np.ndarray, dst: np.ndarray, step: Step) -> np.ndarray:
-        w = self._weights(self.order[dst][None, :] - self.order[src][:, None], step)
-        a, b = self._reach(src, step)
-        span = np.arange(max(int((b - a).max()), 1) if len(a) else 1)
-        idx = a[:, None] + span[None, :]
-        inside = idx < b[:, None]
-        reach = self._sorted[np.minimum(idx, len(self._sorted) - 1)] - self.order[src][:, None]
-        z = np.where(inside, self._weights(reach, step), 0.0).sum(axis=1)
-        return w / np.maximum(z, 1e-12)[:, None]
-
-    def successors(self, src: np.ndarray, step: Step, limit: int) -> np.ndarray:
-        a, b = self._reach(src, step)
-        out = [self._sort[i : min(j, i + limit)] for i, j in zip(a, b, strict=True)]
-        return np.unique(np.concatenate(out)) if out else np.zeros(0, np.int64)
+    def close(self, a: np.ndarray, b: np.ndarray, spacings: float) -> np.ndarray:
+        return np.abs(self.order[a] - self.order[b]) <= spacings * self.unit
 
 
-class PoseGraph(Graph):
-    """States at their camera centres (``centres`` (N, 3)) looking along ``axes`` (N, 3)."""
+class PoseChart(Chart):
+    """States at camera centres ``centres`` (N, 3) looking along ``axes`` (N, 3)."""
 
-    def __init__(self, centres: np.ndarray, axes: np.ndarray, params: SequenceParams) -> None:
-        self.centres = np.asarray(centres, np.float64)
+    metric = True
+
+    def __init__(self, centres: np.ndarray, axes: np.ndarray, max_turn: float = 45.0) -> None:
+        c = np.asarray(centres, np.float64)
+        self.centres = c - c.mean(axis=0) if len(c) else c
         axes = np.asarray(axes, np.float64)
         self.axes = axes / np.maximum(np.linalg.norm(axes, axis=1, keepdims=True), 1e-12)
         self.n = len(self.centres)
-        self.params = params
-        # squared norms, relative to the centroid (keeps |a|^2 + |b|^2 - 2ab accurate far from 0)
-        self.centres = self.centres - self.centres.mean(axis=0) if self.n else self.centres
-        self._sq = np.einsum("ij,ij->i", self.centres, self.centres)
+        self.cos_turn = math.cos(math.radians(max_turn))
         self._grids: dict[float, _Grid] = {}
-        self._z: dict[tuple[float, float], np.ndarray] = {}
+        self._tables: dict[float, _Table] = {}
+        self._heading_count: np.ndarray | None = None
+        self._heading_bin = np.zeros(0, np.int64)
+        self._tangent = np.full((self.n, 3), np.nan)
+        self.unit = self._spacing()
+        for lo in range(0, self.n, 8192):  # every state's route direction, in batches
+            self.tangent(np.arange(lo, min(lo + 8192, self.n)))
 
-    def _limits(self, step: Step) -> tuple[float, float]:
-        p = self.params
-        k = max(1, step.frames)
-        radius = p.max_speed * step.seconds if step.seconds is not None else p.max_step * k
-        turn = min(180.0, p.max_turn * k)
-        # half-metre steps, so that frames with nearly equal gaps share the reach counts
-        return math.ceil(max(radius, p.min_radius) * 2) / 2, math.cos(math.radians(turn))
+    def _spacing(self) -> float:
+        """Median distance to the nearest state looking the same way (over up to 2,000 states)."""
+        if self.n < 2:
+            return 1.0
+        pick = np.random.default_rng(0).choice(self.n, min(self.n, 2000), replace=False)
+        cell = max(float(np.ptp(self.centres, axis=0).max()) * 4 / self.n, 1e-3)
+        found: dict[int, float] = {}
+        for _ in range(12):
+            todo = [int(i) for i in pick if int(i) not in found]
+            if not todo:
+                break
+            grid = self._grid(cell)
+            for i in todo:
+                cand = grid.block(i)
+                dist = np.linalg.norm(self.centres[cand] - self.centres[i], axis=1)
+                ok = (self.axes[cand] @ self.axes[i] >= self.cos_turn) & (dist > 1e-2) & (dist <= cell)
+                if ok.any():
+                    found[i] = float(dist[ok].min())
+            cell *= 4
+        return float(np.median(list(found.values()))) if found else 1.0
 
     def _grid(self, radius: float) -> _Grid:
         cell = 2.0 ** math.ceil(math.log2(max(radius, 1e-3)))
@@ -99,99 +101,159 @@ class PoseGraph(Graph):
             self._grids[cell] = _Grid(self.centres, cell)
         return self._grids[cell]
 
-    def _reach(self, src: np.ndarray, step: Step) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """(owner, state, squared distance) of every state one step from each source (itself
-        included): ``owner`` indexes ``src``. One vectorised pass over the sources' grid blocks."""
-        radius, cos_turn = self._limits(step)
-        grid = self._grid(radius)
-        blocks = [grid.block(int(i)) for i in src]
-        cand = np.concatenate(blocks) if blocks else np.zeros(0, np.int64)
-        owner = np.repeat(np.arange(len(src)), [len(b) for b in blocks])
-        diff = self.centres[cand] - self.centres[src][owner]
-        d2 = np.einsum("ij,ij->i", diff, diff)
-        ok = (d2 <= radius * radius) & (
-            np.einsum("ij,ij->i", self.axes[cand], self.axes[src][owner]) >= cos_turn
-        )
-        return owner[ok], cand[ok], d2[ok]
-
-    def transition(self, src: np.ndarray, dst: np.ndarray, step: Step) -> np.ndarray:
-        radius, cos_turn = self._limits(step)
-        a, b = self.centres[src], self.centres[dst]
-        d2 = self._sq[src][:, None] + self._sq[dst][None, :] - 2.0 * (a @ b.T)
-        ok = (d2 <= radius * radius) & (self.axes[src] @ self.axes[dst].T >= cos_turn)
-        return ok / self._counts(src, step)[:, None]
-
-    def _counts(self, src: np.ndarray, step: Step) -> np.ndarray:
-        """How many states each source can reach (cached per reach: a sequence's sources recur)."""
-        key = self._limits(step)
-        z = self._z.pop(key, None)
-        if z is None:
-            z = np.full(self.n, -1, np.int64)
-        self._z[key] = z  # most recently used last
-        while len(self._z) > 8:
-            self._z.pop(next(iter(self._z)))
-        todo = src[z[src] < 0]
+    def tangent(self, ids: np.ndarray) -> np.ndarray:
+        """Route direction of each state (computed on first use, in batches): the principal
+        axis of the centres within 3 spacings that look the same way; the viewing direction
+        for a state alone. Oriented along the view where the view is not across the route."""
+        todo = np.unique(ids[np.isnan(self._tangent[ids, 0])])
         if len(todo):
-            owner, _, _ = self._reach(todo, step)
-            z[todo] = np.maximum(np.bincount(owner, minlength=len(todo)), 1)
-        return z[src].astype(np.float64)
+            r = 3 * self.unit
+            grid = self._grid(r)
+            owner, cand = grid.blocks(todo)
+            diff = self.centres[cand] - self.centres[todo][owner]
+            ok = (np.einsum("ij,ij->i", diff, diff) <= r * r) & (
+                np.einsum("ij,ij->i", self.axes[cand], self.axes[todo][owner]) >= self.cos_turn
+            )
+            owner, diff = owner[ok], diff[ok]
+            count = np.bincount(owner, minlength=len(todo)).astype(np.float64)
+            mean = np.stack([np.bincount(owner, diff[:, a], minlength=len(todo)) for a in range(3)], 1)
+            mean /= np.maximum(count, 1)[:, None]
+            d = diff - mean[owner]
+            cov = np.zeros((len(todo), 3, 3))
+            for a in range(3):
+                for b in range(a, 3):
+                    cov[:, a, b] = cov[:, b, a] = np.bincount(owner, d[:, a] * d[:, b], minlength=len(todo))
+            vals, vecs = np.linalg.eigh(cov)
+            u = vecs[:, :, 2]  # the largest eigenvalue's vector
+            alone = (count < 2) | (vals[:, 2] <= 1e-12)
+            view = self.axes[todo]
+            u[alone] = view[alone]
+            along_view = np.abs(np.einsum("ij,ij->i", u, view)) > 0.1
+            ref = np.where(along_view[:, None], view, np.array([1.0, 1e-3, 1e-6]))
+            sign = np.where(np.einsum("ij,ij->i", u, ref) >= 0, 1.0, -1.0)
+            self._tangent[todo] = u * sign[:, None]
+        return self._tangent[ids]
 
-    def successors(self, src: np.ndarray, step: Step, limit: int) -> np.ndarray:
-        owner, state, d2 = self._reach(src, step)
-        order = np.lexsort((d2, owner))
-        owner, state = owner[order], state[order]
-        starts = np.searchsorted(owner, np.arange(len(src)))
-        rank = np.arange(len(owner)) - starts[owner]
-        return np.unique(state[rank < limit])
+    def neighbours(self, src: np.ndarray, reach: float) -> Neighbours:
+        if self.n > PRECOMPUTE_MAX:
+            return self._near(src, reach)
+        table = self._tables.get(reach)
+        if table is None:  # every state's neighbours at this reach, once (a run's steps share it)
+            starts = list(range(0, self.n, 8192))
+            parts = [self._near(np.arange(lo, min(lo + 8192, self.n)), reach) for lo in starts]
+            table = _Table(parts, starts, self.n)
+            if len(self._tables) >= 4:
+                self._tables.pop(next(iter(self._tables)))
+            self._tables[reach] = table
+        return table.gather(src)
+
+    def _near(self, src: np.ndarray, reach: float) -> Neighbours:
+        """Neighbours of ``src`` computed from the grid."""
+        r = reach * self.unit
+        grid = self._grid(r)
+        owner, cand = grid.blocks(src)
+        s = src[owner]
+        diff = self.centres[cand] - self.centres[s]
+        d2 = np.einsum("ij,ij->i", diff, diff)
+        ok = (d2 <= r * r) & (np.einsum("ij,ij->i", self.axes[cand], self.axes[s]) >= self.cos_turn)
+        owner, cand, diff, d2 = owner[ok], cand[ok], diff[ok], d2[ok]
+        tan = self.tangent(src)
+        along = np.einsum("ij,ij->i", diff, tan[owner])
+        lateral2 = np.maximum(d2 - along * along, 0.0) / (self.unit * self.unit)
+        flip = np.einsum("ij,ij->i", self.tangent(cand), tan[owner]) < 0
+        return Neighbours(owner, cand, along / self.unit, lateral2, flip)
+
+    def same_way(self, state: int) -> int:
+        if self._heading_count is None:  # states per heading bin (45 deg of azimuth, up or down)
+            az = np.degrees(np.arctan2(self.axes[:, 1], self.axes[:, 0]))
+            self._heading_bin = (np.floor((az + 180) / 45).astype(np.int64) % 8) * 2 + (self.axes[:, 2] > 0.7)
+            self._heading_count = np.bincount(self._heading_bin, minlength=16)
+        return int(self._heading_count[self._heading_bin[state]])
+
+    def close(self, a: np.ndarray, b: np.ndarray, spacings: float) -> np.ndarray:
+        d = np.linalg.norm(self.centres[a] - self.centres[b], axis=1)
+        same_way = np.einsum("ij,ij->i", self.axes[a], self.axes[b]) >= self.cos_turn
+        return (d <= spacings * self.unit) & same_way
+
+
+#: posed databases up to this size keep every state's neighbours (about 40 bytes per pair)
+PRECOMPUTE_MAX = 200_000
+
+
+class _Table:
+    """Every state's neighbours (:class:`Neighbours` of sources ``0..n-1``), gathered by source."""
+
+    def __init__(self, parts: list[Neighbours], starts: list[int], n: int) -> None:
+        """``parts[i]``: the neighbours of sources ``starts[i]``, ``starts[i] + 1``, ..."""
+        owner = np.concatenate([part.owner + b for part, b in zip(parts, starts, strict=True)])
+        self.dst = np.concatenate([part.dst for part in parts])
+        self.along = np.concatenate([part.along for part in parts])
+        self.lateral2 = np.concatenate([part.lateral2 for part in parts])
+        self.flip = np.concatenate([part.flip for part in parts])
+        self.count = np.bincount(owner, minlength=n)
+        self.start = np.cumsum(self.count) - self.count
+
+    def gather(self, src: np.ndarray) -> Neighbours:
+        cnt = self.count[src]
+        owner = np.repeat(np.arange(len(src)), cnt)
+        at = self.start[src][owner] + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        return Neighbours(owner, self.dst[at], self.along[at], self.lateral2[at], self.flip[at])
 
 
 class _Grid:
-    """Camera centres bucketed in cubes of side ``cell``; a point's block is its cube and
-    the 26 around it (every point within ``cell`` of it)."""
+    """Camera centres bucketed in cubes of side ``cell``; a state's block is the states of its
+    cube and the 26 around it (every state within ``cell`` of it), kept as one flat array."""
 
     def __init__(self, centres: np.ndarray, cell: float) -> None:
-        self.keys = np.floor(centres / cell).astype(np.int64)
-        order = np.lexsort(self.keys.T[::-1])
-        k = self.keys[order]
-        starts = np.flatnonzero(np.r_[True, np.any(k[1:] != k[:-1], axis=1)])
-        ends = np.r_[starts[1:], len(k)]
-        self.members = {tuple(k[s]): order[s:e] for s, e in zip(starts, ends, strict=True)}
-        self._blocks: dict[tuple[int, ...], np.ndarray] = {}
-        self._of_state: dict[int, np.ndarray] = {}
+        self.cell = cell
+        keys = np.floor(centres / cell).astype(np.int64)
+        cell_keys, cell_of = np.unique(keys, axis=0, return_inverse=True)
+        self.cell_of = cell_of.reshape(-1)
+        index = {tuple(int(v) for v in k): c for c, k in enumerate(cell_keys)}
+        order = np.argsort(self.cell_of, kind="stable")
+        bounds = np.searchsorted(self.cell_of[order], np.arange(len(cell_keys) + 1))
+        members = [order[a:b] for a, b in zip(bounds[:-1], bounds[1:], strict=True)]
+        offsets = [(dx, dy, dz) for dx in (-1, 0, 1) for dy in (-1, 0, 1) for dz in (-1, 0, 1)]
+        blocks = [
+            np.concatenate(
+                [
+                    members[j]
+                    for d in offsets
+                    if (j := index.get((int(k[0]) + d[0], int(k[1]) + d[1], int(k[2]) + d[2]))) is not None
+                ]
+            )
+            for k in cell_keys
+        ]
+        self._len = np.array([len(b) for b in blocks], np.int64)
+        self._off = np.cumsum(self._len) - self._len
+        self._flat = np.concatenate(blocks) if blocks else np.zeros(0, np.int64)
 
     def block(self, i: int) -> np.ndarray:
-        b = self._of_state.get(i)
-        if b is not None:
-            return b
-        key = tuple(int(v) for v in self.keys[i])
-        b = self._blocks.get(key)
-        if b is None:
-            parts = [
-                self.members[c]
-                for dx in (-1, 0, 1)
-                for dy in (-1, 0, 1)
-                for dz in (-1, 0, 1)
-                if (c := (key[0] + dx, key[1] + dy, key[2] + dz)) in self.members
-            ]
-            b = self._blocks[key] = np.concatenate(parts)
-        if len(self._of_state) > 200_000:
-            self._of_state.clear()
-        self._of_state[i] = b
-        return b
+        """The block of state ``i``."""
+        c = self.cell_of[i]
+        return self._flat[self._off[c] : self._off[c] + self._len[c]]
+
+    def blocks(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(owner, candidate) pairs: every state of each of ``states``'s blocks."""
+        cells = self.cell_of[states]
+        cnt = self._len[cells]
+        owner = np.repeat(np.arange(len(states)), cnt)
+        at = self._off[cells][owner] + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        return owner, self._flat[at]
 
 
-def database_graph(
+def database_chart(
     records: Sequence[ImageRecord],
     params: SequenceParams,
-    label: str = "the index",
     rig: dict[str, np.ndarray] | None = None,
-) -> Graph:
-    """The graph of an indexed database: poses where every image has one, else the place
-    order of a place set; a database with neither is an error.
+) -> tuple[Chart, str]:
+    """The chart of an indexed database and how its geometry was found: poses where every
+    image has one, else the place order of a place set, else the images' name order (a folder
+    of one traversal per subfolder).
 
     With a ``rig`` (camera-to-vehicle by camera name) a state is where its image's *vehicle*
-    was: a step may go from a left-camera image to a rear-camera one of the next place, which
-    the cameras' own headings would forbid."""
+    was, heading along the vehicle's x axis: a step may go from a left-camera image to a
+    rear-camera one of the next place, which the cameras' own headings would forbid."""
     if records and all(r.pose is not None for r in records):
         c2w = np.stack([r.pose.cam_to_world() for r in records])  # type: ignore[union-attr]
         if rig:
@@ -199,11 +261,23 @@ def database_graph(
             c2w = np.stack(
                 [T @ inv[r.camera] if r.camera in inv else T for T, r in zip(c2w, records, strict=True)]
             )
-            return PoseGraph(c2w[:, :3, 3], c2w[:, :3, 0], params)  # heading: the vehicle's x axis
-        return PoseGraph(c2w[:, :3, 3], c2w[:, :3, 2], params)
+            return PoseChart(c2w[:, :3, 3], c2w[:, :3, 0], params.max_turn), "poses (vehicle)"
+        return PoseChart(c2w[:, :3, 3], c2w[:, :3, 2], params.max_turn), "poses"
     if records and all(r.place is not None for r in records):
-        return OrderGraph([int(r.place) for r in records], params)  # type: ignore[arg-type]
-    raise NightlocError(
-        f"{label}: --sequence needs a database with poses (RobotCar Seasons, CMU, Aachen, poses.csv) or "
-        "in place order (a place set such as Gardens Point or Nordland); this one has neither"
-    )
+        return OrderChart([float(r.place) for r in records]), "place order"  # type: ignore[arg-type]
+    return OrderChart(name_order(records)), "name order"
+
+
+def name_order(records: Sequence[ImageRecord]) -> np.ndarray:
+    """Positions of a database without poses or places: each folder is one traversal in
+    natural name order, folders far apart (no step goes from one to another)."""
+    folders: dict[str, list[int]] = {}
+    for i, r in enumerate(records):
+        folders.setdefault(str(PurePosixPath(r.name).parent), []).append(i)
+    out = np.zeros(len(records))
+    base = 0.0
+    for _, idx in sorted(folders.items()):
+        ranked = sorted(idx, key=lambda i: natural_key(records[i].name))
+        out[ranked] = base + np.arange(len(ranked))
+        base += len(ranked) + 1000.0
+    return out

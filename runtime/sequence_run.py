@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import os
 import time
+from collections import deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,9 +25,9 @@ from .frames import Frame, FrameSequence, split_sequences
 from .localization import Localization
 from .pose import Pose
 from .records import ImageRecord
-from .rig import Rig, RigParams, camera_answers, hypotheses, vehicle_of
-from .sequence import MODES, Graph, Observation, SequenceFilter, SequenceParams, Step, StepResult, smooth
-from .sequence_graph import database_graph
+from .rig import Hypotheses, Rig, RigParams, camera_answers, hypotheses, vehicle_of
+from .sequence import MODES, Chart, Observation, SequenceFilter, SequenceParams, Step, StepResult, smooth
+from .sequence_graph import database_chart
 
 #: a :class:`~nightloc.runtime.run.Localizer` (or anything with its ``index`` and ``k``)
 Localizer = Any
@@ -62,15 +63,22 @@ class SequenceReport:
     sequences: int = 0
     frames: int = 0
     changed: int = 0
+    #: frames whose sequence evidence was too weak: they kept the single-image answer
+    fallbacks: int = 0
     notes: list[str] = field(default_factory=list)
 
     def line(self, options: SequenceOptions) -> str:
         what = " + ".join(
             x for x in (options.mode and f"sequence {options.mode}", options.rig and "rig") if x
         )
+        kept = (
+            f"; {self.fallbacks} kept the single-image answer (weak sequence evidence)"
+            if options.mode
+            else ""
+        )
         return (
             f"{what}: {self.frames} frames in {self.sequences} sequences; the answer differs from the "
-            f"single-image top-1 for {self.changed}"
+            f"single-image top-1 for {self.changed}{kept}"
         )
 
 
@@ -85,6 +93,125 @@ def observation(loc: Localization, localizer: Localizer) -> Observation:
 def similarity(loc: Localization, ids: Sequence[int] | np.ndarray, localizer: Localizer) -> np.ndarray:
     """The query descriptor's inner product with the stored descriptors of ``ids``."""
     return localizer.index.vectors([int(i) for i in ids]) @ np.asarray(loc.descriptor, np.float32)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One frame's answer: the database id, its posterior, and where it came from."""
+
+    db_id: int
+    posterior: float
+    #: share of the window's frames whose sequence answer retrieval confirmed
+    support: float
+    #: None: the sequence's answer; "single": the single-image top-1 (the sequence was weak)
+    fallback: str | None
+    speed: float | None
+
+
+def confirmed(chart: Chart, db_id: int, candidates: np.ndarray, spacings: float) -> bool:
+    """Whether ``db_id`` lies within ``spacings`` of one of the retrieved ``candidates``."""
+    return bool(np.any(chart.close(np.full(len(candidates), db_id), candidates, spacings)))
+
+
+class Decider:
+    """Which answer to trust, frame by frame: the sequence's most likely position while
+    retrieval keeps confirming the sequence's answers (a share ``confirm_online`` of the last
+    ``window`` frames online; ``confirm_offline`` of the ``window`` frames on either side
+    offline), else the single-image top-1. Where both agree (within ``agree`` spacings) the
+    sequence's answer stands."""
+
+    def __init__(self, chart: Chart, params: SequenceParams) -> None:
+        self.chart, self.params = chart, params
+        self.recent: deque[bool] = deque(maxlen=params.window)
+        self.evidence: deque[float] = deque(maxlen=params.window)
+
+    def reset(self) -> None:
+        self.recent.clear()
+        self.evidence.clear()
+
+    def best(
+        self, res: StepResult, obs: Observation, post: np.ndarray | None = None
+    ) -> tuple[int, float, bool]:
+        """(sequence answer, its posterior, whether retrieval confirms it)."""
+        j, m, _ = res.best(post)
+        return j, m, confirmed(self.chart, j, obs.ids[: self.confirming(j)], self.params.agree)
+
+    def confirming(self, j: int) -> int:
+        """Retrieved candidates that may confirm an answer at ``j``: ``confirm_top``, fewer in a
+        small database, where they would cover half of it by chance."""
+        p = self.params
+        return max(1, min(p.confirm_top, int(0.5 * self.chart.same_way(j) / (2 * p.agree + 1))))
+
+    def online(self, res: StepResult, obs: Observation) -> Decision:
+        """The answer of the newest frame, from the frames so far."""
+        j, m, ok = self.best(res, obs)
+        self.recent.append(ok)
+        self.evidence.append(res.evidence)
+        ev = float(np.mean(self.evidence))
+        return self._choose(res, obs, j, m, float(np.mean(self.recent)), self.params.confirm_online, None, ev)
+
+    def offline(self, results: Sequence[StepResult], observations: Sequence[Observation]) -> list[Decision]:
+        """Every frame's answer given the whole sequence (forward-backward posteriors)."""
+        posts = smooth(list(results))
+        best = [self.best(r, o, q) for r, o, q in zip(results, observations, posts, strict=True)]
+        ok = np.array([b[2] for b in best], float)
+        ev = np.array([r.evidence for r in results])
+        w = self.params.window
+        out = []
+        for t, (r, o, q, (j, m, _)) in enumerate(zip(results, observations, posts, best, strict=True)):
+            lo, hi = max(0, t - w + 1), t + w
+            support = float(ok[lo:hi].mean())
+            out.append(
+                self._choose(r, o, j, m, support, self.params.confirm_offline, q, float(ev[lo:hi].mean()))
+            )
+        return out
+
+    def _choose(
+        self,
+        res: StepResult,
+        obs: Observation,
+        j: int,
+        m: float,
+        support: float,
+        need: float,
+        post: np.ndarray | None,
+        evidence: float = 0.0,
+    ) -> Decision:
+        single = int(obs.ids[0])
+        p = self.params
+        speed = res.speed(j, p.velocities, post)
+        agrees = confirmed(self.chart, j, obs.ids[:1], p.agree)
+        strong = evidence >= p.min_evidence and m >= p.min_posterior
+        if agrees and self.chart.metric:  # a posed database: the best-matching image of that place
+            return Decision(single, m, support, None, speed)
+        if agrees or (support >= need and strong and self._deficit(res, obs, j) <= p.max_deficit):
+            # at the sequence's place, the best-scoring retrieved image (within ``snap``)
+            near = obs.ids[self.chart.close(np.full(len(obs.ids), j), obs.ids, p.snap)] if p.snap else []
+            return Decision(int(near[0]) if len(near) else j, m, support, None, speed)
+        ids, mass = res.marginal(post)
+        at = np.flatnonzero(ids == single)
+        return Decision(single, float(mass[at[0]]) if len(at) else 0.0, support, "single", None)
+
+    @staticmethod
+    def _deficit(res: StepResult, obs: Observation, j: int) -> float:
+        """How far (in spreads) the score of state ``j`` is below the frame's top-1."""
+        at = np.flatnonzero(res.pos == j)
+        score = float(res.scores[at[0]]) if len(at) else obs.floor
+        return (float(obs.scores[0]) - score) / obs.spread
+
+
+def decide(
+    chart: Chart,
+    params: SequenceParams,
+    results: Sequence[StepResult],
+    observations: Sequence[Observation],
+    mode: str,
+) -> list[Decision]:
+    """Every frame's answer of one sequence (see :class:`Decider`)."""
+    d = Decider(chart, params)
+    if mode == "offline":
+        return d.offline(results, observations)
+    return [d.online(r, o) for r, o in zip(results, observations, strict=True)]
 
 
 def answer(
@@ -116,14 +243,14 @@ class SequenceRunner:
         self.localizer = localizer
         self.options = options
         self.records: list[ImageRecord] = localizer.index.records
-        self.graph: Graph | None = None
-        if options.mode is not None:
-            rig = options.rig.extrinsics if options.rig is not None else None
-            self.graph = database_graph(self.records, options.params, str(localizer.index.path), rig)
         if options.rig is not None and any(r.pose is None for r in self.records):
+            missing = sum(r.pose is None for r in self.records)
             raise NightlocError(
-                f"{localizer.index.path}: --rig needs database poses; this index has images without"
+                f"{localizer.index.path}: --rig needs database poses, and {missing} of the index's "
+                f"{len(self.records)} images have none"
             )
+        rig = options.rig.extrinsics if options.rig is not None else None
+        self.chart, self.geometry = database_chart(self.records, options.params, rig)
 
     def split(self, names: Sequence[str], listed: bool) -> tuple[list[FrameSequence], list[str]]:
         """The sequences of ``names``; with a rig, every camera must be one of the rig's."""
@@ -132,6 +259,11 @@ class SequenceRunner:
             for seq in seqs:
                 for f in seq.frames:
                     self.options.rig.camera(f.camera, f.name)
+        if self.options.mode is not None and self.geometry == "name order":
+            notes.append(
+                "the index has neither poses nor places: its images are taken as one traversal per "
+                "folder, in name order"
+            )
         return seqs, notes
 
     def apply(
@@ -151,39 +283,50 @@ class SequenceRunner:
             rep.sequences += n > 0
             rep.frames += n
         for loc in locs:
-            if loc is not None and loc.single_topk_names and loc.topk_names[0] != loc.single_topk_names[0]:
+            if loc is None or loc.sequence is None:
+                continue
+            rep.fallbacks += loc.sequence.get("fallback") is not None
+            if loc.single_topk_names and loc.topk_names[0] != loc.single_topk_names[0]:
                 rep.changed += 1
         return rep
 
-    def _one(self, seq: FrameSequence, locs: Sequence[Localization | None], rep: SequenceReport) -> int:
+    def _groups(
+        self, seq: FrameSequence, locs: Sequence[Localization | None]
+    ) -> list[tuple[list[tuple[Frame, Localization]], Step]]:
+        """The sequence's localized timestamps (groups of frames) and the step to each."""
         groups = [[(f, locs[f.index]) for f in g if locs[f.index] is not None] for g in seq.groups]
-        live = [(i, g) for i, g in enumerate(groups) if g]
-        if not live:
-            return 0
-        if self.options.mode is not None and len(live) == 1 and self.options.rig is None:
-            rep.notes.append(f"sequence {seq.id} has one image: it keeps its single-image answer")
-            return 1
-        k = self.localizer.k
-        steps: list[tuple[list[tuple[Frame, Localization]], Step]] = []
+        out: list[tuple[list[tuple[Frame, Localization]], Step]] = []
         prev: tuple[int, float | None] | None = None
-        for i, g in live:
+        for i, g in enumerate(groups):
+            if not g:
+                continue
             t = g[0][0].time
-            step = Step(
-                i - prev[0] if prev else 1,
-                t - prev[1] if prev and t is not None and prev[1] is not None else None,
-            )
+            gap = t - prev[1] if prev and t is not None and prev[1] is not None else None
+            out.append((g, Step(i - prev[0] if prev else 1, gap)))  # type: ignore[misc]
             prev = (i, t)
-            steps.append((g, step))
-        if self.options.mode is None:
+        return out
+
+    def _one(self, seq: FrameSequence, locs: Sequence[Localization | None], rep: SequenceReport) -> int:
+        steps = self._groups(seq, locs)
+        if not steps:
+            return 0
+        frames = sum(len(g) for g, _ in steps)
+        base = {"id": seq.id, "order": seq.order}
+        if self.options.mode is not None and len(steps) == 1 and self.options.rig is None:
+            rep.notes.append(f"sequence {seq.id} has one image: it keeps its single-image answer")
+            return frames
+        if self.options.mode is None:  # the rig alone: each timestamp by itself
             for g, _ in steps:
                 t0 = time.perf_counter()
                 hyp, obs = self._rig_obs(g)
-                j = int(obs.ids[0])
-                self._write(g, j, float(obs.scores[0]), None, hyp, {"id": seq.id, "order": seq.order}, t0, k)
-            return sum(len(g) for g, _ in steps)
-        assert self.graph is not None
-        filt = SequenceFilter(self.graph, self.options.params)
-        results: list[tuple[StepResult, Any, float]] = []
+                self._write(g, int(obs.ids[0]), float(obs.scores[0]), hyp, base, time.perf_counter() - t0)
+            return frames
+        params = self.options.params
+        filt = SequenceFilter(self.chart, params)
+        results: list[StepResult] = []
+        observations: list[Observation] = []
+        hyps: list[Any] = []
+        spent: list[float] = []
         for g, step in steps:
             t0 = time.perf_counter()
             hyp, obs = (
@@ -191,30 +334,21 @@ class SequenceRunner:
                 if self.options.rig is not None
                 else (None, observation(g[0][1], self.localizer))
             )
-            res = filt.step(obs, step)
-            results.append((res, hyp, time.perf_counter() - t0))
-        if self.options.mode == "offline":
-            t0 = time.perf_counter()
-            sm = smooth([r for r, _, _ in results])
-            extra = (time.perf_counter() - t0) / len(results)
-            picks = list(zip(sm.ids, sm.posteriors, sm.scores, strict=True))
-        else:
-            extra = 0.0
-            picks = [r.best() for r, _, _ in results]
-        for pos, ((g, _), (_res, hyp, dt), (j, post, score)) in enumerate(
-            zip(steps, results, picks, strict=True)
-        ):
-            info = {
-                "id": seq.id,
-                "index": pos,
-                "mode": self.options.mode,
-                "order": seq.order,
-                "posterior": post,
-            }
-            self._write(g, j, score, post, hyp, info, time.perf_counter() - (dt + extra), k)
-        return sum(len(g) for g, _ in steps)
+            results.append(filt.step(obs, step))
+            observations.append(obs)
+            hyps.append(hyp)
+            spent.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        mode = self.options.mode
+        decisions = decide(self.chart, params, results, observations, mode)
+        extra = (time.perf_counter() - t0) / len(results)
+        for pos, ((g, _), d, hyp, dt) in enumerate(zip(steps, decisions, hyps, spent, strict=True)):
+            info = {**base, "index": pos, "mode": mode, **decision_json(d)}
+            score = own_score(g[0][1], d.db_id, self.localizer) if hyp is None else _rig_support(hyp, d.db_id)
+            self._write(g, d.db_id, score, hyp, info, dt + extra)
+        return frames
 
-    def _rig_obs(self, group: list[tuple[Frame, Localization]]) -> tuple[Any, Observation]:
+    def _rig_obs(self, group: list[tuple[Frame, Localization]]) -> tuple[Hypotheses, Observation]:
         assert self.options.rig is not None
         cands = {f.camera: (loc.cand_ids, loc.cand_scores) for f, loc in group}
         hyp = hypotheses(cands, self.records, self.options.rig, self.options.rig_params)
@@ -227,38 +361,39 @@ class SequenceRunner:
         group: list[tuple[Frame, Localization]],
         db_id: int,
         score: float,
-        posterior: float | None,
-        hyp: Any,
+        hyp: Hypotheses | None,
         info: dict[str, Any],
-        t0: float,
-        k: int,
+        seconds: float,
     ) -> None:
-        per = (time.perf_counter() - t0) / len(group)
+        """Make ``db_id`` the answer of the group's localizations (a rig: the vehicle's, each
+        camera's pose through its extrinsics); ``seconds``: the sequence step's time."""
+        per = seconds / len(group)
+        k = self.localizer.k
         if hyp is None:
             loc = group[0][1]
-            own = own_score(loc, db_id, self.localizer)
-            answer(loc, self.records, db_id, own, self.records[db_id].pose, info, k)
+            answer(loc, self.records, db_id, score, self.records[db_id].pose, info, k)
             loc.timings["sequence"] = per
             return
-        vehicle = vehicle_of(hyp, db_id, self.records, self.options.rig)  # type: ignore[arg-type]
-        cams = camera_answers(
-            hyp, vehicle, self.options.rig, [f.camera for f, _ in group], self.options.rig_params
-        )  # type: ignore[arg-type]
+        rig = self.options.rig
+        assert rig is not None
+        vehicle = vehicle_of(hyp, db_id, self.records, rig)
+        cams = camera_answers(hyp, vehicle, rig, [f.camera for f, _ in group], self.options.rig_params)
         rig_info = {**info, "rig_support": score, "rig_cameras": len(group)}
-        if posterior is None:
-            rig_info.pop("posterior", None)
         for f, loc in group:
             pose, j, s = cams[f.camera]
-            answer(
-                loc,
-                self.records,
-                j,
-                s if math.isfinite(s) else own_score(loc, j, self.localizer),
-                pose,
-                rig_info,
-                k,
-            )
+            own = s if math.isfinite(s) else own_score(loc, j, self.localizer)
+            answer(loc, self.records, j, own, pose, rig_info, k)
             loc.timings["sequence"] = per
+
+
+def decision_json(d: Decision) -> dict[str, Any]:
+    """A decision's facts for the JSONL's ``sequence`` object."""
+    return {"posterior": d.posterior, "support": d.support, "fallback": d.fallback, "speed": d.speed}
+
+
+def _rig_support(hyp: Hypotheses, db_id: int) -> float:
+    mine = np.flatnonzero(hyp.ids == db_id)
+    return float(hyp.support[mine].max()) if len(mine) else 0.0
 
 
 def own_score(loc: Localization, db_id: int, localizer: Localizer) -> float:
@@ -275,8 +410,9 @@ class StreamLocalizer:
     """Online sequence localization for a robot that feeds frames one by one.
 
     ``push(image, timestamp=...)`` localizes a frame and returns its sequence answer, which
-    uses only the frames pushed before it; ``skip()`` counts a frame that could not be used;
-    ``reset()`` starts a new sequence (also done on a time gap over ``max_gap``).
+    uses only the frames pushed before it (with the same fallback as ``--sequence online``);
+    ``skip()`` counts a frame that could not be used; ``reset()`` starts a new sequence (also
+    done on a time gap over ``max_gap``). Timestamps are seconds, finite and increasing.
     """
 
     def __init__(
@@ -289,37 +425,60 @@ class StreamLocalizer:
         self.localizer = localizer
         self.condition = condition
         self.options = SequenceOptions("online", params or SequenceParams(), max_gap)
-        localizer.candidates = max(localizer.candidates, self.options.candidates)
-        self.graph = database_graph(localizer.index.records, self.options.params, str(localizer.index.path))
-        self.filter = SequenceFilter(self.graph, self.options.params)
+        self.chart, _ = database_chart(localizer.index.records, self.options.params)
+        self.filter = SequenceFilter(self.chart, self.options.params)
+        self.decider = Decider(self.chart, self.options.params)
         self._last: float | None = None
         self._frames = 0
         self._index = 0
 
     def reset(self) -> None:
+        """Start a new sequence."""
         self.filter.reset()
+        self.decider.reset()
         self._last, self._frames, self._index = None, 0, 0
 
     def skip(self) -> None:
+        """Count a frame that could not be used (the next step is one frame longer)."""
         self._frames += 1
 
     def push(
         self, image: np.ndarray | str | os.PathLike, timestamp: float | None = None, name: str | None = None
     ) -> Localization:
-        loc = self.localizer.localize(image, self.condition, name=name)
-        gap = timestamp - self._last if timestamp is not None and self._last is not None else None
-        if gap is not None and gap < 0:
-            raise NightlocError(f"{name or 'frame'}: timestamp {timestamp} is before the previous frame's")
+        """Localize one frame and answer it from the frames pushed so far."""
+        label = name or (str(image) if isinstance(image, (str, os.PathLike)) else "frame")
+        gap = self._gap(timestamp, label)
+        loc = self.localizer.localize(image, self.condition, name=name, candidates=self.options.candidates)
         if gap is not None and self.options.max_gap is not None and gap > self.options.max_gap:
             self.reset()
             gap = None
         t0 = time.perf_counter()
-        res = self.filter.step(observation(loc, self.localizer), Step(self._frames + 1, gap))
-        j, post, _ = res.best()
-        info = {"id": "stream", "index": self._index, "mode": "online", "order": "pushed", "posterior": post}
+        obs = observation(loc, self.localizer)
+        res = self.filter.step(obs, Step(self._frames + 1, gap))
+        d = self.decider.online(res, obs)
+        info = {"id": "stream", "index": self._index, "mode": "online", "order": "pushed", **decision_json(d)}
         recs = self.localizer.index.records
-        answer(loc, recs, j, own_score(loc, j, self.localizer), recs[j].pose, info, self.localizer.k)
+        score = own_score(loc, d.db_id, self.localizer)
+        answer(loc, recs, d.db_id, score, recs[d.db_id].pose, info, self.localizer.k)
         loc.timings["sequence"] = time.perf_counter() - t0
         self._last = timestamp if timestamp is not None else self._last
         self._frames, self._index = 0, self._index + 1
         return loc
+
+    def _gap(self, timestamp: float | None, label: str) -> float | None:
+        """Seconds since the previous frame (None without timestamps); bad ones are errors."""
+        if timestamp is None:
+            return None
+        if isinstance(timestamp, bool) or not isinstance(timestamp, (int, float, np.integer, np.floating)):
+            raise NightlocError(f"{label}: timestamp must be a number of seconds, got {timestamp!r}")
+        if not math.isfinite(float(timestamp)):
+            raise NightlocError(f"{label}: timestamp must be a finite number of seconds, got {timestamp}")
+        if self._last is None:
+            return None
+        gap = float(timestamp) - self._last
+        if gap < 0:
+            raise NightlocError(
+                f"{label}: timestamp {timestamp} is before the previous frame's ({self._last}); "
+                "call reset() to start a new sequence"
+            )
+        return gap

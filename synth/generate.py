@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import shutil
@@ -22,7 +23,7 @@ from nightloc.runtime.progress import progress_bar
 from .aachen import write_aachen
 from .cmu import write_cmu
 from .robotcar import write_robotcar
-from .world import CAMERAS, LOOKS, QUERY_CONDITIONS, SynthConfig, build_world, make_frames
+from .world import CAMERAS, LOOKS, QUERY_CONDITIONS, ROUTES, SynthConfig, build_world, make_frames
 
 #: dataset layouts nightloc-synth writes
 LAYOUTS: tuple[str, ...] = ("robotcar", "aachen", "cmu")
@@ -37,19 +38,24 @@ def synthesize(
     config: SynthConfig | None = None,
     progress: Callable[[int], None] | None = None,
     layout: str = "robotcar",
+    route: str | None = None,
 ) -> Path:
     """Write the synthetic world to ``out_dir`` (atomically) and return its path.
 
     ``config`` overrides everything else; otherwise the default (or ``quick``) config with
     ``seed`` and ``image_size``. ``progress(n)`` is called after every n images written.
     ``layout``: ``robotcar`` (RobotCar Seasons), ``aachen`` (Aachen Day-Night) or ``cmu``
-    (Extended CMU Seasons).
+    (Extended CMU Seasons). ``route``: how the query traversals drive (:data:`ROUTES`).
     """
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
     cfg = config or (SynthConfig.quick(seed) if quick else SynthConfig(seed=seed))
     if config is None and image_size is not None:
         cfg.image_size = int(image_size)
+    if route is not None:
+        cfg = dataclasses.replace(cfg, route=route)
+    if cfg.route not in ROUTES:
+        raise ValueError(f"unknown route {cfg.route!r}; expected one of {', '.join(ROUTES)}")
     if cfg.image_size < 32:
         raise ValueError(f"image size {cfg.image_size} is too small (at least 32 px)")
     for cond in cfg.conditions:
@@ -88,15 +94,26 @@ def synthesize(
     show_default=True,
     help="dataset layout to write: RobotCar Seasons, Aachen Day-Night or Extended CMU Seasons",
 )
+@click.option(
+    "--route",
+    type=click.Choice(ROUTES),
+    default="scattered",
+    show_default=True,
+    help="how each query traversal covers the street: frames at random places, or a drive: forward "
+    "at a steady speed, the other way, forward with two stops (for --sequence)",
+)
 @click.option("--overwrite", is_flag=True, help="replace OUT_DIR if it exists")
 @friendly_errors
-def cli(out_dir: str, seed: int, image_size: int | None, quick: bool, layout: str, overwrite: bool) -> None:
+def cli(
+    out_dir: str, seed: int, image_size: int | None, quick: bool, layout: str, route: str, overwrite: bool
+) -> None:
     """Write a miniature world (day and night conditions) to OUT_DIR, in the RobotCar Seasons,
     Aachen Day-Night or Extended CMU Seasons layout."""
     check_outputs([Output(Path(out_dir), "OUT_DIR", is_dir=True, marker="synth.json")], [], overwrite)
     cfg = SynthConfig.quick(seed) if quick else SynthConfig(seed=seed)
     if image_size is not None:
         cfg.image_size = image_size
+    cfg.route = route
     n = (cfg.n_reference + cfg.n_queries * len(cfg.conditions)) * len(CAMERAS)
     with progress_bar(n, "rendering") as bar:
         synthesize(out_dir, config=cfg, overwrite=overwrite, progress=bar.update, layout=layout)

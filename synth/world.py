@@ -5,9 +5,9 @@ sides (``y = +-half_width``) with a distinct look per building (colour, window g
 posters, height), a paved road with markings and patches, sky and distance fog. Each image is
 ray cast in numpy (one ray per pixel, bilinear texture look-up), so poses a few metres apart
 see overlapping facades and poses far apart do not. The reference traversal drives the route
-at a regular spacing; each query condition drives the same route at random positions with
-small lateral and heading offsets, with half of its timestamps in the train split and half in
-the test split.
+at a regular spacing; each query condition covers the same street once, by default at random
+positions with small lateral and heading offsets (or as a drive: forward at a steady speed, the
+other way, with stops; :func:`make_frames`), alternate frames in the train and test splits.
 
 Conditions: overcast-reference (database) plus, by default, all nine query conditions:
 dawn (low warm sun), dusk (dim, purple), overcast-summer/-winter (tints, winter desaturated),
@@ -64,6 +64,8 @@ class SynthConfig:
     n_wall_points: int = 1600
     n_ground_points: int = 800
     visibility_range: float = 30.0
+    #: how the query traversals drive the street (see :func:`make_frames`)
+    route: str = "scattered"
     jpeg_quality: int = 92
     extra: dict = field(default_factory=dict)
 
@@ -564,25 +566,71 @@ class Frame:
         return self.car @ extrinsics(cam)
 
 
+#: how the query traversals drive the street (``SynthConfig.route``)
+ROUTES: tuple[str, ...] = ("scattered", "drive", "reverse", "stop-and-go")
+
+
 def make_frames(cfg: SynthConfig, world: World) -> list[Frame]:
+    """The reference traversal (regular spacing) and one query traversal per condition.
+
+    Query routes (``cfg.route``): ``scattered`` (the default) puts the frames at random
+    positions with random time gaps (not a drive); ``drive`` drives the street from end to end
+    at a steady speed (4-8 m/s, each step within 20 % of the mean step), holding its lane;
+    ``reverse`` drives it the other way (the car turned round: its left camera sees the right
+    side of the street); ``stop-and-go`` drives forward and waits twice for 3 frames."""
     rng = np.random.default_rng([cfg.seed, 2])
     frames = []
     conds = (REFERENCE_CONDITION, *cfg.conditions)
     for ci, cond in enumerate(conds):
         t = 1417176458000000 + ci * 604_800_000_000 + int(rng.integers(0, 10**9))
+        gaps: np.ndarray | None = None  # None: a random gap per frame
         if cond == REFERENCE_CONDITION:
             xs = np.arange(cfg.n_reference) * cfg.spacing
             lat = rng.normal(0, 0.05, len(xs))
             yaw = np.radians(rng.normal(0, 0.5, len(xs)))
-        else:
+        elif cfg.route == "scattered":
             xs = np.sort(rng.uniform(0, world.length, cfg.n_queries))
             lat = np.clip(rng.normal(0, cfg.lateral_sigma, len(xs)), -1.5, 1.5)
             yaw = np.radians(np.clip(rng.normal(0, cfg.heading_sigma_deg, len(xs)), -8, 8))
+        else:
+            xs, lat, yaw, gaps = _drive(cfg, world, rng)
         for i, (x, y, a) in enumerate(zip(xs, lat, yaw, strict=True)):
-            t += int(rng.integers(200_000, 900_000)) * 4
+            t += int(gaps[i]) if gaps is not None else int(rng.integers(200_000, 900_000)) * 4
             split = "" if cond == REFERENCE_CONDITION else ("train" if i % 2 == 0 else "test")
             frames.append(Frame(cond, f"{t:016d}", car_to_world(x, y, cfg.cam_height, a), split))
     return frames
+
+
+def _drive(
+    cfg: SynthConfig, world: World, rng: np.random.Generator
+) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """(x, lateral offset, yaw, time gap in us) of one query drive along the street."""
+    n = cfg.n_queries
+    stops = 2 if cfg.route == "stop-and-go" and n >= 8 else 0
+    moving = n - 3 * stops
+    waits = {moving // 3, 2 * moving // 3} if stops else set()
+    # the whole street, start to end, each step within 20 % of the mean step
+    steps = rng.uniform(0.8, 1.2, max(moving - 1, 1))
+    pos = np.concatenate([[0.0], np.cumsum(steps)])[:moving]
+    pos = pos * (world.length / pos[-1]) if pos[-1] > 0 else pos
+    steps = np.diff(pos, prepend=0.0)
+    speed = rng.uniform(4.0, 8.0)
+    xs, gaps = [], []
+    for i, x in enumerate(pos):
+        xs.append(x)
+        gaps.append(steps[i] / speed * 1e6 if i else 1e6)
+        if i in waits:  # the car waits: the same place, one frame a second
+            xs += [x] * 3
+            gaps += [1e6] * 3
+    xs_a = np.clip(np.asarray(xs[:n]), 0.0, world.length)
+    lat = np.clip(np.cumsum(rng.normal(0, cfg.lateral_sigma / 4, n)), -1.5, 1.5)
+    yaw = np.radians(np.clip(rng.normal(0, cfg.heading_sigma_deg, n), -8, 8))
+    gaps_a = np.round(np.asarray(gaps[:n])).astype(np.int64)
+    if cfg.route == "reverse":  # the same drive from the other end: the car turned round
+        xs_a = xs_a[::-1].copy()
+        gaps_a = np.concatenate([gaps_a[:1], gaps_a[1:][::-1]])
+        yaw = yaw + np.pi
+    return xs_a, lat, yaw, gaps_a
 
 
 def make_points(cfg: SynthConfig, world: World) -> tuple[np.ndarray, np.ndarray, np.ndarray]:

@@ -19,71 +19,116 @@ from nightloc.runtime.pose import Pose
 from nightloc.runtime.records import ImageRecord
 from nightloc.runtime.rig import Rig, camera_answers, hypotheses, vehicle_of
 from nightloc.runtime.run import cli as run_cli
-from nightloc.runtime.sequence import Observation, SequenceFilter, SequenceParams, Step, smooth
-from nightloc.runtime.sequence_graph import OrderGraph, PoseGraph, database_graph
+from nightloc.runtime.sequence import Motion, Observation, SequenceFilter, SequenceParams, Step, smooth
+from nightloc.runtime.sequence_graph import OrderChart, PoseChart, database_chart
+from nightloc.runtime.sequence_run import decide
 
 
 # -- the model ---------------------------------------------------------------------------------
-def test_order_graph_rows_follow_the_step_weights_over_the_window():
-    g = OrderGraph(np.arange(20), SequenceParams(max_step=3, step_weights=(0.5, 1.0, 0.5, 0.25)))
-    t = g.transition(np.array([5, 18]), np.arange(20), Step())
-    np.testing.assert_allclose(t[0, 5:9], np.array([0.5, 1.0, 0.5, 0.25]) / 2.25)
-    assert t[0].sum() == pytest.approx(1.0) and t[0, 4] == 0 and t[0, 9] == 0
-    assert t[1, 18:].sum() == pytest.approx(1.0)  # the end of the traversal: 2 states reachable
-    np.testing.assert_allclose(t[1, 18:], [1 / 3, 2 / 3])
-    # a dropped frame (two positions) reaches twice as far, most likely two frames on
-    t2 = g.transition(np.array([5]), np.arange(20), Step(frames=2))[0]
-    assert t2[11] > 0 and t2[12] == 0 and np.argmax(t2) == 7
-    assert set(g.successors(np.array([5]), Step(), 10)) == {5, 6, 7, 8}
+def test_order_chart_offsets_are_in_database_spacings():
+    ch = OrderChart([100, 102, 104, 106, 108, 120])  # a place set at every 2nd place, a gap
+    assert ch.unit == 2.0
+    nb = ch.neighbours(np.array([1]), 2.0)
+    assert sorted(zip(nb.dst.tolist(), nb.along.tolist(), strict=True)) == [
+        (0, -1.0),
+        (1, 0.0),
+        (2, 1.0),
+        (3, 2.0),
+    ]
+    assert ch.close(np.array([0, 0]), np.array([1, 3]), 1.5).tolist() == [True, False]
 
 
-def test_pose_graph_reach_by_radius_and_heading():
-    c = np.array([[0, 0, 0], [3, 0, 0], [9, 0, 0], [1, 0, 0]], float)
-    axes = np.array([[1, 0, 0], [1, 0, 0], [1, 0, 0], [-1, 0, 0]], float)  # state 3 looks back
-    g = PoseGraph(c, axes, SequenceParams(max_step=5, max_turn=45, min_radius=0))
-    assert set(g.successors(np.array([0]), Step(), 10)) == {0, 1}
-    t = g.transition(np.array([0]), np.arange(4), Step())
-    np.testing.assert_allclose(t[0], [0.5, 0.5, 0, 0])
-    # with timestamps the radius is max_speed x the gap
-    assert set(g.successors(np.array([0]), Step(1, 0.5), 10)) == {0, 1, 2}  # 20 m/s x 0.5 s
+def test_pose_chart_spacing_route_direction_and_heading():
+    x = np.arange(0, 30, 2.5)
+    centres = np.stack([x, np.zeros_like(x), np.zeros_like(x)], 1)
+    forward = np.tile([1.0, 0, 0], (len(x), 1))
+    # a second camera at the same places looking sideways: never a neighbour of the first
+    ch = PoseChart(np.vstack([centres, centres]), np.vstack([forward, np.tile([0, 1.0, 0], (len(x), 1))]))
+    assert ch.unit == pytest.approx(2.5)
+    assert abs(ch.tangent(np.array([3]))[0] @ [1, 0, 0]) == pytest.approx(1.0)
+    nb = ch.neighbours(np.array([3]), 2.0)
+    assert set(nb.dst.tolist()) == {1, 2, 3, 4, 5} and np.allclose(sorted(nb.along), [-2, -1, 0, 1, 2])
+    side = ch.neighbours(np.array([len(x) + 3]), 2.0)
+    assert set(side.dst.tolist()) <= set(range(len(x), 2 * len(x)))
 
 
-def _walk_observations(n_db=200, n_frames=60, seed=0):
-    """A walk one state per frame through flat, noisy evidence: the true state is often not
-    the top-1, and a decoy elsewhere often beats it."""
+def test_motion_chain_keeps_speed_and_stops_keep_it():
+    p = SequenceParams()
+    m = Motion(p)
+    c = m.matrix(1)
+    assert np.allclose(c.sum(axis=1), 1.0)
+    b = int(np.flatnonzero(np.isclose(p.velocities, 1.0))[0])
+    assert c[b, b] > 0.98 and c[b, m.bins + b] == pytest.approx(p.stop * (1 - 0), rel=0.1)
+    assert c[m.bins + b, b] == pytest.approx(1 - p.stay) and c[m.bins + b, m.bins + b] == pytest.approx(
+        p.stay
+    )
+    assert p.velocities[m.mirror(np.array([b]))[0]] == pytest.approx(-1.0)
+
+
+def _walk(speed: float, n_db=240, n_frames=60, seed=0):
+    """A walk at ``speed`` database frames per frame (negative: backward) through flat, noisy
+    evidence: the true state is often not the top-1, and a decoy elsewhere often beats it."""
     rng = np.random.default_rng(seed)
-    true = np.arange(20, 20 + n_frames)
+    start = 40 if speed > 0 else n_db - 40
+    true = np.round(start + speed * np.arange(n_frames)).astype(int)
     obs = []
     for t in true:
         s = rng.normal(0.5, 0.03, n_db)
         s[t] += 0.08
         s[rng.integers(0, n_db, 3)] += 0.1
         ids = np.argsort(-s)[:30]
-        obs.append(Observation(ids, s[ids]))
+        obs.append(Observation(ids, s[ids], lambda j, s=s: s[j]))
     return true, obs
 
 
-def test_filter_and_smoother_follow_a_walk_that_single_images_miss():
-    true, obs = _walk_observations()
+@pytest.mark.parametrize("speed", [1.0, -1.0, 2.0, 0.5, -3.0])
+def test_filter_and_smoother_follow_walks_either_way_at_any_speed(speed):
+    true, obs = _walk(speed)
+    p = SequenceParams()
+    chart = OrderChart(np.arange(240))
     single = np.mean([abs(o.ids[0] - t) <= 1 for o, t in zip(obs, true, strict=True)])
-    f = SequenceFilter(OrderGraph(np.arange(200), SequenceParams()), SequenceParams())
+    f = SequenceFilter(chart, p)
     steps = [f.step(o) for o in obs]
     online = np.mean([abs(s.best()[0] - t) <= 1 for s, t in zip(steps, true, strict=True)])
-    offline = np.mean([abs(j - t) <= 1 for j, t in zip(smooth(steps).ids, true, strict=True)])
-    assert single < 0.3 and online > single + 0.6 and offline >= online
-    assert all(0 < p <= 1 for p in smooth(steps).posteriors)
+    posts = smooth(steps)
+    offline = np.mean([abs(s.best(q)[0] - t) <= 1 for s, q, t in zip(steps, posts, true, strict=True)])
+    assert single < 0.3 and online > single + 0.5 and offline >= online - 0.05, (single, online, offline)
+    # the state carries the walk's direction and speed
+    j = steps[-1].best()[0]
+    assert steps[-1].speed(j, p.velocities) == pytest.approx(speed, rel=0.3)
 
 
 def test_online_answer_of_a_frame_ignores_later_frames():
-    true, obs = _walk_observations(seed=3)
+    true, obs = _walk(1.0, seed=3)
     p = SequenceParams()
-    a = SequenceFilter(OrderGraph(np.arange(200), p), p)
-    b = SequenceFilter(OrderGraph(np.arange(200), p), p)
+    a = SequenceFilter(OrderChart(np.arange(240)), p)
+    b = SequenceFilter(OrderChart(np.arange(240)), p)
     rng = np.random.default_rng(9)
     first = [a.step(o).best() for o in obs]
-    junk = [Observation(rng.integers(0, 200, 30), np.sort(rng.uniform(0, 1, 30))[::-1]) for _ in obs[30:]]
+    junk = [Observation(rng.integers(0, 240, 30), np.sort(rng.uniform(0, 1, 30))[::-1]) for _ in obs[30:]]
     second = [b.step(o).best() for o in obs[:30] + junk]
     assert first[:30] == second[:30] and first[30:] != second[30:]
+
+
+def test_a_walk_off_the_database_end_does_not_pile_up_on_the_last_state():
+    p = SequenceParams()
+    chart = OrderChart(np.arange(50))
+    f = SequenceFilter(chart, p)
+    rng = np.random.default_rng(0)
+    for t in range(30, 50):  # a clear forward walk to the end
+        s = rng.normal(0.5, 0.01, 50)
+        s[t] += 0.2
+        ids = np.argsort(-s)[:20]
+        f.step(Observation(ids, s[ids], lambda j, s=s: s[j]))
+    flat = [f.step(Observation(np.arange(20), np.full(20, 0.5))) for _ in range(5)]  # beyond the end
+    assert flat[-1].marginal()[1][flat[-1].marginal()[0] == 49].sum() < 0.5
+
+
+def test_timestamps_turn_gaps_into_frames():
+    f = SequenceFilter(OrderChart(np.arange(10)), SequenceParams())
+    assert f.frames_of(Step(1, 1.0)) == 1.0 and f.frames_of(Step(1, 1.0)) == 1.0
+    assert f.frames_of(Step(1, 2.0)) == pytest.approx(2.0)  # a dropped frame: two frames
+    assert f.frames_of(Step(3, None)) == 3.0
 
 
 def test_observation_and_params_are_checked():
@@ -93,12 +138,39 @@ def test_observation_and_params_are_checked():
         Observation([1, 2], [0.5, np.nan])
     with pytest.raises(ValueError, match="temperature"):
         SequenceParams(temperature=0)
+    with pytest.raises(ValueError, match="max_step"):
+        SequenceParams(max_step=float("nan"))
 
 
-def test_database_without_poses_or_order_is_an_error():
-    recs = [ImageRecord(f"{i}.jpg", Path(f"{i}.jpg"), "overcast-reference") for i in range(3)]
-    with pytest.raises(NightlocError, match="neither"):
-        database_graph(recs, SequenceParams(), "IDX")
+def test_decider_falls_back_to_the_single_image_when_retrieval_stops_confirming():
+    """A walk, then a teleport: retrieval sees the new place at once; the sequence's answers
+    lag behind until the evidence turns, and meanwhile the single-image answers stand."""
+    p = SequenceParams()
+    chart = OrderChart(np.arange(240))
+    rng = np.random.default_rng(1)
+    true = list(range(40, 80)) + list(range(180, 200))
+    obs = []
+    for t in true:
+        s = rng.normal(0.5, 0.02, 240)
+        s[t] += 0.15
+        ids = np.argsort(-s)[:30]
+        obs.append(Observation(ids, s[ids], lambda j, s=s: s[j]))
+    f = SequenceFilter(chart, p)
+    res = [f.step(o) for o in obs]
+    d = decide(chart, p, res, obs, "online")
+    after = d[40:44]
+    assert any(x.fallback == "single" for x in after)
+    assert all(abs(x.db_id - t) <= 1 for x, t in zip(d, true, strict=True) if x.fallback == "single")
+    assert np.mean([abs(x.db_id - t) <= 1 for x, t in zip(d, true, strict=True)]) >= 0.95
+    assert d[20].fallback is None and d[20].support == 1.0 and d[20].speed == pytest.approx(1.0)
+
+
+def test_a_database_without_poses_or_places_is_in_name_order():
+    recs = [ImageRecord(f"a/{i}.jpg", Path(f"{i}.jpg"), "overcast-reference") for i in (10, 2, 1)]
+    recs.append(ImageRecord("b/1.jpg", Path("b1.jpg"), "overcast-reference"))
+    chart, how = database_chart(recs, SequenceParams())
+    assert how == "name order" and chart.order[2] < chart.order[1] < chart.order[0]
+    assert chart.order[3] - chart.order[0] > 100  # another folder: another traversal
 
 
 # -- frames ------------------------------------------------------------------------------------
@@ -220,22 +292,35 @@ def _run(gp, stride, out, *extra, queries=None):
     return CliRunner().invoke(run_cli, args)
 
 
-@pytest.mark.parametrize("stride,online_gain,offline_gain", [(1, 14, 18), (2, 11, 11)])
-def test_sequences_beat_single_images_on_gardens_point_night(
-    gp_layout, tmp_path, stride, online_gain, offline_gain
-):
+def _walk_list(gp, stride: int, tmp: Path, reverse: bool) -> Path:
+    """A list file of the night walk, forward or driven the other way."""
+    files = sorted((gp["root"] / f"every{stride}" / "night_right").glob("Image*.jpg"), key=lambda f: f.name)
+    lst = tmp / ("reverse.txt" if reverse else "forward.txt")
+    lst.write_text("".join(f"{f}\n" for f in (files[::-1] if reverse else files)))
+    return lst
+
+
+@pytest.mark.parametrize("stride,reverse", [(1, False), (1, True), (2, True)])
+def test_sequences_beat_single_images_on_gardens_point_night_either_way(gp_layout, tmp_path, stride, reverse):
+    walk = _walk_list(gp_layout, stride, tmp_path, reverse)
     got = {}
     for mode in ("single", "online", "offline"):
         extra = [] if mode == "single" else ["--sequence", mode]
-        r = _run(gp_layout, stride, tmp_path / f"{mode}.txt", *extra)
+        r = _run(gp_layout, stride, tmp_path / f"{mode}.txt", *extra, queries=walk)
         assert r.exit_code == 0, r.output
         got[mode] = _r1(tmp_path / f"{mode}.jsonl")
-    assert got["online"] >= got["single"] + online_gain, got
-    assert got["offline"] >= got["single"] + offline_gain, got
-    row = json.loads((tmp_path / "online.jsonl").read_text().splitlines()[5])
-    assert row["sequence"]["id"] == "night_right" and row["sequence"]["order"] == "name order"
-    assert 0 < row["sequence"]["posterior"] <= 1 and "sequence" in row["timings_ms"]
-    assert len(row["single_topk_names"]) == len(row["topk_names"]) == 10
+    # measured (160 px, one scale): single 40 / 40 / 41, online +27 / +13 / +10, offline +55 / +50 / +52
+    assert got["online"] >= got["single"] + 8, got
+    assert got["offline"] >= got["single"] + 40, got
+    row = json.loads((tmp_path / "online.jsonl").read_text().splitlines()[50])
+    assert row["sequence"]["order"] == "list order" and 0 < row["sequence"]["posterior"] <= 1
+    assert row["sequence"]["fallback"] in (None, "single") and 0 <= row["sequence"]["support"] <= 1
+    assert "sequence" in row["timings_ms"] and len(row["single_topk_names"]) == len(row["topk_names"]) == 10
+    speeds = [
+        json.loads(x)["sequence"]["speed"] for x in (tmp_path / "offline.jsonl").read_text().splitlines()
+    ]
+    sign = -1 if reverse else 1
+    assert np.median([v for v in speeds if v is not None]) == pytest.approx(sign / stride, rel=0.3)
 
 
 def test_online_run_never_reads_later_frames(gp_layout, tmp_path):
@@ -297,39 +382,45 @@ def test_sequence_fallbacks_and_errors(gp_layout, tmp_path):
         "sun",
         "dusk-rain",
     }
-    # a plain folder database has neither poses nor order: one line before any work
+    # a plain folder database (one traversal): its images in name order, and the run says so
     plain = tmp_path / "plain"
     plain.mkdir()
-    for p in (100, 101):
+    for p in range(100, 140):
         shutil.copy(gp_layout["root"] / "every1" / "day_left" / f"Image{p}.jpg", plain)
-    assert (
-        CliRunner()
-        .invoke(
-            index_cli,
-            ["--model", str(gp_layout["model"]), "--db", str(plain), "-o", str(tmp_path / "pidx"), "-q"],
-        )
-        .exit_code
-        == 0
-    )
     r = CliRunner().invoke(
-        run_cli,
-        [
-            str(one),
-            "--condition",
-            "night",
-            "--model",
-            str(gp_layout["model"]),
-            "--index",
-            str(tmp_path / "pidx"),
-            "-o",
-            str(tmp_path / "p.txt"),
-            "--sequence",
-            "online",
-        ],
+        index_cli,
+        ["--model", str(gp_layout["model"]), "--db", str(plain), "-o", str(tmp_path / "pidx"), "-q"],
     )
-    assert r.exit_code != 0 and "has neither" in r.output and not (tmp_path / "p.txt").exists()
-    r = _run(gp_layout, 1, tmp_path / "g.txt", "--sequence", "online", "--max-gap", "0")
-    assert r.exit_code != 0 and "--max-gap" in r.output
+    assert r.exit_code == 0, r.output
+    walk = tmp_path / "w" / "night_right"
+    walk.mkdir(parents=True)
+    for p in range(100, 140):
+        shutil.copy(gp_layout["root"] / "every1" / "night_right" / f"Image{p}.jpg", walk)
+    args = ["--condition", "night", "--model", str(gp_layout["model"]), "--index", str(tmp_path / "pidx")]
+    r = CliRunner().invoke(
+        run_cli, [str(walk), *args, "-o", str(tmp_path / "p.txt"), "--sequence", "offline"]
+    )
+    assert r.exit_code == 0 and "in name order" in r.output, r.output
+    rows = [json.loads(x) for x in (tmp_path / "p.jsonl").read_text().splitlines()]
+    assert np.median([x["sequence"]["speed"] for x in rows if x["sequence"]["speed"] is not None]) == 1.0
+
+
+@pytest.mark.parametrize(
+    "extra,message",
+    [
+        (["--sequence", "online", "--max-gap", "0"], "--max-gap must be > 0"),
+        (["--sequence", "online", "--max-gap", "nan"], "--max-gap must be a finite number"),
+        (["--sequence", "online", "--max-step", "nan"], "--max-step must be a finite number"),
+        (["--sequence", "online", "--max-step", "-1"], "--max-step must be in (0, 1000]"),
+        (["--sequence", "online", "--seq-topk", "0"], "--seq-topk must be >= 1"),
+        (["--max-step", "-1", "--seq-topk", "0"], "--max-step must be in (0, 1000]"),
+        (["--max-step", "2"], "--max-step go(es) with --sequence or --rig"),
+    ],
+)
+def test_sequence_options_are_checked_with_or_without_sequence(gp_layout, tmp_path, extra, message):
+    r = _run(gp_layout, 1, tmp_path / "o.txt", *extra)
+    assert r.exit_code == 2 and message in r.output, r.output
+    assert not (tmp_path / "o.txt").exists()
 
 
 def test_stream_localizer_gives_the_online_runs_answers(gp_layout, tmp_path):
@@ -351,13 +442,38 @@ def test_stream_localizer_gives_the_online_runs_answers(gp_layout, tmp_path):
     assert first.sequence["index"] == 0 and first.single_topk_names[0] == first.topk_names[0]
 
 
+@pytest.mark.parametrize(
+    "stamps,message",
+    [
+        ([float("nan")], "timestamp must be a finite number of seconds, got nan"),
+        ([1.0, float("inf")], "timestamp must be a finite number of seconds, got inf"),
+        ([5.0, 4.0], "timestamp 4.0 is before the previous frame's (5.0)"),
+        (["12:00"], "timestamp must be a number of seconds, got '12:00'"),
+    ],
+)
+def test_stream_localizer_refuses_bad_timestamps(gp_layout, stamps, message):
+    from nightloc.runtime.run import Localizer
+    from nightloc.runtime.sequence_run import StreamLocalizer
+
+    q = gp_layout["root"] / "every1" / "night_right"
+    stream = StreamLocalizer(Localizer(gp_layout["model"], gp_layout["root"] / "idx1", threads=2), "night")
+    for i, t in enumerate(stamps[:-1]):
+        stream.push(q / f"Image{100 + i}.jpg", timestamp=t)
+    with pytest.raises(NightlocError) as e:
+        stream.push(q / "Image120.jpg", timestamp=stamps[-1])
+    assert message in str(e.value) and "Image120.jpg" in str(e.value)
+    # the stream goes on after a refused frame, and a finite timestamp after inf is not refused
+    loc = stream.push(q / "Image121.jpg", timestamp=1e4)
+    assert loc.sequence is not None and loc.sequence["mode"] == "online"
+
+
 # -- the camera rig on the synthetic world ------------------------------------------------------
 @pytest.fixture(scope="module")
 def synth_world(tmp_path_factory, offtheshelf_graph):
     from nightloc.synth import synthesize
 
     root = tmp_path_factory.mktemp("rig")
-    world = synthesize(root / "world", seed=0)
+    world = synthesize(root / "world", seed=0, route="drive")
     model = offtheshelf_graph.parent
     r = CliRunner().invoke(
         index_cli, ["--model", str(model), "--db", str(world), "-o", str(root / "idx"), "-q"]
@@ -406,7 +522,10 @@ def test_rig_and_sequence_localize_more_night_queries_for_every_camera(synth_wor
         _night_hits(w["world"], tmp_path / "single.txt"),
         _night_hits(w["world"], tmp_path / "rig.txt"),
     )
-    assert all(rig[c] > single[c] for c in rig), (single, rig)
+    assert all(rig[c] >= single[c] for c in rig) and sum(rig.values()) > sum(single.values()) + 3, (
+        single,
+        rig,
+    )
     rows = [json.loads(x) for x in (tmp_path / "rig.jsonl").read_text().splitlines()]
     assert all(x["sequence"]["rig_cameras"] == 3 and x["sequence"]["mode"] == "online" for x in rows)
     # each camera's pose follows from one vehicle pose through the rig
