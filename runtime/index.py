@@ -127,6 +127,28 @@ def check_backend_options(backend: str, options: dict[str, Any]) -> Any:
     )
 
 
+#: the search options of ``nightloc-run`` / :func:`load_index` -> the backend that takes each
+SEARCH_OPTIONS = {"ef": "hnsw", "nprobe": "faiss"}
+
+
+def _check_search_options(meta: dict[str, Any], where: Path, options: dict[str, Any]) -> None:
+    """NightlocError when a given search option (not None) belongs to another backend."""
+    backend = ix_backend(meta)
+    bad = [k for k, v in options.items() if v is not None and SEARCH_OPTIONS.get(k) != backend]
+    if not bad:
+        return
+    said = "; ".join(f"--{k} is an option of --backend {SEARCH_OPTIONS.get(k, '?')}" for k in bad)
+    own = ", ".join(f"--{k}" for k, b in SEARCH_OPTIONS.items() if b == backend) or "none"
+    raise NightlocError(f"{said}: {where} is an index of --backend {backend} (its search option: {own})")
+
+
+def check_search_options(index_dir: str | os.PathLike, **options: Any) -> None:
+    """Before any work: refuse a search option of another backend than the index's
+    (``nightloc-run --nprobe`` on an HNSW index, ``--ef`` on a faiss one); None = not given."""
+    index_dir = Path(index_dir)
+    _check_search_options(_read_meta(index_dir), index_dir, options)
+
+
 # -- datasets --------------------------------------------------------------------------
 def load_database(
     dataset: str | os.PathLike | Dataset | Sequence[ImageRecord],
@@ -738,13 +760,14 @@ def load_index(
     Every check (model match, ``precision`` match, records sha256 and count, hnsw.bin size,
     header, sha256) runs before hnswlib reads the file; ``verify=False`` skips the two
     hashes. ``ef`` (hnsw) and ``nprobe`` (faiss IVF) override the search setting stored in
-    index.json.
+    index.json; the other backend's option is a NightlocError.
     """
     for name, v in (("ef", ef), ("nprobe", nprobe)):
         if v is not None and v < 1:
             raise ValueError(f"{name} must be >= 1, got {v}")
     index_dir = Path(index_dir)
     meta = _read_meta(index_dir)
+    _check_search_options(meta, index_dir, {"ef": ef, "nprobe": nprobe})
     if isinstance(manifest, (str, os.PathLike)):
         manifest_hash = manifest_hash or manifest_sha256(manifest)
         manifest = load_manifest(manifest, verify=False)

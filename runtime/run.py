@@ -21,6 +21,7 @@ from .cli_common import friendly_errors
 from .condition import AUTO
 from .conditions import BinTable
 from .errors import ImageError, NightlocError, UnknownConditionError
+from .index import check_search_options
 from .io_utils import atomic_open, outputs_or_none
 from .localization import Localization
 from .localizer import Localizer
@@ -367,6 +368,7 @@ def cli(
         raise NightlocError("give exactly one of --condition NAME or --condition-from-path")
     if auto_fallback is not None and condition != AUTO:
         raise NightlocError("--auto-fallback goes with --condition auto")
+    check_search_options(index_dir, ef=ef, nprobe=nprobe)  # --nprobe on an HNSW index: before any work
     jsonl = jsonl or default_jsonl(out)
     items = resolve_inputs(images, root)
     ins = _cli_inputs(model_dir, index_dir, root, images, items, dataset)

@@ -155,6 +155,40 @@ def test_cli_index_then_run_unchanged(world, tmp_path):
     assert r.exit_code == 0, r.output
 
 
+@pytest.mark.parametrize(
+    "index, flag, named",
+    [
+        (
+            "hnsw",
+            ["--nprobe", "4"],
+            "--nprobe is an option of --backend faiss: {ix} is an index of --backend hnsw",
+        ),
+        ("ivf", ["--ef", "40"], "--ef is an option of --backend hnsw: {ix} is an index of --backend faiss"),
+    ],
+)
+def test_run_refuses_the_other_backends_search_option_before_any_work(
+    world, tmp_path, monkeypatch, index, flag, named
+):
+    from nightloc.runtime import run as run_mod
+
+    def no_work(*a, **k):
+        raise AssertionError("the model or index was loaded before the options were checked")
+
+    monkeypatch.setattr(run_mod, "Localizer", no_work)
+    write_rgb(tmp_path / "q" / "0.png", world["images"][0])
+    ix, out = world["root"] / index, tmp_path / "r.txt"
+    r = CliRunner().invoke(
+        run_cli,
+        ["--model", str(world["model"]), "--index", str(ix), "-q", str(tmp_path / "q"),
+         "--condition", "night", "-o", str(out), *flag],
+    )  # fmt: skip
+    assert r.exit_code == 2, r.output
+    assert r.output.startswith("Error: " + named.format(ix=ix)) and r.output.count("\n") == 1, r.output
+    assert not out.exists() and not out.with_suffix(".jsonl").exists()
+    with pytest.raises(NightlocError, match="is an option of --backend"):  # the API the same
+        load_index(ix, ef=40) if index == "ivf" else load_index(ix, nprobe=4)
+
+
 def test_too_many_lists_is_an_error_before_any_work(world, tmp_path, monkeypatch):
     def refuse(*a, **k):
         raise AssertionError("an image was described")
