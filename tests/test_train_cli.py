@@ -135,3 +135,35 @@ def test_export_into_a_read_only_folder_fails_at_once(tmp_path, monkeypatch):
     inside.write_bytes(b"checkpoint")
     r = CliRunner().invoke(export_cli, [str(inside), "-o", str(inside.parent), "--overwrite"])
     assert r.exit_code == 2 and "contains the input" in r.output and inside.read_bytes() == b"checkpoint"
+
+
+def test_fit_refuses_an_output_folder_holding_a_checkpoint_before_any_work(tmp_path):
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "model.pt").write_bytes(b"a checkpoint of nightloc-train init")
+    r = _invoke("fit", "--data", tmp_path / "nowhere", "-o", run, "--quiet")
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert f"{run / 'model.pt'} " in r.output and "already exists (pass --overwrite" in r.output, r.output
+    assert (run / "model.pt").read_bytes() == b"a checkpoint of nightloc-train init"
+    r = _invoke("fit", "--data", tmp_path / "nowhere", "-o", run, "--quiet", "--overwrite")
+    assert r.exit_code == 2 and "nowhere" in r.output and "not found" in r.output, r.output  # past the check
+
+
+def test_demo_never_writes_over_a_file_it_did_not_write(tmp_path, monkeypatch):
+    from nightloc.train import demo
+
+    def no_step(*a, **k):
+        raise AssertionError("a demo step ran")
+
+    monkeypatch.setattr(demo, "_step", no_step)
+    out = tmp_path / "demo"
+    out.mkdir()
+    (out / "train.toml").write_text("# my own training config\n")
+    r = CliRunner().invoke(demo.main, [str(out)])
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert f"Error: {out / 'train.toml'}: exists and nightloc-demo did not write it" in r.output
+    assert (out / "train.toml").read_text() == "# my own training config\n"
+    r = CliRunner().invoke(demo.main, [str(out), "--overwrite"])  # replaced, then the first step
+    assert isinstance(r.exception, AssertionError) and demo._is_demo_config(out / "train.toml")
+    r = CliRunner().invoke(demo.main, [str(out)])  # the demo's own folder: no --overwrite needed
+    assert isinstance(r.exception, AssertionError), r.output

@@ -15,10 +15,17 @@ from pathlib import Path
 
 import click
 
+from nightloc.runtime.cli_common import friendly_errors
+from nightloc.runtime.errors import OutputError
 from nightloc.runtime.io_utils import write_json_atomic, write_text_atomic
 
-DEMO_TRAIN_TOML = """\
-# nightloc-demo training config (every other field keeps its default; see train/config.py)
+#: the first line of the training config the demo writes: how it knows a folder is its own
+DEMO_HEADER = "# nightloc-demo training config (every other field keeps its default; see train/config.py)"
+#: what the demo writes in OUT_DIR
+DEMO_OUTPUTS = ("train.toml", "world", "train", "offtheshelf", "test_queries.txt", "demo.json")
+DEMO_TRAIN_TOML = (
+    DEMO_HEADER
+    + """
 [recipe]
 name = "demo"
 description = "the CPU recipe, sized for the synthetic world"
@@ -57,6 +64,31 @@ dim = 256
 [output]
 dir = "{out}"
 """
+)
+
+
+def _is_demo_config(path: Path) -> bool:
+    """Whether ``path`` is a training config that nightloc-demo wrote (its first line)."""
+    try:
+        with open(path, encoding="utf-8", errors="replace") as f:
+            return f.readline().rstrip("\n") == DEMO_HEADER
+    except OSError:
+        return False
+
+
+def check_demo_folder(out_dir: Path, overwrite: bool) -> None:
+    """Refuse (OutputError) an OUT_DIR that holds a file or folder the demo would write but that
+    no earlier demo wrote (a ``train.toml`` of the user's), unless ``overwrite``."""
+    if overwrite or _is_demo_config(out_dir / "train.toml"):
+        return
+    if out_dir.exists() and not out_dir.is_dir():
+        raise OutputError(f"{out_dir}: exists and is a file, not a folder; choose another")
+    taken = [n for n in DEMO_OUTPUTS if (out_dir / n).exists() or (out_dir / n).is_symlink()]
+    if taken:
+        raise OutputError(
+            f"{out_dir / taken[0]}: exists and nightloc-demo did not write it (no demo train.toml in "
+            f"{out_dir}); choose another folder or pass --overwrite to replace it"
+        )
 
 
 def _step(name: str, command: click.Command, args: list[str]) -> None:
@@ -100,8 +132,17 @@ def auto_bins(jsonl: Path, model_dir: Path) -> dict:
 @click.option("--n-specific", default=1, show_default=True, help="condition-specific blocks N_S")
 @click.option("--max-side", default=160, show_default=True, help="image side used for training and runtime")
 @click.option("--seed", default=0, show_default=True, help="synthetic world seed")
-def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) -> None:
-    """Run the whole pipeline on a synthetic RobotCar-Seasons-style world in OUT_DIR."""
+@click.option(
+    "--overwrite",
+    is_flag=True,
+    help="replace files in OUT_DIR that an earlier nightloc-demo did not write (train.toml, world/, ...)",
+)
+@friendly_errors
+def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, overwrite: bool) -> None:
+    """Run the whole pipeline on a synthetic RobotCar-Seasons-style world in OUT_DIR.
+
+    OUT_DIR is new, empty or an earlier demo's folder; the demo never writes over a file it did
+    not write (a train.toml of your own) unless --overwrite."""
     from nightloc.export.cli import main as export_cli
     from nightloc.runtime.evaluate import cli as eval_cli
     from nightloc.runtime.index import cli as index_cli
@@ -111,14 +152,15 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int) 
     from .cli import main as train_cli
 
     t0 = time.perf_counter()
+    check_demo_folder(out_dir, overwrite)  # before any work
     out_dir.mkdir(parents=True, exist_ok=True)
     world, base, run = out_dir / "world", out_dir / "offtheshelf", out_dir / "train"
-    _step("nightloc-synth", synth_cli, [str(world), "--seed", str(seed), "--overwrite"])
-    toml = out_dir / "train.toml"
+    toml = out_dir / "train.toml"  # first: it marks OUT_DIR as the demo's, also if interrupted
     write_text_atomic(
         toml,
         DEMO_TRAIN_TOML.format(world=world, n_specific=n_specific, max_side=max_side, epochs=epochs, out=run),
     )
+    _step("nightloc-synth", synth_cli, [str(world), "--seed", str(seed), "--overwrite"])
     _step("nightloc-train", train_cli, ["fit", "--config", str(toml), "--overwrite", "--quiet"])
     _step(
         "nightloc-train",

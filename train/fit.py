@@ -694,10 +694,17 @@ def fit(
         shutdown(d)
 
 
-def check_fit_outputs(config: TrainConfig, dataset: Dataset | None = None) -> None:
+def run_files(config: TrainConfig) -> tuple[str, ...]:
+    """The files fit writes in its output folder."""
+    return (config.output.name, LAST_NAME, BEST_NAME, STATE_NAME, LOG_NAME)
+
+
+def check_fit_outputs(config: TrainConfig, dataset: Dataset | None = None, replace: bool = True) -> None:
     """Before any work: the output folder must not be, lie inside or contain the dataset (fit
     never writes into its data), and the files fit writes there must not be its bin table or
-    backbone weights; its parent must be a writable folder (OutputError otherwise)."""
+    backbone weights; its parent must be a writable folder (OutputError otherwise).
+    ``replace=False`` (no ``--overwrite`` or ``--resume``) also refuses a file fit would
+    write that exists already (a ``model.pt`` put there by ``nightloc-train init``)."""
     out_dir = Path(config.output.dir)
     data = dataset.root if dataset is not None else config.data.path
     flag = "-o/--output ([output] dir)"
@@ -707,9 +714,8 @@ def check_fit_outputs(config: TrainConfig, dataset: Dataset | None = None) -> No
     m = config.model
     used = [("[model] bins", m.bins if m.bins != "auto" else ""), ("[model] weights", m.weights)]
     used.append(("[model] pretrained", m.pretrained if isinstance(m.pretrained, str) else ""))
-    names = (config.output.name, LAST_NAME, BEST_NAME, STATE_NAME, LOG_NAME)
-    files = [Output(out_dir / n, f"{flag}/{n}", reusable=True) for n in names]
-    check_outputs(files, [(label, p) for label, p in used if p], True)
+    files = [Output(out_dir / n, f"{flag}/{n}", reusable=replace) for n in run_files(config)]
+    check_outputs(files, [(label, p) for label, p in used if p], replace)
 
 
 def open_training_data(config: TrainConfig) -> Dataset:
@@ -747,7 +753,7 @@ def check_config(
         val_side=None if tr._val is None else tr.validation_side(),
         notes=notes,
     )
-    has_run = (Path(config.output.dir) / STATE_NAME).exists()
+    has_run = any((Path(config.output.dir) / n).exists() for n in run_files(config))
     return head + plan(config, setup, has_run, resume)
 
 
@@ -769,7 +775,7 @@ def train_run(
         raise NightlocError(
             f"{out_dir}: already holds a training run (use --resume, --overwrite or another -o)"
         )
-    check_fit_outputs(config, dataset)
+    check_fit_outputs(config, dataset, replace=resume or overwrite)
     dataset = dataset if dataset is not None else open_training_data(config)
     # bad bins, data or weights: nothing written
     tr = Trainer(config, dataset, out_dir, log, show_progress, dist)
