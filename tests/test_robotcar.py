@@ -238,6 +238,26 @@ def test_calibration_files(root):
         open_dataset(root)
 
 
+@pytest.mark.parametrize(
+    "text, line, problem",
+    [
+        ("0,0,-1,-2\nnan,nan,nan,nan\n0,-1,0,1.5\n0,0,0,1\n", 2, "non-finite number in 'nan,nan,nan,nan'"),
+        ("0,0,-2,-2\n2,0,0,0\n0,-2,0,1.5\n0,0,0,1\n", 1, "invalid rotation: the 3x3 is not orthonormal"),
+        ("0,0,1,-2\n1,0,0,0\n0,-1,0,1.5\n0,0,0,1\n", 1, "invalid rotation: det R = -1, not +1"),
+        ("0,0,-1,-2\n1,0,0,0\n0,-1,0,1.5\n0,0,1,1\n", 4, "the last row must be 0 0 0 1"),
+    ],
+)
+def test_extrinsics_are_checked_like_poses(root, text, line, problem):
+    e = root / "extrinsics" / "left_extrinsics.txt"
+    good = e.read_text()
+    e.write_text(text)
+    with pytest.raises(FormatError) as err:
+        open_dataset(root)  # a scaled matrix would move the left camera's ground truth silently
+    assert str(err.value).startswith(f"{e}:{line}: {problem}"), err.value
+    e.write_text(good.replace("1,0,0,0", "1.0004,0,0,0"))  # 6-digit text rounding passes
+    assert read_extrinsics(e)[1, 0] == pytest.approx(1.0004)
+
+
 def test_test_list_and_locations(root):
     ts = timestamp_conditions(open_dataset(root, with_points=False).by_name())
     names = read_test_list(root / "robotcar_v2_test.txt", ts)
