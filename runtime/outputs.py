@@ -36,8 +36,9 @@ class Output:
 
 
 def _resolve(p: str | os.PathLike) -> Path:
-    """Absolute path with symlinks (and ``..`` after them) followed; missing tails kept."""
-    return Path(p).resolve()
+    """Absolute path with symlinks (and ``..`` after them) followed; missing tails kept, and a
+    looping link kept as it is (``Path.resolve`` raises on one; reading it is what fails)."""
+    return Path(os.path.realpath(p))
 
 
 def _overlap(out: Path, inp: Path) -> str | None:

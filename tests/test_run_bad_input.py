@@ -85,3 +85,23 @@ def test_disk_full_names_the_result_file(world, tmp_path, monkeypatch):
         == f"Error: {out}: cannot write (No space left on device); nothing was left half-written"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_looping_symlink_among_the_queries_is_a_skip_line(world, tmp_path):
+    q = tmp_path / "q"
+    q.mkdir()
+    for f in sorted(world["q"].iterdir()):
+        os.symlink(f, q / f.name)
+    os.symlink(q / "loop.png", q / "loop.png")
+    out = tmp_path / "r.txt"
+    r = _run(world, q, "--condition", "night", "-o", out)
+    assert r.exit_code == 0, r.output
+    assert f"skipped {q / 'loop.png'}: cannot read (Too many levels of symbolic links)" in r.output
+    assert "localized 3/4 images (1 failed" in r.output and "Traceback" not in r.output
+    r = _run(world, q, "--condition", "night", "-o", tmp_path / "s.txt", "--strict")
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert (
+        r.output.startswith(f"Error: {q / 'loop.png'}: cannot read (Too many levels")
+        and "--strict" in r.output
+    )
+    assert not (tmp_path / "s.txt").exists() and not (tmp_path / "s.jsonl").exists()
