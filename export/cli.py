@@ -7,6 +7,7 @@ from pathlib import Path
 import click
 
 from nightloc.runtime.cli_common import friendly_errors, scales_option
+from nightloc.runtime.manifest import MAX_SIDE_RANGE
 from nightloc.runtime.outputs import Output, check_outputs
 
 
@@ -54,7 +55,7 @@ from nightloc.runtime.outputs import Output, check_outputs
 )
 @click.option(
     "--max-side",
-    type=click.IntRange(16, 8192),
+    type=click.IntRange(*MAX_SIDE_RANGE),
     default=None,
     help="longest image side at scale 1 of the deployed descriptor (default: the checkpoint's test recipe)",
 )

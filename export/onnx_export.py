@@ -9,6 +9,7 @@ are separate runs driven by the manifest (see :data:`MULTISCALE_NOTE`).
 
 from __future__ import annotations
 
+import math
 import os
 import re
 import shutil
@@ -25,7 +26,7 @@ from torch import nn
 
 from nightloc.runtime.errors import NightlocError
 from nightloc.runtime.io_utils import atomic_dir, sha256_file, write_json_atomic
-from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest
+from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest, max_side_problem, scales_problem
 from nightloc.train.checkpoint import checkpoint_parts, nightloc_version, read_checkpoint
 from nightloc.train.functional import l2n
 from nightloc.train.model import ConditionExpertNet
@@ -109,6 +110,21 @@ def parity(graph: nn.Module, sess: ort.InferenceSession, x: np.ndarray) -> dict[
         "min_cosine": float(min(cosine(r, g).min() for r, g in zip(ref, got, strict=True))),
         "max_abs": float(max(np.abs(r - g).max() for r, g in zip(ref, got, strict=True))),
     }
+
+
+def check_finite_weights(
+    model: nn.Module, white: dict[str, np.ndarray] | None, checkpoint: str | os.PathLike
+) -> None:
+    """NightlocError naming the first tensor of the checkpoint (weights, buffers, whitening)
+    that holds NaN or inf: its graphs would describe every image as non-finite."""
+    tensors = [(k, v.detach().cpu().numpy()) for k, v in model.state_dict().items() if v.is_floating_point()]
+    tensors += [(f"whitening {k}", np.asarray(v)) for k, v in (white or {}).items()]
+    for name, arr in tensors:
+        if not np.isfinite(arr).all():
+            raise NightlocError(
+                f"{checkpoint}: tensor {name!r} has non-finite values (NaN or inf): the checkpoint is "
+                "corrupt or its training diverged; nothing exported"
+            )
 
 
 def _check_bin_names(names: tuple[str, ...]) -> None:
@@ -199,12 +215,14 @@ def export_model(
     ckpt_sha = sha256_file(checkpoint)
     names = model.bins.names
     _check_bin_names(names)
-    if max_side is not None and max_side < 16:
-        raise ValueError(f"max_side must be >= 16, got {max_side}")
-    if scales is not None and (not scales or any(s <= 0 for s in scales)):
-        raise ValueError(f"scales must be positive numbers, got {scales}")
-    max_side = int(max_side if max_side is not None else cfg.get("max_side", 1024))
-    scales = [float(s) for s in (scales if scales is not None else cfg.get("scales", [1.0]))]
+    given = {"max_side": max_side is not None, "scales": scales is not None}
+    max_side = max_side if max_side is not None else cfg.get("max_side", 1024)
+    scales = list(scales if scales is not None else cfg.get("scales", [1.0]))
+    for key, why in (("max_side", max_side_problem(max_side)), ("scales", scales_problem(scales))):
+        if why is not None:  # what the runtime would refuse in manifest.json
+            raise ValueError(f"{key} {why}" + ("" if given[key] else f" (the test recipe of {checkpoint})"))
+    scales = [float(s) for s in scales]
+    check_finite_weights(model, white, checkpoint)
     calib = None
     if int8:
         calib, calib_sources = calibration_sets(
@@ -295,10 +313,11 @@ def export_model(
             checks[b] = {
                 k: min(checks[b][k], odd[k]) if k == "min_cosine" else max(checks[b][k], odd[k]) for k in odd
             }
-            if checks[b]["min_cosine"] < 0.9999:
-                cos = checks[b]["min_cosine"]
+            cos, gap = checks[b]["min_cosine"], checks[b]["max_abs"]
+            if not (cos >= 0.9999 and math.isfinite(gap)):  # NaN compares false: refused too
                 raise NightlocError(
-                    f"{branches[b].file}: onnxruntime disagrees with torch (cosine {cos:.6f})"
+                    f"{branches[b].file}: onnxruntime disagrees with torch (cosine {cos:.6f}, max abs "
+                    f"{gap:.1e})"
                 )
         # torch vs onnxruntime per branch graph, as measured on the files written
         extra["export_check"] = {"inputs": [list(check_x.shape), list(check_odd.shape)], "branches": checks}

@@ -10,6 +10,7 @@ from typing import Any
 import click
 
 from .errors import NightlocError
+from .manifest import scales_problem
 
 
 def friendly_errors(fn: Callable[..., Any]) -> Callable[..., Any]:
@@ -37,13 +38,14 @@ def not_landed(command: str, issue: int) -> Callable[[], None]:
 
 
 def parse_scales(text: str) -> list[float]:
-    """``"1,0.7071,0.5"`` -> ``[1.0, 0.7071, 0.5]`` (positive numbers)."""
+    """``"1,0.7071,0.5"`` -> ``[1.0, 0.7071, 0.5]`` (finite positive numbers, as a manifest holds)."""
     try:
         scales = [float(s) for s in text.split(",") if s.strip()]
     except ValueError:
         raise click.BadParameter(f"{text!r}: expected comma-separated numbers such as 1,0.7071,0.5") from None
-    if not scales or any(s <= 0 for s in scales):
-        raise click.BadParameter(f"{text!r}: scales must be positive")
+    why = scales_problem(scales)
+    if why is not None:
+        raise click.BadParameter(f"{text!r}: scales {why}")
     return scales
 
 

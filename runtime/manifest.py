@@ -6,6 +6,7 @@ Every file it names carries a sha256 that :func:`load_manifest` verifies.
 
 from __future__ import annotations
 
+import math
 import os
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -25,6 +26,30 @@ FORMAT = "nightloc-model"
 #: 2 added external-data weights (``data_files``, ``BranchFile.data``); version 1 still loads
 FORMAT_VERSION = 2
 READABLE_VERSIONS = (1, 2)
+#: the longest image side at scale 1 that ``nightloc-export --max-side`` takes and a manifest may hold
+MAX_SIDE_RANGE = (16, 8192)
+
+
+def _number(v: object) -> bool:
+    return isinstance(v, (int, float)) and not isinstance(v, bool)
+
+
+def max_side_problem(max_side: object) -> str | None:
+    """Why ``max_side`` is not a whole number in :data:`MAX_SIDE_RANGE`, or None."""
+    lo, hi = MAX_SIDE_RANGE
+    if not isinstance(max_side, int) or isinstance(max_side, bool) or not lo <= max_side <= hi:
+        return f"must be a whole number of pixels in {lo}..{hi}, got {max_side!r}"
+    return None
+
+
+def scales_problem(scales: object) -> str | None:
+    """Why ``scales`` is not a non-empty list of finite positive numbers, or None."""
+    if not isinstance(scales, (list, tuple)) or not scales:
+        return f"must be a non-empty list of positive numbers such as [1.0, 0.7071, 0.5], got {scales!r}"
+    bad = [s for s in scales if not _number(s) or not math.isfinite(s) or s <= 0]
+    if bad:
+        return f"must be finite positive numbers, got {bad[0]!r}"
+    return None
 
 
 @dataclass
@@ -137,6 +162,7 @@ def load_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
         m = Manifest.from_dict(raw)
     except (TypeError, KeyError) as e:
         raise FormatError(path, f"malformed manifest ({e})") from None
+    _check_values(m, path)
     if verify:
         for b, br in m.branches.items():
             _check_hash(model_dir, br.file, br.sha256, f"bin {b!r}")
@@ -153,6 +179,21 @@ def load_manifest(model_dir: str | os.PathLike, verify: bool = True) -> Manifest
         if unknown:
             raise FormatError(path, f"bin {b!r} reads {', '.join(unknown)}, which data_files does not hash")
     return m
+
+
+def _check_values(m: Manifest, path: Path) -> None:
+    """The deployed recipe's values (an edited manifest): FormatError naming the file and key."""
+    p = m.gem_p
+    gem = (
+        None if _number(p) and math.isfinite(p) and p > 0 else f"must be a finite positive number, got {p!r}"
+    )
+    for key, why in (
+        ("max_side", max_side_problem(m.max_side)),
+        ("scales", scales_problem(m.scales)),
+        ("gem_p", gem),
+    ):
+        if why is not None:
+            raise FormatError(path, f"{key!r} {why}")
 
 
 def _check_hash(model_dir: Path, name: str, expected: str, what: str) -> None:

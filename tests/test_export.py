@@ -451,6 +451,39 @@ def test_deployed_recipe_is_the_checkpoints_unless_overridden(tmp_path) -> None:
     assert res.exit_code == 2 and "'--scales'" in res.output and not (tmp_path / "bad").exists()
 
 
+def test_non_finite_weights_or_parity_or_recipe_are_refused(tmp_path, monkeypatch) -> None:
+    """A NaN weight would export (min cosine nan) and then skip every query as non-finite."""
+    from nightloc.export import onnx_export
+
+    model = build_model("efficientnet_lite0", 0, BINS).eval()
+    name, weight = next((n, p) for n, p in model.named_parameters() if p.ndim == 4)
+    with torch.no_grad():
+        weight.view(-1)[7] = float("nan")
+    ckpt, out = tmp_path / "model.pt", tmp_path / "m"
+    save_checkpoint(ckpt, model, {"max_side": 64, "scales": [1.0]})
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out)])
+    assert res.exit_code == 2 and len(res.output.strip().splitlines()) == 1, res.output
+    assert res.output.startswith(f"Error: {ckpt}: tensor {name!r} has non-finite values"), res.output
+    assert not out.exists()
+    with torch.no_grad():
+        weight.view(-1)[7] = 0.0
+    save_checkpoint(ckpt, model, {"max_side": 100000, "scales": [1.0]})  # a test recipe the runtime refuses
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out)])
+    assert res.exit_code == 2 and "max_side must be a whole number of pixels in 16..8192" in res.output
+    assert f"(the test recipe of {ckpt})" in res.output and not out.exists()
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--max-side", "64", "--scales", "1,nan"])
+    assert res.exit_code == 2 and "scales must be finite positive numbers, got nan" in res.output
+    nan = {"min_cosine": float("nan"), "max_abs": float("nan")}
+    monkeypatch.setattr(onnx_export, "parity", lambda *a: dict(nan))
+    res = CliRunner().invoke(export_cli, [str(ckpt), "-o", str(out), "--max-side", "64"])
+    last = res.output.strip().splitlines()[-1]  # after the progress lines
+    assert (
+        res.exit_code == 2
+        and last == "Error: day.onnx: onnxruntime disagrees with torch (cosine nan, max abs nan)"
+    )
+    assert not out.exists() and sorted(p.name for p in tmp_path.iterdir()) == ["model.pt"]
+
+
 def _dark(img: np.ndarray) -> np.ndarray:
     return (img * 0.15).astype(np.uint8)
 

@@ -332,6 +332,22 @@ def test_build_where_every_image_is_bad_leaves_no_work_dir(world, tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
 
 
+@pytest.mark.parametrize(
+    "key, value", [("max_side", 100000), ("scales", []), ("max_side", 0), ("scales", [-1.0])]
+)
+def test_edited_manifest_values_are_an_error_before_any_work(world, tmp_path, key, value):
+    model = tmp_path / "model"
+    shutil.copytree(world["model"], model)
+    raw = json.loads((model / "manifest.json").read_text())
+    raw[key] = value
+    (model / "manifest.json").write_text(json.dumps(raw))
+    out = tmp_path / "idx"
+    r = CliRunner().invoke(cli, ["--model", str(model), "--db", str(world["db"]), "-o", str(out), "-q"])
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert r.output.startswith(f"Error: {model / 'manifest.json'}: '{key}' must be"), r.output
+    assert not out.exists() and not work_dir_of(out).exists()
+
+
 def test_plain_folder_without_condition_says_it_is_the_reference(world, tmp_path):
     for i, img in enumerate(world["images"][:3]):
         write_rgb(tmp_path / "plain" / f"{i}.png", img)

@@ -101,3 +101,27 @@ def test_weights_a_branch_reads_must_be_hashed(tmp_path):
         FormatError, match="bin 'night' reads _shared.onnx.data, which data_files does not hash"
     ):
         load_manifest(d)
+
+
+@pytest.mark.parametrize(
+    "key, value, problem",
+    [
+        ("max_side", 100000, "'max_side' must be a whole number of pixels in 16..8192, got 100000"),
+        ("max_side", 0, "'max_side' must be a whole number of pixels in 16..8192, got 0"),
+        ("max_side", -5, "'max_side' must be a whole number of pixels in 16..8192, got -5"),
+        ("max_side", 512.5, "'max_side' must be a whole number of pixels in 16..8192, got 512.5"),
+        ("scales", [], "'scales' must be a non-empty list of positive numbers"),
+        ("scales", [-1.0], "'scales' must be finite positive numbers, got -1.0"),
+        ("scales", [1.0, float("nan")], "'scales' must be finite positive numbers, got nan"),
+        ("scales", 1.0, "'scales' must be a non-empty list of positive numbers"),
+        ("gem_p", float("inf"), "'gem_p' must be a finite positive number, got inf"),
+    ],
+)
+def test_edited_recipe_values_are_refused_naming_file_and_key(tmp_path, key, value, problem):
+    d, _ = _model_dir(tmp_path)
+    raw = json.loads((d / MANIFEST_NAME).read_text())
+    raw[key] = value
+    (d / MANIFEST_NAME).write_text(json.dumps(raw))
+    with pytest.raises(FormatError) as e:
+        load_manifest(d, verify=False)
+    assert str(e.value).startswith(f"{d / MANIFEST_NAME}: {problem}"), e.value

@@ -10,6 +10,7 @@ import click
 
 from nightloc.runtime.cli_common import friendly_errors, scales_option
 from nightloc.runtime.conditions import load_bins
+from nightloc.runtime.manifest import MAX_SIDE_RANGE
 from nightloc.runtime.outputs import Output, check_outputs
 
 from .backbones import ARCHS
@@ -61,7 +62,7 @@ def params(arch: str, n_specific: int) -> None:
 )
 @click.option(
     "--max-side",
-    type=click.IntRange(16, 8192),
+    type=click.IntRange(*MAX_SIDE_RANGE),
     default=1024,
     show_default=True,
     help="longest image side at scale 1",
