@@ -238,19 +238,34 @@ def _stamp(path: Path) -> tuple[int, int] | None:
     return st.st_ino, st.st_mtime_ns
 
 
+def _missing_parents(path: Path) -> list[Path]:
+    """The ancestors of ``path`` that do not exist yet (a writer of ``path`` creates them)."""
+    out = []
+    for a in path.absolute().parents:
+        if a.exists():
+            break
+        out.append(a)
+    return out
+
+
 @contextlib.contextmanager
 def outputs_or_none(paths: Iterable[str | os.PathLike | None]) -> Iterator[None]:
     """Remove the ``paths`` (files or folders; None entries ignored) that the block wrote when
     it fails, so that a failed command leaves none of its outputs behind, complete or empty
-    (nor one that blocks its rerun); untouched paths stay."""
+    (nor one that blocks its rerun), and the folders made for them once empty; untouched
+    paths stay."""
     ps = [Path(p) for p in paths if p is not None]
     before = {p: _stamp(p) for p in ps}
+    made = sorted({a for p in ps for a in _missing_parents(p)}, key=lambda a: -len(a.parts))
     try:
         yield
     except BaseException:
         for p in ps:
             if _stamp(p) is not None and _stamp(p) != before[p]:
                 _remove(p)
+        for a in made:  # innermost first; a folder that holds anything else stays
+            with contextlib.suppress(OSError):
+                a.rmdir()
         raise
 
 

@@ -3,8 +3,9 @@
 Outputs the benchmark result file (``NAME qw qx qy qz tx ty tz``, NAME as the query's dataset
 names it: RobotCar Seasons ``camera/<ts>.jpg``) and a JSON-lines
 file with, per query, the top-k database names and scores, the pose and per-stage timings.
-Both are written atomically: an interrupted run leaves neither behind half-written, and
-both are checked before any work (never an input, never replaced without ``--overwrite``).
+Both are written atomically: an interrupted run leaves neither behind half-written, a run
+that localizes no image leaves neither, and both are checked before any work (never an
+input, never replaced without ``--overwrite``).
 """
 
 from __future__ import annotations
@@ -13,6 +14,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from contextlib import suppress
 from pathlib import Path
 
 import click
@@ -82,6 +84,10 @@ ALL_FAILED_STATUS = 1
 
 
 # -- running ------------------------------------------------------------------------------
+class _NothingLocalized(Exception):
+    """Raised inside the writing block of a run in which every image failed: nothing is kept."""
+
+
 def run_queries(
     localizer: Localizer,
     items: list[QueryItem],
@@ -110,7 +116,8 @@ def run_queries(
     ``report``: the HTML report (:mod:`.report`), ground truth from ``dataset`` or the
     dataset the queries lie in. ``sequence``: localize the queries as time-ordered sequences
     and/or camera-rig observations (:mod:`.sequence_run`); each query's answer is then the
-    sequence's, its single-image answer kept beside it.
+    sequence's, its single-image answer kept beside it. A run in which every image fails
+    (``summary.all_failed``) writes none of its outputs.
     """
     out = Path(out)
     jsonl = Path(jsonl) if jsonl else default_jsonl(out)
@@ -127,8 +134,9 @@ def run_queries(
     if runner is not None:  # and the order of the frames, before any work
         frames = runner.split([it.name for it in keep], listed=any(it.source for it in keep))
         localizer.candidates = max(localizer.candidates, runner.options.candidates)
-    # a failure at any step (e.g. writing --pairs) leaves none of the outputs behind
-    with outputs_or_none([out, h5, pairs, report, kapture]), atomic_open(jsonl, "w", encoding="utf-8") as fj:
+    # a failure at any step (e.g. writing --pairs), or no image localized, leaves none of the outputs
+    outs = [out, h5, pairs, report, kapture]
+    with suppress(_NothingLocalized), outputs_or_none(outs), atomic_open(jsonl, "w", encoding="utf-8") as fj:
         for it, why in bad:
             if strict:
                 raise NightlocError(f"{it.path}: {why} (--strict)")
@@ -152,6 +160,8 @@ def run_queries(
                 if runner is None:
                     record(summary, fj, it, loc, poses)
                 done.append((it, loc))
+        if summary.all_failed:
+            raise _NothingLocalized  # unwinds the writers: the JSONL's temporary is removed
         if runner is not None:
             summary.sequence = runner.apply([it.name for it in keep], locs, split=frames)
             for it, loc in done:
@@ -434,7 +444,7 @@ def cli(
         (kapture, "kapture queries, results and pairs"),
         (report, "report"),
     ):
-        if path is not None:
+        if path is not None and not s.all_failed:
             click.echo(f"wrote the {what} to {path}")
     note = s.no_pose_note(jsonl)
     if note:

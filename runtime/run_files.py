@@ -49,10 +49,10 @@ class RunSummary:
         if self.auto_bins:
             counts = ", ".join(f"{b} {c}" for b, c in sorted(self.auto_bins.items(), key=lambda x: -x[1]))
             auto = f"; auto bins: {counts}" + (f" ({self.auto_two} searched two)" if self.auto_two else "")
+        where = "; nothing written" if self.all_failed else f" -> {out}, {jsonl}"
         return (
             f"localized {self.localized}/{self.total} images ({len(self.failed)} failed, "
-            f"{self.no_pose} without pose) in {self.seconds:.1f} s; mean ms/query: {per}{auto} -> {out}, "
-            f"{jsonl}"
+            f"{self.no_pose} without pose) in {self.seconds:.1f} s; mean ms/query: {per}{auto}{where}"
         )
 
     def no_pose_note(self, jsonl: Path) -> str | None:

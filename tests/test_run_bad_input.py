@@ -105,3 +105,23 @@ def test_a_looping_symlink_among_the_queries_is_a_skip_line(world, tmp_path):
         and "--strict" in r.output
     )
     assert not (tmp_path / "s.txt").exists() and not (tmp_path / "s.jsonl").exists()
+
+
+def test_a_run_that_localizes_nothing_leaves_none_of_its_outputs(world, tmp_path):
+    d = tmp_path / "q"
+    d.mkdir()
+    (d / "a.png").write_bytes(b"")
+    (d / "b.jpg").write_text("not an image")
+    out, pairs = tmp_path / "out" / "r.txt", tmp_path / "out" / "pairs.txt"
+    r = _run(world, d, "--condition", "night", "-o", out, "--pairs", pairs)
+    assert r.exit_code == 1, r.output
+    assert "localized 0/2 images (2 failed" in r.output and "nothing written" in r.output
+    assert "no query image could be localized: all 2 failed" in r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["q"]  # no result file, JSONL, pairs or folder
+    os.symlink(world["q"] / "000.png", d / "c.png")
+    r = _run(world, d, "--condition", "night", "-o", out, "--pairs", pairs)  # the same command reruns
+    assert r.exit_code == 0, r.output
+    assert (
+        len(out.read_text().splitlines()) == 1
+        and len(out.with_suffix(".jsonl").read_text().splitlines()) == 3
+    )
