@@ -124,21 +124,30 @@ def evaluate_poses(
     queries: list[ImageRecord],
     thresholds=THRESHOLDS,
     attempted: Iterable[str] = (),
+    split_out: dict[str, Iterable[ImageRecord]] | None = None,
 ) -> dict[str, Any]:
     """Percentages per condition / day-all / night-all / all over queries with a GT pose.
 
     A condition was run when one of its queries has a result or is among ``attempted``
     (the names of a run's results.jsonl, failures included); the others are listed under
     ``not_run`` and left out of the groups (unless no condition was run at all).
+    ``split_out``: the queries that ``--split`` left out, by where they are (``{"the train split":
+    [...], "neither split list": [...]}``); results named for them are counted in
+    ``results_left_out`` under that label, not as names the ground truth does not know.
     """
     gt = [q for q in queries if q.pose is not None]
     match = NameMatcher(gt)
+    others = [(label, NameMatcher(recs)) for label, recs in (split_out or {}).items()]
+    left_out = dict.fromkeys((label for label, _ in others), 0)
     est: dict[str, Pose] = {}
     unmatched = []
     hint = None
     for name, pose in results.items():
         r = match(name)
-        if r is None:
+        where = next((label for label, m in others if m(name) is not None), None) if r is None else None
+        if where is not None:
+            left_out[where] += 1
+        elif r is None:
             unmatched.append(name)
             near = None if hint else match.hint(name)
             hint = hint or ((name, near) if near else None)
@@ -175,6 +184,7 @@ def evaluate_poses(
         "queries_without_gt": len(queries) - len(gt),
         "gt_with_result": len(est),
         "results_not_in_gt": len(unmatched),
+        "results_left_out": {label: n for label, n in left_out.items() if n},
         "unmatched_examples": unmatched[:SHOW_UNMATCHED],
         "unmatched_hint": list(hint) if hint and hint[1] else None,
         "errors": {c: [[float(a), float(b)] for a, b in v] for c, v in per.items()},
@@ -182,7 +192,8 @@ def evaluate_poses(
 
 
 def match_line(pose: dict[str, Any], results: object) -> str:
-    """How many ground-truth queries have a result, and the result names not in the ground truth."""
+    """How many ground-truth queries have a result, the result names not in the ground truth,
+    and those of the split ``--split`` left out."""
     line = (
         f"{pose['gt_with_result']} of {pose['queries_with_gt']} ground-truth queries have a result "
         f"in {results}"
@@ -198,6 +209,12 @@ def match_line(pose: dict[str, Any], results: object) -> str:
                 f" (names must match exactly: {got!r} is probably {want!r}; nightloc-run names queries "
                 "as their dataset does, see its --dataset)"
             )
+    out, split = pose.get("results_left_out") or {}, pose.get("split")
+    if out and split:
+        n = sum(out.values())
+        are = "result is a query" if n == 1 else "results are queries"
+        where = ", ".join(f"{k} in {label}" for label, k in out.items())
+        line += f"; {n} {are} that --split {split} leaves out ({where})"
     return line
 
 
@@ -315,13 +332,22 @@ def _open_gt(path: Path) -> Dataset:
     return open_dataset(path, test_poses=True)
 
 
-def _only_split(ds: Dataset, split: str) -> Dataset:
+def _only_split(ds: Dataset, split: str) -> tuple[Dataset, dict[str, list[ImageRecord]]]:
+    """(``ds`` with the queries of ``split`` only, the others by where they are: in the other
+    split's list or in neither, e.g. left and right images posed through the rig)."""
     from .readers.robotcar import split_names
 
-    keep = split_names(ds.root).get(split)
+    names = split_names(ds.root)
+    keep = names.get(split)
     if not keep:
         raise FormatError(ds.root, f"no {split} split here (robotcar_v2_{split}.txt is missing or empty)")
-    return dataclasses.replace(ds, queries=[q for q in ds.queries if q.name in keep])
+    other = "test" if split == "train" else "train"
+    kept = dataclasses.replace(ds, queries=[q for q in ds.queries if q.name in keep])
+    out = {
+        f"the {other} split": [q for q in ds.queries if q.name in names[other] and q.name not in keep],
+        "neither split list": [q for q in ds.queries if q.name not in names[other] | keep],
+    }
+    return kept, out
 
 
 def format_table(report: dict[str, Any]) -> str:
@@ -395,8 +421,9 @@ def evaluate(
     """
     results = Path(results)
     ds = gt if isinstance(gt, Dataset) else _open_gt(Path(gt))
+    split_out: dict[str, list[ImageRecord]] = {}
     if split != "all":
-        ds = _only_split(ds, split)
+        ds, split_out = _only_split(ds, split)
     report: dict[str, Any] = {"results": str(results), "gt": str(ds.root)}
     poses = read_result_file(results)
     jpath = Path(jsonl) if jsonl else default_jsonl(results)
@@ -405,7 +432,10 @@ def evaluate(
     if not poses and not has_recall:
         raise FormatError(results, "empty result file: no query has a pose to score")
     if poses and any(q.pose is not None for q in ds.queries):
-        report["poses"] = evaluate_poses(poses, ds.queries, attempted=[str(r.get("name", "")) for r in rows])
+        attempted = [str(r.get("name", "")) for r in rows]
+        report["poses"] = evaluate_poses(poses, ds.queries, attempted=attempted, split_out=split_out)
+        if split != "all":
+            report["poses"]["split"] = split
         if not report["poses"]["gt_with_result"]:
             raise FormatError(
                 results, f"no result name is a query of {ds.root}: {match_line(report['poses'], results)}"

@@ -484,7 +484,8 @@ def test_cli_split_train_on_the_synthetic_world(tmp_path):
 
     world = synth.synthesize(tmp_path / "world", seed=0, quick=True)
     queries = [q for q in open_dataset(world, test_poses=True).queries if q.pose is not None]
-    train = split_names(world)["train"]
+    lists = split_names(world)
+    train = lists["train"]
     assert 0 < sum(q.name in train for q in queries) < len(queries)
     res = tmp_path / "results.txt"
     write_results(
@@ -499,7 +500,17 @@ def test_cli_split_train_on_the_synthetic_world(tmp_path):
         reps[split] = json.loads(out.read_text())["poses"]
         if split == "train":
             assert f"{n_train} of {n_train} ground-truth queries have a result" in r.output
-            assert f"{len(queries) - n_train} result names are not in the ground truth" in r.output
+        if split != "all":  # the queries left out are named as such, not as unknown to the ground truth
+            other = {"train": "test", "test": "train"}[split]
+            n_other = sum(q.name in lists[other] for q in queries)
+            n_neither = sum(q.name not in lists["train"] | lists["test"] for q in queries)
+            assert 0 < n_other and 0 < n_neither  # left/right images: posed by the rig, in no list
+            assert (
+                f"; {n_other + n_neither} results are queries that --split {split} leaves out "
+                f"({n_other} in the {other} split, {n_neither} in neither split list)"
+            ) in r.output, r.output
+            assert "not in the ground truth" not in r.output, r.output
+            assert reps[split]["results_not_in_gt"] == 0
     assert reps["train"]["summary"]["all"]["n"] == n_train
     assert reps["train"]["summary"]["all"]["localized_pct"] == [100.0, 100.0, 100.0]
     assert set(reps["train"]["conditions"]) == {q.condition for q in queries if q.name in train}
