@@ -563,7 +563,7 @@ def build_index(
     ok = [int(i) for s in shards for i in s["ok"]]
     if not ok:
         shutil.rmtree(work, ignore_errors=True)  # nothing worth resuming
-        raise NightlocError(f"{label}: no database image could be described ({len(skipped)} failed)")
+        raise NightlocError(f"{label}: no database image could be described ({failure_causes(skipped)})")
     say = (lambda msg: click.echo(msg, err=True)) if progress else (lambda msg: None)
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         t_build = time.perf_counter()
@@ -603,6 +603,18 @@ def build_index(
         write_json_atomic(tmp / META_NAME, meta)
     shutil.rmtree(work, ignore_errors=True)
     return BuildSummary(out_dir, len(ok), skipped, resumed, time.perf_counter() - t0, changed)
+
+
+def failure_causes(skipped: Sequence[tuple[str, str]], show: int = 3) -> str:
+    """The problems of failed images, commonest first, with how many share each and the first
+    image: ``10 failed: 7 x zero-byte file (e.g. db/a.png); 3 x ...``."""
+    by: dict[str, list[str]] = {}
+    for path, msg in skipped:
+        by.setdefault(msg.removeprefix(f"{path}: "), []).append(path)
+    ranked = sorted(by.items(), key=lambda kv: -len(kv[1]))
+    parts = [f"{len(ps)} x {why} (e.g. {ps[0]})" for why, ps in ranked[:show]]
+    rest = sum(len(ps) for _, ps in ranked[show:])
+    return f"{len(skipped)} failed: " + "; ".join(parts) + (f"; {rest} with other problems" if rest else "")
 
 
 def _finished_shard(

@@ -323,13 +323,22 @@ def test_existing_file_or_foreign_folder_is_never_replaced(world, tmp_path):
 
 
 def test_build_where_every_image_is_bad_leaves_no_work_dir(world, tmp_path):
-    db = make_db_folder(tmp_path / "d", world["images"][:3])
+    db = make_db_folder(tmp_path / "d", world["images"][:4])
     for p in (db / "db").iterdir():
         p.write_bytes(b"")
+    (db / "db" / "002.png").write_text("not an image")
     with pytest.raises(NightlocError, match="no database image could be described"):
         build_index(world["model"], db, tmp_path / "i", threads=1)
     assert not (tmp_path / "i").exists() and not work_dir_of(tmp_path / "i").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+    args = ["--model", str(world["model"]), "--db", str(db), "-o", str(tmp_path / "i"), "-q"]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert r.output.startswith(  # the causes, commonest first, with how many share each
+        f"Error: {db}: no database image could be described (4 failed: 3 x zero-byte file (e.g. "
+        f"{db / 'db' / '000.png'}); 1 x not a readable image ("
+    ), r.output
+    assert r.output.strip().endswith(f" (e.g. {db / 'db' / '002.png'}))"), r.output
 
 
 @pytest.mark.parametrize(
