@@ -27,7 +27,7 @@ import numpy as np
 from .cli_common import friendly_errors
 from .conditions import DAY, DAY_CONDITIONS, NIGHT_CONDITIONS
 from .errors import FormatError, NightlocError
-from .io_utils import atomic_open, write_json_atomic
+from .io_utils import atomic_open, outputs_or_none, write_json_atomic
 from .outputs import Input, Output, check_outputs
 from .pose import THRESHOLDS, Pose, localized, pose_errors
 from .records import Dataset, ImageRecord
@@ -280,14 +280,21 @@ def timing_summary(rows: list[dict[str, Any]]) -> dict[str, float]:
 
 # -- plots -------------------------------------------------------------------------------
 def plot_cdfs(errors: dict[str, list[list[float]]], out_dir: str | os.PathLike) -> list[Path]:
-    """Cumulative position / rotation error plots (PNG); raises ImportError without matplotlib."""
+    """Cumulative position / rotation error plots (PNG); raises ImportError without matplotlib.
+    A failure leaves neither plot behind, nor ``out_dir`` when this made it."""
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
 
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    with outputs_or_none(out_dir / f for f in PLOT_FILES):
+        out_dir.mkdir(parents=True, exist_ok=True)
+        return _plot_cdfs(errors, out_dir)
+
+
+def _plot_cdfs(errors: dict[str, list[list[float]]], out_dir: Path) -> list[Path]:
+    import matplotlib.pyplot as plt
+
     groups = dict(errors)
     for label, conds in (("day-all", DAY_GROUP), ("night-all", NIGHT_CONDITIONS)):
         v = [e for c in conds for e in errors.get(c, [])]
@@ -499,8 +506,12 @@ def cli(
 
     Conditions without any result are shown as "not run" and left out of the groups.
     """
-    check_outputs(_eval_outputs(json_out, plots), _eval_inputs(results, gt, jsonl), overwrite)
-    report = evaluate(results, gt, jsonl, plots, split)
+    outs = _eval_outputs(json_out, plots)
+    check_outputs(outs, _eval_inputs(results, gt, jsonl), overwrite)
+    with outputs_or_none(o.path for o in outs):  # a failed write leaves no plot, report or folder
+        report = evaluate(results, gt, jsonl, plots, split)
+        if json_out is not None:
+            write_json_atomic(json_out, report, strict=True)
     click.echo(format_table(report))
     if "poses" in report:
         click.echo(match_line(report["poses"], results))
@@ -515,7 +526,6 @@ def cli(
     elif report.get("plots"):
         click.echo(f"plots: {', '.join(report['plots'])}")
     if json_out is not None:
-        write_json_atomic(json_out, report, strict=True)
         click.echo(f"report: {json_out}")
 
 

@@ -519,6 +519,33 @@ def test_cli_split_train_on_the_synthetic_world(tmp_path):
     np.testing.assert_allclose(reps["all"]["summary"]["all"]["localized_pct"], 100.0 * n_train / len(queries))
 
 
+@pytest.mark.parametrize("failing", ["cdf_rotation.png", "rep.json"])
+def test_a_write_failure_leaves_no_plots_folder_nor_report(tmp_path, monkeypatch, failing):
+    import errno
+    import os
+
+    pytest.importorskip("matplotlib")
+    gt = _gt_folder(tmp_path / "gt")
+    res = tmp_path / "results.txt"
+    write_results(res, _results(_queries()))
+    real = os.fsync
+
+    def fsync(fd):
+        if f".{failing}.pid" in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)
+    plots, rep = tmp_path / "out" / "plots", tmp_path / "rep.json"
+    r = CliRunner().invoke(cli, [str(res), "--gt", str(gt), "--plots", str(plots), "--json", str(rep)])
+    assert r.exit_code == 2, r.output
+    where = plots / failing if failing.endswith(".png") else rep
+    assert r.output.strip().splitlines()[-1] == (
+        f"Error: {where}: cannot write (No space left on device); nothing was left half-written"
+    )
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["gt", "results.txt"]  # no out/, plots/, rep.json
+
+
 def _strict(text: str):
     """json.loads that refuses Infinity / NaN (as Node's JSON.parse does)."""
 
