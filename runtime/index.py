@@ -830,12 +830,28 @@ def load_index(
     show_default=True,
     help="graphs to describe the database with; nightloc-run must use the same",
 )
-@click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
-@click.option("--hnsw-m", "M", type=int, default=None, help="hnsw: M, the graph degree [default: 16]")
-@click.option("--ef-construction", type=int, default=None, help="hnsw: ef at construction [default: 200]")
+@click.option(
+    "--threads",
+    type=click.IntRange(1, None),
+    default=None,
+    help="onnxruntime intra-op threads [default: all cores]",
+)
+@click.option(
+    "--hnsw-m",
+    "M",
+    type=click.IntRange(2, None),
+    default=None,
+    help="hnsw: M, the graph degree [default: 16]",
+)
+@click.option(
+    "--ef-construction",
+    type=click.IntRange(1, None),
+    default=None,
+    help="hnsw: ef at construction [default: 200]",
+)
 @click.option(
     "--ef",
-    type=int,
+    type=click.IntRange(1, None),
     default=None,
     help=f"hnsw: search ef, stored in index.json [default: by size, {_default_ef_text()}]",
 )

@@ -81,6 +81,8 @@ __all__ = [
 
 #: exit status of a run in which no query image could be localized (bad input is 2)
 ALL_FAILED_STATUS = 1
+#: counts that must be >= 1 (threads, queue, k, ef, nprobe): a non-positive one is a usage error
+POSITIVE = click.IntRange(1, None)
 
 
 # -- running ------------------------------------------------------------------------------
@@ -232,7 +234,13 @@ def run_queries(
     help="base folder of relative paths in a list file [default: the list file's folder]",
 )
 @click.option(
-    "--topk", "--top-k", "k", type=int, default=10, show_default=True, help="database matches kept per query"
+    "--topk",
+    "--top-k",
+    "k",
+    type=POSITIVE,
+    default=10,
+    show_default=True,
+    help="database matches kept per query",
 )
 @click.option(
     "--h5",
@@ -270,7 +278,7 @@ def run_queries(
 )
 @click.option(
     "--fuse-topk",
-    type=int,
+    type=POSITIVE,
     default=1,
     show_default=True,
     help="pose = score-weighted mean of the top-K database poses (1: top-1 pose)",
@@ -326,12 +334,21 @@ def run_queries(
     show_default=True,
     help="graphs to run; must be the precision the index was built with",
 )
-@click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
-@click.option("--ef", type=int, default=None, help="HNSW search ef [default: the index's, see index.json]")
 @click.option(
-    "--nprobe", type=int, default=None, help="faiss IVF lists searched [default: the index's, see index.json]"
+    "--threads", type=POSITIVE, default=None, help="onnxruntime intra-op threads [default: all cores]"
 )
-@click.option("--queue", "queue_size", type=int, default=8, show_default=True, help="images decoded ahead")
+@click.option(
+    "--ef", type=POSITIVE, default=None, help="HNSW search ef [default: the index's, see index.json]"
+)
+@click.option(
+    "--nprobe",
+    type=POSITIVE,
+    default=None,
+    help="faiss IVF lists searched [default: the index's, see index.json]",
+)
+@click.option(
+    "--queue", "queue_size", type=POSITIVE, default=8, show_default=True, help="images decoded ahead"
+)
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
 @click.option("--overwrite", is_flag=True, help="replace existing OUT and JSONL files")
 @click.option("-q", "--quiet", is_flag=True, help="no progress bar")

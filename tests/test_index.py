@@ -620,3 +620,16 @@ def test_links_and_gifs_in_a_folder_get_a_skip_line(world, tmp_path):
         ("loop.png", "cannot read (Too many levels of symbolic links)"),
     ):
         assert f"skipped {plain / name}: {why}" in r.output, r.output
+
+
+@pytest.mark.parametrize(
+    "flag, value, bound",
+    [("--threads", "-1", "x>=1"), ("--threads", "0", "x>=1"), ("--hnsw-m", "1", "x>=2"),
+     ("--ef-construction", "0", "x>=1"), ("--ef", "-3", "x>=1")],
+)  # fmt: skip
+def test_non_positive_counts_are_refused_before_any_work(world, tmp_path, flag, value, bound):
+    out = tmp_path / "idx"
+    r = CliRunner().invoke(cli, [*_cli_args(world, out), flag, value])
+    assert r.exit_code == 2, r.output
+    assert f"Error: Invalid value for '{flag}'" in r.output and bound in r.output, r.output
+    assert not out.exists() and not work_dir_of(out).exists()

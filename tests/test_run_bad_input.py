@@ -125,3 +125,17 @@ def test_a_run_that_localizes_nothing_leaves_none_of_its_outputs(world, tmp_path
         len(out.read_text().splitlines()) == 1
         and len(out.with_suffix(".jsonl").read_text().splitlines()) == 3
     )
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [("--threads", "-1"), ("--threads", "0"), ("--queue", "-1"), ("--queue", "0"), ("--topk", "0"),
+     ("--fuse-topk", "0"), ("--ef", "0")],
+)  # fmt: skip
+def test_non_positive_counts_are_refused_before_any_work(world, tmp_path, flag, value):
+    out = tmp_path / "r.txt"
+    args = ["--model", str(world["model"]), "--index", str(world["idx"]), "-q", str(world["q"])]
+    r = CliRunner().invoke(cli, [*args, "--condition", "night", "-o", str(out), flag, value])
+    assert r.exit_code == 2, r.output
+    assert f"Error: Invalid value for '{flag}'" in r.output and "x>=1" in r.output, r.output
+    assert "Traceback" not in r.output and not out.exists()
