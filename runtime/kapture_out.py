@@ -3,8 +3,11 @@
 ``nightloc-index --kapture MAP`` writes the database and ``nightloc-run --kapture QUERY`` the
 queries as kapture folders, with kapture's own writers:
 
-* ``sensors/sensors.txt``: one ``UNKNOWN_CAMERA`` (width, height from the image header) per
-  camera of the database (its first image) and per query image size (``query_<W>x<H>``);
+* ``sensors/sensors.txt``: per camera of a dataset with intrinsics its model (RobotCar
+  Seasons: ``PINHOLE`` w h fx fy cx cy; Extended CMU Seasons: ``OPENCV``), named as the
+  dataset names the camera (``rear``), width and height from the image header; otherwise one
+  ``UNKNOWN_CAMERA`` (width, height) per camera of the database (its first image) and per
+  query image size (``query_<W>x<H>``);
 * ``sensors/records_camera.txt``: one record per image, named as nightloc names it
   (the dataset's names: ``night/rear/<ts>.jpg``); the timestamp is the image's row
   (the index id in MAP, the query's order in QUERY);
@@ -122,15 +125,45 @@ def check_kapture_index(
     return open_dataset(dataset, "kapture", images=images, missing=missing)
 
 
+#: (kapture camera model, its parameters after width and height) of one camera
+CameraModel = tuple[str, list[float]]
+
+
 @dataclass(frozen=True)
 class KaptureImage:
-    """One image of a written kapture."""
+    """One image of a written kapture (``camera``: its intrinsics, None when unknown)."""
 
     name: str
     path: Path
     sensor: str
     pose: Pose | None
     descriptor: np.ndarray
+    camera: CameraModel | None = None
+
+
+def dataset_cameras(root: str | os.PathLike, kind: str) -> dict[str, CameraModel]:
+    """``{camera: (model, parameters)}`` of a dataset whose layout has intrinsics (RobotCar
+    Seasons: ``PINHOLE`` fx fy cx cy; Extended CMU Seasons: ``OPENCV`` fx fy cx cy k1 k2 p1 p2);
+    {} for the others."""
+    root = Path(root)
+    if kind == "robotcar":
+        from .readers.robotcar import read_calibration
+
+        return {cam: ("PINHOLE", [k.fx, k.fy, k.cx, k.cy]) for cam, (k, _) in read_calibration(root).items()}
+    if kind == "cmu":
+        from .readers.cmu import INTRINSICS, read_intrinsics
+
+        return {cam: ("OPENCV", v[2:]) for cam, v in read_intrinsics(root / INTRINSICS).items()}
+    return {}
+
+
+def _camera_name(path: Path, kind: str) -> str:
+    """The camera of a query image of a ``kind`` layout (RobotCar: its folder; CMU: its name)."""
+    if kind == "cmu":
+        from .readers.cmu import camera_and_time
+
+        return camera_and_time(path.name)[0]
+    return path.parent.name
 
 
 def check_name(name: str) -> None:
@@ -173,7 +206,8 @@ def write_kapture(
     for ts, im in enumerate(images):
         if im.sensor not in sensors:
             w, h = _size(im.path)
-            sensors[im.sensor] = kapture.Camera(kapture.CameraType.UNKNOWN_CAMERA, [w, h])
+            model, params = im.camera or ("UNKNOWN_CAMERA", [])
+            sensors[im.sensor] = kapture.Camera(getattr(kapture.CameraType, model), [w, h, *params])
         records[ts, im.sensor] = im.name
         if im.pose is not None:
             traj[ts, im.sensor] = kapture.PoseTransform(r=[float(v) for v in im.pose.q], t=im.pose.t.tolist())
@@ -207,12 +241,24 @@ def type_name_of(manifest_hash: str) -> str:
     return f"nightloc_{manifest_hash[:12]}"
 
 
+def _cameras_of(root: Path) -> dict[str, CameraModel]:
+    """:func:`dataset_cameras` of the dataset folder an index names ({} when it is none)."""
+    from .readers import detect_kind
+
+    try:
+        return dataset_cameras(root, detect_kind(root)) if root.is_dir() else {}
+    except FormatError:
+        return {}
+
+
 def write_index_kapture(index: Any, out: str | os.PathLike, overwrite: bool = False) -> int:
     """The database of a loaded index (:class:`~nightloc.runtime.index.ImageIndex`) as a
-    kapture folder (the "mapping" of kapture-localization)."""
+    kapture folder (the "mapping" of kapture-localization), with the dataset's intrinsics
+    where its layout has them."""
     vecs = index.vectors()
+    cams = _cameras_of(Path(str(index.meta.get("dataset", ""))))
     images = [
-        KaptureImage(r.name, Path(r.path), r.camera or "camera", r.pose, v)
+        KaptureImage(r.name, Path(r.path), r.camera or "camera", r.pose, v, cams.get(r.camera))
         for r, v in zip(index.records, vecs, strict=True)
     ]
     return write_kapture(out, images, type_name_of(str(index.meta["model_manifest_sha256"])), None, overwrite)
@@ -225,14 +271,23 @@ def write_run_kapture(
     manifest_hash: str,
     k: int | None = None,
     overwrite: bool = False,
+    layouts: Sequence[tuple[Path, str] | None] | None = None,
 ) -> int:
     """The localized queries of a run (``found``: :class:`~nightloc.runtime.run.Localization`,
     ``paths`` their image files) as a kapture folder: results as trajectories, descriptors as
-    global features, the ``k`` best matches of each (default all kept) as the pairs file."""
+    global features, the ``k`` best matches of each (default all kept) as the pairs file.
+    ``layouts``: the (root, kind) of each query's dataset, for its camera's intrinsics."""
     images = []
-    for loc, p in zip(found, paths, strict=True):
+    cams: dict[tuple[Path, str], dict[str, CameraModel]] = {}
+    for i, (loc, p) in enumerate(zip(found, paths, strict=True)):
+        layout = layouts[i] if layouts is not None else None
+        if layout is not None and layout not in cams:
+            cams[layout] = dataset_cameras(*layout)
+        cam = _camera_name(Path(p), layout[1]) if layout is not None else ""
+        model = cams[layout].get(cam) if layout is not None else None
         w, h = _size(Path(p))
-        images.append(KaptureImage(loc.name, Path(p), f"query_{w}x{h}", loc.pose, loc.descriptor))
+        sensor = cam if model is not None else f"query_{w}x{h}"
+        images.append(KaptureImage(loc.name, Path(p), sensor, loc.pose, loc.descriptor, model))
     pairs = [
         (loc.name, d, s)
         for loc in found

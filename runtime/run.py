@@ -176,7 +176,9 @@ def run_queries(
             from .kapture_out import write_run_kapture
 
             paths = [it.path for it in found_items]
-            write_run_kapture(kapture, found, paths, localizer.describer.manifest_hash, pairs_k, overwrite)
+            layouts = item_layouts(found_items, Path(dataset) if dataset else None)  # for the intrinsics
+            mhash = localizer.describer.manifest_hash
+            write_run_kapture(kapture, found, paths, mhash, pairs_k, overwrite, layouts)
         if report is not None:
             write_report_file(
                 report, localizer, found_items, found, Path(dataset) if dataset else None, pairs_k

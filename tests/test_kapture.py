@@ -20,6 +20,7 @@ from nightloc.runtime.images import header_size
 from nightloc.runtime.index import cli as index_cli
 from nightloc.runtime.pose import Pose
 from nightloc.runtime.readers import detect_kind, find_layout, open_dataset
+from nightloc.runtime.readers.robotcar import read_intrinsics
 from nightloc.runtime.run import cli as run_cli
 
 
@@ -275,7 +276,15 @@ def test_kapture_reads_back_the_database_and_the_queries(kapture_run):
         pose = kq.trajectories[names[r["name"]]]
         np.testing.assert_allclose([*pose.r_raw, *pose.t_raw], r["pose"], atol=1e-12)
         w, h = header_size(Path(r["path"]).read_bytes())
-        assert kq.sensors[names[r["name"]][1]].camera_params == [w, h]
+        cam = Path(r["path"]).parent.name  # images/night/<camera>/<ts>.png: the world's intrinsics
+        k = read_intrinsics(kapture_run["world"] / "intrinsics" / f"{cam}_intrinsics.txt")
+        sensor = kq.sensors[names[r["name"]][1]]
+        assert names[r["name"]][1] == cam and sensor.camera_type == kapture.CameraType.PINHOLE
+        assert sensor.camera_params == [w, h, k.fx, k.fy, k.cx, k.cy]
+    for sensor_id, sensor in kd.sensors.items():  # the database's cameras too
+        k = read_intrinsics(kapture_run["world"] / "intrinsics" / f"{sensor_id}_intrinsics.txt")
+        assert sensor.camera_type == kapture.CameraType.PINHOLE
+        assert sensor.camera_params[2:] == [k.fx, k.fy, k.cx, k.cy]
     # the pairs file as kapture-localization reads it: nightloc's top-k, best first, with the scores
     pf = pytest.importorskip("kapture_localization.utils.pairsfile")
     got = pf.get_ordered_pairs_from_file(str(tmp / "q" / "pairs.txt"), kq.records_camera, kd.records_camera)
