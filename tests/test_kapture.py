@@ -342,3 +342,17 @@ def test_kapture_outputs_are_checked_before_any_work(kapture_run, monkeypatch):
         and r.output.strip() == "Error: --kapture needs the kapture package: pip install 'nightloc[kapture]'"
     )
     assert not (tmp / "r2.txt").exists() and not (tmp / "q2").exists()
+
+
+def test_dataset_cameras_of_the_layouts_with_intrinsics(tmp_path):
+    from nightloc.runtime.kapture_out import _camera_name, dataset_cameras
+
+    (tmp_path / "intrinsics.txt").write_text(
+        "# CMU\nc0 OPENCV 1024 768 868.99 866.06 525.94 420.04 -0.4 0.1 0 0\n"
+    )
+    assert dataset_cameras(tmp_path, "cmu") == {
+        "c0": ("OPENCV", [868.99, 866.06, 525.94, 420.04, -0.4, 0.1, 0.0, 0.0])
+    }
+    assert _camera_name(tmp_path / "img_00122_c0_1303398474779439us.jpg", "cmu") == "c0"
+    assert _camera_name(tmp_path / "images" / "night" / "rear" / "1.jpg", "robotcar") == "rear"
+    assert dataset_cameras(tmp_path, "folder") == {}
