@@ -16,9 +16,10 @@ Describing the shards is the engine's job (``--engine local`` here, ``ray`` in
 runtime/extract_ray.py); every engine writes the same shard files.
 
 While it runs, descriptor shards go to ``INDEX_DIR.work/`` (``plan.json`` + one
-``shard_NNNNN.npz`` per ``shard_size`` images, each written atomically, with the size and
-mtime of every image it describes); an interrupted build resumes from the finished shards
-whose images are unchanged (a shard whose images changed is described again), and the work
+``shard_NNNNN.npz`` per ``shard_size`` images, each written atomically, with the size, mtime
+and a sampled digest of every image it describes, :func:`file_stats`); an interrupted build
+resumes from the finished shards whose images are unchanged (a shard whose images changed is
+described again), and the work
 directory is removed on success (and when no image at all could be described). One build
 at a time writes an ``INDEX_DIR``: it holds ``INDEX_DIR.lock`` (``flock``) while it runs,
 and a second one stops at once naming the first one's process. ``load_index`` checks both
@@ -294,16 +295,34 @@ def _indexable(recs: list[ImageRecord], strict: bool) -> tuple[list[ImageRecord]
     return keep, skipped
 
 
+#: bytes read at the start, middle and end of an image for its resume fingerprint
+SAMPLE_BYTES = 4096
+
+
+def sample_digest(path: str | os.PathLike) -> int:
+    """A cheap 64-bit fingerprint of a file's bytes: blake2b of :data:`SAMPLE_BYTES` at its
+    start, middle and end (the whole file up to 12 KiB). It tells a replaced image of the same
+    size and mtime; a change that touches none of the three windows goes unseen."""
+    h = hashlib.blake2b(digest_size=8)
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        for at in sorted({0, max(0, (size - SAMPLE_BYTES) // 2), max(0, size - SAMPLE_BYTES)}):
+            f.seek(at)
+            h.update(f.read(SAMPLE_BYTES))
+    return int.from_bytes(h.digest(), "little", signed=True)
+
+
 def file_stats(recs: Sequence[ImageRecord], lo: int, hi: int) -> np.ndarray:
-    """``(hi - lo, 2)`` int64 (size, mtime_ns) of records ``lo:hi``'s files (-1, -1: unreadable),
-    stored in each shard: a resumed shard must still describe the same files."""
-    out = np.full((hi - lo, 2), -1, dtype=np.int64)
+    """``(hi - lo, 3)`` int64 (size, mtime_ns, :func:`sample_digest`) of records ``lo:hi``'s
+    files (-1: unreadable), stored in each shard: a resumed shard must still describe the same
+    files (one of an older build, without the digest, is described again)."""
+    out = np.full((hi - lo, 3), -1, dtype=np.int64)
     for k in range(lo, hi):
         try:
             st = os.stat(recs[k].path)
+            out[k - lo] = (st.st_size, st.st_mtime_ns, sample_digest(recs[k].path))
         except (OSError, ValueError):
             continue
-        out[k - lo] = (st.st_size, st.st_mtime_ns)
     return out
 
 
@@ -386,7 +405,7 @@ def describe_shard(
     describer: Describer, recs: Sequence[ImageRecord], bins: Sequence[str], lo: int, hi: int, strict: bool
 ) -> dict[str, np.ndarray]:
     """Descriptors of records ``lo:hi`` (each with its bin), which images failed why, and
-    ``stat``: the (size, mtime_ns) of each file, taken before it was read (:func:`file_stats`).
+    ``stat``: the (size, mtime_ns, digest) of each file, taken before it was read (:func:`file_stats`).
     A descriptor with a non-finite value (NaN, inf) is a failure of its image, never indexed."""
     stat = file_stats(recs, lo, hi)
     descs, ok, err_idx, err_msg = [], [], [], []
@@ -951,7 +970,9 @@ def cli(
     """Describe the database of DATASET with MODEL and write a search index to INDEX_DIR.
 
     A plain folder of images (no poses.csv) without --condition is taken as the reference
-    condition (overcast-reference), without poses.
+    condition (overcast-reference), without poses. An interrupted build resumes with the same
+    command; a finished shard is described again when one of its images changed size, mtime or
+    the bytes at its start, middle or end (4 KiB each, sampled: not every byte is compared).
     """
     options = _given(
         M=M, ef_construction=ef_construction, ef=ef, factory=factory, nprobe=nprobe, refine=refine

@@ -470,6 +470,35 @@ def test_resumed_shard_whose_image_changed_is_described_again(world, tmp_path, m
     assert (s.resumed_shards, s.changed_shards) == (1, 0)
 
 
+def test_resumed_shard_whose_image_was_replaced_with_same_size_and_mtime_is_redone(
+    world, tmp_path, monkeypatch
+):
+    import cv2
+
+    from nightloc.runtime.images import read_image
+
+    db = tmp_path / "d"
+    shutil.copytree(world["db"], db)
+    img = db / "db" / "003.png"
+    stored = [cv2.IMWRITE_PNG_COMPRESSION, 0]  # a stored PNG: its size follows from the image size
+    cv2.imwrite(str(img), world["images"][3][:, :, ::-1], stored)
+    out = tmp_path / "idx"
+    _interrupt_after(monkeypatch, 15)  # shard 0 (images 0..9) finished, shard 1 not
+    with pytest.raises(KeyboardInterrupt):
+        build_index(world["model"], db, out, threads=1, shard_size=10)
+    monkeypatch.undo()
+    st = img.stat()
+    cv2.imwrite(str(img), make_images(1, seed=99)[0][:, :, ::-1], stored)  # another image, same bytes count
+    os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns))  # and its old mtime (cp -p, rsync -a, tar)
+    assert (img.stat().st_size, img.stat().st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+    s = build_index(world["model"], db, out, threads=1, shard_size=10)
+    assert (s.resumed_shards, s.changed_shards, s.indexed) == (0, 1, N)
+    ix = load_index(out, world["model"])
+    i = [r.name for r in ix.records].index("db/003.png")
+    want = Describer(world["model"], threads=1).describe_bin(read_image(img), "overcast")
+    assert float(ix.vectors([i])[0] @ want) > 0.999  # the new image's descriptor, not the old one
+
+
 def test_second_writer_of_one_index_stops_at_once(world, tmp_path, monkeypatch):
     from nightloc.runtime.io_utils import exclusive_lock
 
