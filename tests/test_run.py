@@ -537,16 +537,33 @@ def test_condition_auto_puts_night_photos_in_the_night_bin(world, tmp_path):
         assert x["timings_ms"]["classify"] > 0
 
 
+def _counting_branch_runs(loc: Localizer) -> list[str]:
+    """The bins ``loc`` describes with, one entry per branch run (describe_bin call), in order."""
+    runs: list[str] = []
+    real = loc.describer.describe_bin
+
+    def describe_bin(img, b):
+        runs.append(b)
+        return real(img, b)
+
+    loc.describer.describe_bin = describe_bin
+    return runs
+
+
 def test_auto_fallback_searches_two_bins_and_keeps_the_better_match(world, tmp_path):
     loc = Localizer(world["model"], world["idx"], threads=1, auto_fallback=1.0)
+    runs = _counting_branch_runs(loc)
     img = noisy(world["images"][2], seed=9)
     got = loc.localize(img, condition="auto")
     assert got.searched == got.choice.ranked[:2] and got.bin in got.searched
+    assert runs == got.searched  # two branch runs, one per bin searched
     scores = {b: loc.localize(img, condition=b).topk_scores[0] for b in got.searched}
     assert got.topk_scores[0] == pytest.approx(max(scores.values()))
     assert got.bin == max(scores, key=scores.get)
-    plain = Localizer(world["model"], world["idx"], threads=1).localize(img, condition="auto")
-    assert plain.searched == [plain.choice.top] and plain.timings["describe"] < got.timings["describe"]
+    plain_loc = Localizer(world["model"], world["idx"], threads=1)
+    plain_runs = _counting_branch_runs(plain_loc)
+    plain = plain_loc.localize(img, condition="auto")
+    assert plain.searched == [plain.choice.top] and plain_runs == [plain.choice.top]  # one branch run
 
 
 def test_condition_auto_errors(world, tmp_path):
