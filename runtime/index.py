@@ -19,10 +19,10 @@ While it runs, descriptor shards go to ``INDEX_DIR.work/`` (``plan.json`` + one
 ``shard_NNNNN.npz`` per ``shard_size`` images, each written atomically, with the size, mtime
 and a sampled digest of every image it describes, :func:`file_stats`); an interrupted build
 resumes from the finished shards whose images are unchanged (a shard whose images changed is
-described again), and the work
-directory is removed on success (and when no image at all could be described). One build
-at a time writes an ``INDEX_DIR``: it holds ``INDEX_DIR.lock`` (``flock``) while it runs,
-and a second one stops at once naming the first one's process. ``load_index`` checks both
+described again), and the work directory is removed on success (and when no image at all
+could be described). One build at a time writes an ``INDEX_DIR``: it holds
+``INDEX_DIR.lock`` (``flock``) while it runs, and a second one stops at once naming the
+first one's process. ``load_index`` checks both
 files against their sha256 and refuses a model or precision that the index was not built with.
 
 Database images whose name holds whitespace (which hloc's pairs and the result files cannot

@@ -137,7 +137,7 @@ def run_queries(
         frames = runner.split([it.name for it in keep], listed=any(it.source for it in keep))
         localizer.candidates = max(localizer.candidates, runner.options.candidates)
     # a failure at any step (e.g. writing --pairs), or no image localized, leaves none of the outputs
-    outs = [out, h5, pairs, report, kapture]
+    outs = [out, jsonl, h5, pairs, report, kapture]
     with suppress(_NothingLocalized), outputs_or_none(outs), atomic_open(jsonl, "w", encoding="utf-8") as fj:
         for it, why in bad:
             if strict:
