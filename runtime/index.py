@@ -852,6 +852,7 @@ def load_index(
 @click.option(
     "--threads",
     type=click.IntRange(1, None),
+    metavar="INTEGER",
     default=None,
     help="onnxruntime intra-op threads [default: all cores]",
 )
@@ -859,18 +860,21 @@ def load_index(
     "--hnsw-m",
     "M",
     type=click.IntRange(2, None),
+    metavar="INTEGER",
     default=None,
     help="hnsw: M, the graph degree [default: 16]",
 )
 @click.option(
     "--ef-construction",
     type=click.IntRange(1, None),
+    metavar="INTEGER",
     default=None,
     help="hnsw: ef at construction [default: 200]",
 )
 @click.option(
     "--ef",
     type=click.IntRange(1, None),
+    metavar="INTEGER",
     default=None,
     help=f"hnsw: search ef, stored in index.json [default: by size, {_default_ef_text()}]",
 )

@@ -240,6 +240,7 @@ def run_queries(
     "--top-k",
     "k",
     type=POSITIVE,
+    metavar="INTEGER",
     default=10,
     show_default=True,
     help="database matches kept per query",
@@ -281,6 +282,7 @@ def run_queries(
 @click.option(
     "--fuse-topk",
     type=POSITIVE,
+    metavar="INTEGER",
     default=1,
     show_default=True,
     help="pose = score-weighted mean of the top-K database poses (1: top-1 pose)",
@@ -337,19 +339,34 @@ def run_queries(
     help="graphs to run; must be the precision the index was built with",
 )
 @click.option(
-    "--threads", type=POSITIVE, default=None, help="onnxruntime intra-op threads [default: all cores]"
+    "--threads",
+    type=POSITIVE,
+    metavar="INTEGER",
+    default=None,
+    help="onnxruntime intra-op threads [default: all cores]",
 )
 @click.option(
-    "--ef", type=POSITIVE, default=None, help="HNSW search ef [default: the index's, see index.json]"
+    "--ef",
+    type=POSITIVE,
+    metavar="INTEGER",
+    default=None,
+    help="HNSW search ef [default: the index's, see index.json]",
 )
 @click.option(
     "--nprobe",
     type=POSITIVE,
+    metavar="INTEGER",
     default=None,
     help="faiss IVF lists searched [default: the index's, see index.json]",
 )
 @click.option(
-    "--queue", "queue_size", type=POSITIVE, default=8, show_default=True, help="images decoded ahead"
+    "--queue",
+    "queue_size",
+    type=POSITIVE,
+    metavar="INTEGER",
+    default=8,
+    show_default=True,
+    help="images decoded ahead",
 )
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
 @click.option("--overwrite", is_flag=True, help="replace existing OUT and JSONL files")
