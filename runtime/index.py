@@ -16,12 +16,13 @@ Describing the shards is the engine's job (``--engine local`` here, ``ray`` in
 runtime/extract_ray.py); every engine writes the same shard files.
 
 While it runs, descriptor shards go to ``INDEX_DIR.work/`` (``plan.json`` + one
-``shard_NNNNN.npz`` per ``shard_size`` images, each written atomically, with the size and
-mtime of every image it describes); an interrupted build resumes from the finished shards
-whose images are unchanged (a shard whose images changed is described again), and the work
-directory is removed on success (and when no image at all could be described). One build
-at a time writes an ``INDEX_DIR``: it holds ``INDEX_DIR.lock`` (``flock``) while it runs,
-and a second one stops at once naming the first one's process. ``load_index`` checks both
+``shard_NNNNN.npz`` per ``shard_size`` images, each written atomically, with the size, mtime
+and a sampled digest of every image it describes, :func:`file_stats`); an interrupted build
+resumes from the finished shards whose images are unchanged (a shard whose images changed is
+described again), and the work directory is removed on success (and when no image at all
+could be described). One build at a time writes an ``INDEX_DIR``: it holds
+``INDEX_DIR.lock`` (``flock``) while it runs, and a second one stops at once naming the
+first one's process. ``load_index`` checks both
 files against their sha256 and refuses a model or precision that the index was not built with.
 
 Database images whose name holds whitespace (which hloc's pairs and the result files cannot
@@ -125,6 +126,28 @@ def check_backend_options(backend: str, options: dict[str, Any]) -> Any:
     raise NightlocError(
         f"{'; '.join(said)} (the {backend} index backend takes {', '.join(back.OPTIONS.values())})"
     )
+
+
+#: the search options of ``nightloc-run`` / :func:`load_index` -> the backend that takes each
+SEARCH_OPTIONS = {"ef": "hnsw", "nprobe": "faiss"}
+
+
+def _check_search_options(meta: dict[str, Any], where: Path, options: dict[str, Any]) -> None:
+    """NightlocError when a given search option (not None) belongs to another backend."""
+    backend = ix_backend(meta)
+    bad = [k for k, v in options.items() if v is not None and SEARCH_OPTIONS.get(k) != backend]
+    if not bad:
+        return
+    said = "; ".join(f"--{k} is an option of --backend {SEARCH_OPTIONS.get(k, '?')}" for k in bad)
+    own = ", ".join(f"--{k}" for k, b in SEARCH_OPTIONS.items() if b == backend) or "none"
+    raise NightlocError(f"{said}: {where} is an index of --backend {backend} (its search option: {own})")
+
+
+def check_search_options(index_dir: str | os.PathLike, **options: Any) -> None:
+    """Before any work: refuse a search option of another backend than the index's
+    (``nightloc-run --nprobe`` on an HNSW index, ``--ef`` on a faiss one); None = not given."""
+    index_dir = Path(index_dir)
+    _check_search_options(_read_meta(index_dir), index_dir, options)
 
 
 # -- datasets --------------------------------------------------------------------------
@@ -272,16 +295,34 @@ def _indexable(recs: list[ImageRecord], strict: bool) -> tuple[list[ImageRecord]
     return keep, skipped
 
 
+#: bytes read at the start, middle and end of an image for its resume fingerprint
+SAMPLE_BYTES = 4096
+
+
+def sample_digest(path: str | os.PathLike) -> int:
+    """A cheap 64-bit fingerprint of a file's bytes: blake2b of :data:`SAMPLE_BYTES` at its
+    start, middle and end (the whole file up to 12 KiB). It tells a replaced image of the same
+    size and mtime; a change that touches none of the three windows goes unseen."""
+    h = hashlib.blake2b(digest_size=8)
+    with open(path, "rb") as f:
+        size = os.fstat(f.fileno()).st_size
+        for at in sorted({0, max(0, (size - SAMPLE_BYTES) // 2), max(0, size - SAMPLE_BYTES)}):
+            f.seek(at)
+            h.update(f.read(SAMPLE_BYTES))
+    return int.from_bytes(h.digest(), "little", signed=True)
+
+
 def file_stats(recs: Sequence[ImageRecord], lo: int, hi: int) -> np.ndarray:
-    """``(hi - lo, 2)`` int64 (size, mtime_ns) of records ``lo:hi``'s files (-1, -1: unreadable),
-    stored in each shard: a resumed shard must still describe the same files."""
-    out = np.full((hi - lo, 2), -1, dtype=np.int64)
+    """``(hi - lo, 3)`` int64 (size, mtime_ns, :func:`sample_digest`) of records ``lo:hi``'s
+    files (-1: unreadable), stored in each shard: a resumed shard must still describe the same
+    files (one of an older build, without the digest, is described again)."""
+    out = np.full((hi - lo, 3), -1, dtype=np.int64)
     for k in range(lo, hi):
         try:
             st = os.stat(recs[k].path)
+            out[k - lo] = (st.st_size, st.st_mtime_ns, sample_digest(recs[k].path))
         except (OSError, ValueError):
             continue
-        out[k - lo] = (st.st_size, st.st_mtime_ns)
     return out
 
 
@@ -364,7 +405,7 @@ def describe_shard(
     describer: Describer, recs: Sequence[ImageRecord], bins: Sequence[str], lo: int, hi: int, strict: bool
 ) -> dict[str, np.ndarray]:
     """Descriptors of records ``lo:hi`` (each with its bin), which images failed why, and
-    ``stat``: the (size, mtime_ns) of each file, taken before it was read (:func:`file_stats`).
+    ``stat``: the (size, mtime_ns, digest) of each file, taken before it was read (:func:`file_stats`).
     A descriptor with a non-finite value (NaN, inf) is a failure of its image, never indexed."""
     stat = file_stats(recs, lo, hi)
     descs, ok, err_idx, err_msg = [], [], [], []
@@ -541,7 +582,7 @@ def build_index(
     ok = [int(i) for s in shards for i in s["ok"]]
     if not ok:
         shutil.rmtree(work, ignore_errors=True)  # nothing worth resuming
-        raise NightlocError(f"{label}: no database image could be described ({len(skipped)} failed)")
+        raise NightlocError(f"{label}: no database image could be described ({failure_causes(skipped)})")
     say = (lambda msg: click.echo(msg, err=True)) if progress else (lambda msg: None)
     with atomic_dir(out_dir, overwrite=overwrite) as tmp:
         t_build = time.perf_counter()
@@ -581,6 +622,18 @@ def build_index(
         write_json_atomic(tmp / META_NAME, meta)
     shutil.rmtree(work, ignore_errors=True)
     return BuildSummary(out_dir, len(ok), skipped, resumed, time.perf_counter() - t0, changed)
+
+
+def failure_causes(skipped: Sequence[tuple[str, str]], show: int = 3) -> str:
+    """The problems of failed images, commonest first, with how many share each and the first
+    image: ``10 failed: 7 x zero-byte file (e.g. db/a.png); 3 x ...``."""
+    by: dict[str, list[str]] = {}
+    for path, msg in skipped:
+        by.setdefault(msg.removeprefix(f"{path}: "), []).append(path)
+    ranked = sorted(by.items(), key=lambda kv: -len(kv[1]))
+    parts = [f"{len(ps)} x {why} (e.g. {ps[0]})" for why, ps in ranked[:show]]
+    rest = sum(len(ps) for _, ps in ranked[show:])
+    return f"{len(skipped)} failed: " + "; ".join(parts) + (f"; {rest} with other problems" if rest else "")
 
 
 def _finished_shard(
@@ -738,13 +791,14 @@ def load_index(
     Every check (model match, ``precision`` match, records sha256 and count, hnsw.bin size,
     header, sha256) runs before hnswlib reads the file; ``verify=False`` skips the two
     hashes. ``ef`` (hnsw) and ``nprobe`` (faiss IVF) override the search setting stored in
-    index.json.
+    index.json; the other backend's option is a NightlocError.
     """
     for name, v in (("ef", ef), ("nprobe", nprobe)):
         if v is not None and v < 1:
             raise ValueError(f"{name} must be >= 1, got {v}")
     index_dir = Path(index_dir)
     meta = _read_meta(index_dir)
+    _check_search_options(meta, index_dir, {"ef": ef, "nprobe": nprobe})
     if isinstance(manifest, (str, os.PathLike)):
         manifest_hash = manifest_hash or manifest_sha256(manifest)
         manifest = load_manifest(manifest, verify=False)
@@ -795,12 +849,32 @@ def load_index(
     show_default=True,
     help="graphs to describe the database with; nightloc-run must use the same",
 )
-@click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
-@click.option("--hnsw-m", "M", type=int, default=None, help="hnsw: M, the graph degree [default: 16]")
-@click.option("--ef-construction", type=int, default=None, help="hnsw: ef at construction [default: 200]")
+@click.option(
+    "--threads",
+    type=click.IntRange(1, None),
+    metavar="INTEGER",
+    default=None,
+    help="onnxruntime intra-op threads [default: all cores]",
+)
+@click.option(
+    "--hnsw-m",
+    "M",
+    type=click.IntRange(2, None),
+    metavar="INTEGER",
+    default=None,
+    help="hnsw: M, the graph degree [default: 16]",
+)
+@click.option(
+    "--ef-construction",
+    type=click.IntRange(1, None),
+    metavar="INTEGER",
+    default=None,
+    help="hnsw: ef at construction [default: 200]",
+)
 @click.option(
     "--ef",
-    type=int,
+    type=click.IntRange(1, None),
+    metavar="INTEGER",
     default=None,
     help=f"hnsw: search ef, stored in index.json [default: by size, {_default_ef_text()}]",
 )
@@ -900,7 +974,9 @@ def cli(
     """Describe the database of DATASET with MODEL and write a search index to INDEX_DIR.
 
     A plain folder of images (no poses.csv) without --condition is taken as the reference
-    condition (overcast-reference), without poses.
+    condition (overcast-reference), without poses. An interrupted build resumes with the same
+    command; a finished shard is described again when one of its images changed size, mtime or
+    the bytes at its start, middle or end (4 KiB each, sampled: not every byte is compared).
     """
     options = _given(
         M=M, ef_construction=ef_construction, ef=ef, factory=factory, nprobe=nprobe, refine=refine

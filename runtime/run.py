@@ -3,8 +3,9 @@
 Outputs the benchmark result file (``NAME qw qx qy qz tx ty tz``, NAME as the query's dataset
 names it: RobotCar Seasons ``camera/<ts>.jpg``) and a JSON-lines
 file with, per query, the top-k database names and scores, the pose and per-stage timings.
-Both are written atomically: an interrupted run leaves neither behind half-written, and
-both are checked before any work (never an input, never replaced without ``--overwrite``).
+Both are written atomically: an interrupted run leaves neither behind half-written, a run
+that localizes no image leaves neither, and both are checked before any work (never an
+input, never replaced without ``--overwrite``).
 """
 
 from __future__ import annotations
@@ -14,6 +15,7 @@ import os
 import sys
 import time
 from collections.abc import Callable
+from contextlib import suppress
 from pathlib import Path
 
 import click
@@ -22,6 +24,7 @@ from .cli_common import friendly_errors
 from .condition import AUTO
 from .conditions import BinTable
 from .errors import ImageError, NightlocError, UnknownConditionError
+from .index import check_search_options
 from .io_utils import atomic_open, outputs_or_none
 from .localization import Localization
 from .localizer import Localizer
@@ -79,9 +82,15 @@ __all__ = [
 
 #: exit status of a run in which no query image could be localized (bad input is 2)
 ALL_FAILED_STATUS = 1
+#: counts that must be >= 1 (threads, queue, k, ef, nprobe): a non-positive one is a usage error
+POSITIVE = click.IntRange(1, None)
 
 
 # -- running ------------------------------------------------------------------------------
+class _NothingLocalized(Exception):
+    """Raised inside the writing block of a run in which every image failed: nothing is kept."""
+
+
 def run_queries(
     localizer: Localizer,
     items: list[QueryItem],
@@ -110,7 +119,8 @@ def run_queries(
     ``report``: the HTML report (:mod:`.report`), ground truth from ``dataset`` or the
     dataset the queries lie in. ``sequence``: localize the queries as time-ordered sequences
     and/or camera-rig observations (:mod:`.sequence_run`); each query's answer is then the
-    sequence's, its single-image answer kept beside it.
+    sequence's, its single-image answer kept beside it. A run in which every image fails
+    (``summary.all_failed``) writes none of its outputs.
     """
     out = Path(out)
     jsonl = Path(jsonl) if jsonl else default_jsonl(out)
@@ -126,8 +136,9 @@ def run_queries(
     runner = SequenceRunner(localizer, sequence) if sequence is not None else None  # checks the database
     if runner is not None:  # and the order of the frames, before any work
         frames = runner.split([it.name for it in keep], listed=any(it.source for it in keep))
-    # a failure at any step (e.g. writing --pairs) leaves none of the outputs behind
-    with outputs_or_none([out, h5, pairs, report, kapture]), atomic_open(jsonl, "w", encoding="utf-8") as fj:
+    # a failure at any step (e.g. writing --pairs), or no image localized, leaves none of the outputs
+    outs = [out, jsonl, h5, pairs, report, kapture]
+    with suppress(_NothingLocalized), outputs_or_none(outs), atomic_open(jsonl, "w", encoding="utf-8") as fj:
         for it, why in bad:
             if strict:
                 raise NightlocError(f"{it.path}: {why} (--strict)")
@@ -152,6 +163,8 @@ def run_queries(
                 if runner is None:
                     record(summary, fj, it, loc, poses)
                 done.append((it, loc))
+        if summary.all_failed:
+            raise _NothingLocalized  # unwinds the writers: the JSONL's temporary is removed
         if runner is not None:
             summary.sequence = runner.apply([it.name for it in keep], locs, split=frames)
             for it, loc in done:
@@ -164,7 +177,9 @@ def run_queries(
             from .kapture_out import write_run_kapture
 
             paths = [it.path for it in found_items]
-            write_run_kapture(kapture, found, paths, localizer.describer.manifest_hash, pairs_k, overwrite)
+            layouts = item_layouts(found_items, Path(dataset) if dataset else None)  # for the intrinsics
+            mhash = localizer.describer.manifest_hash
+            write_run_kapture(kapture, found, paths, mhash, pairs_k, overwrite, layouts)
         if report is not None:
             write_report_file(
                 report, localizer, found_items, found, Path(dataset) if dataset else None, pairs_k
@@ -222,7 +237,14 @@ def run_queries(
     help="base folder of relative paths in a list file [default: the list file's folder]",
 )
 @click.option(
-    "--topk", "--top-k", "k", type=int, default=10, show_default=True, help="database matches kept per query"
+    "--topk",
+    "--top-k",
+    "k",
+    type=POSITIVE,
+    metavar="INTEGER",
+    default=10,
+    show_default=True,
+    help="database matches kept per query",
 )
 @click.option(
     "--h5",
@@ -260,7 +282,8 @@ def run_queries(
 )
 @click.option(
     "--fuse-topk",
-    type=int,
+    type=POSITIVE,
+    metavar="INTEGER",
     default=1,
     show_default=True,
     help="pose = score-weighted mean of the top-K database poses (1: top-1 pose)",
@@ -308,12 +331,36 @@ def run_queries(
     show_default=True,
     help="graphs to run; must be the precision the index was built with",
 )
-@click.option("--threads", type=int, default=None, help="onnxruntime intra-op threads [default: all cores]")
-@click.option("--ef", type=int, default=None, help="HNSW search ef [default: the index's, see index.json]")
 @click.option(
-    "--nprobe", type=int, default=None, help="faiss IVF lists searched [default: the index's, see index.json]"
+    "--threads",
+    type=POSITIVE,
+    metavar="INTEGER",
+    default=None,
+    help="onnxruntime intra-op threads [default: all cores]",
 )
-@click.option("--queue", "queue_size", type=int, default=8, show_default=True, help="images decoded ahead")
+@click.option(
+    "--ef",
+    type=POSITIVE,
+    metavar="INTEGER",
+    default=None,
+    help="HNSW search ef [default: the index's, see index.json]",
+)
+@click.option(
+    "--nprobe",
+    type=POSITIVE,
+    metavar="INTEGER",
+    default=None,
+    help="faiss IVF lists searched [default: the index's, see index.json]",
+)
+@click.option(
+    "--queue",
+    "queue_size",
+    type=POSITIVE,
+    metavar="INTEGER",
+    default=8,
+    show_default=True,
+    help="images decoded ahead",
+)
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
 @click.option("--overwrite", is_flag=True, help="replace existing OUT and JSONL files")
 @click.option("-q", "--quiet", is_flag=True, help="no progress bar")
@@ -359,6 +406,7 @@ def cli(
         raise NightlocError("give exactly one of --condition NAME or --condition-from-path")
     if auto_fallback is not None and condition != AUTO:
         raise NightlocError("--auto-fallback goes with --condition auto")
+    check_search_options(index_dir, ef=ef, nprobe=nprobe)  # --nprobe on an HNSW index: before any work
     jsonl = jsonl or default_jsonl(out)
     items = resolve_inputs(images, root)
     ins = _cli_inputs(model_dir, index_dir, root, images, items, dataset)
@@ -424,7 +472,7 @@ def cli(
         (kapture, "kapture queries, results and pairs"),
         (report, "report"),
     ):
-        if path is not None:
+        if path is not None and not s.all_failed:
             click.echo(f"wrote the {what} to {path}")
     note = s.no_pose_note(jsonl)
     if note:

@@ -323,13 +323,38 @@ def test_existing_file_or_foreign_folder_is_never_replaced(world, tmp_path):
 
 
 def test_build_where_every_image_is_bad_leaves_no_work_dir(world, tmp_path):
-    db = make_db_folder(tmp_path / "d", world["images"][:3])
+    db = make_db_folder(tmp_path / "d", world["images"][:4])
     for p in (db / "db").iterdir():
         p.write_bytes(b"")
+    (db / "db" / "002.png").write_text("not an image")
     with pytest.raises(NightlocError, match="no database image could be described"):
         build_index(world["model"], db, tmp_path / "i", threads=1)
     assert not (tmp_path / "i").exists() and not work_dir_of(tmp_path / "i").exists()
     assert sorted(p.name for p in tmp_path.iterdir()) == ["d"]
+    args = ["--model", str(world["model"]), "--db", str(db), "-o", str(tmp_path / "i"), "-q"]
+    r = CliRunner().invoke(cli, args)
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert r.output.startswith(  # the causes, commonest first, with how many share each
+        f"Error: {db}: no database image could be described (4 failed: 3 x zero-byte file (e.g. "
+        f"{db / 'db' / '000.png'}); 1 x not a readable image ("
+    ), r.output
+    assert r.output.strip().endswith(f" (e.g. {db / 'db' / '002.png'}))"), r.output
+
+
+@pytest.mark.parametrize(
+    "key, value", [("max_side", 100000), ("scales", []), ("max_side", 0), ("scales", [-1.0])]
+)
+def test_edited_manifest_values_are_an_error_before_any_work(world, tmp_path, key, value):
+    model = tmp_path / "model"
+    shutil.copytree(world["model"], model)
+    raw = json.loads((model / "manifest.json").read_text())
+    raw[key] = value
+    (model / "manifest.json").write_text(json.dumps(raw))
+    out = tmp_path / "idx"
+    r = CliRunner().invoke(cli, ["--model", str(model), "--db", str(world["db"]), "-o", str(out), "-q"])
+    assert r.exit_code == 2 and r.output.count("\n") == 1, r.output
+    assert r.output.startswith(f"Error: {model / 'manifest.json'}: '{key}' must be"), r.output
+    assert not out.exists() and not work_dir_of(out).exists()
 
 
 def test_plain_folder_without_condition_says_it_is_the_reference(world, tmp_path):
@@ -443,6 +468,35 @@ def test_resumed_shard_whose_image_changed_is_described_again(world, tmp_path, m
     monkeypatch.undo()
     s = build_index(world["model"], db, out2, threads=1, shard_size=10)
     assert (s.resumed_shards, s.changed_shards) == (1, 0)
+
+
+def test_resumed_shard_whose_image_was_replaced_with_same_size_and_mtime_is_redone(
+    world, tmp_path, monkeypatch
+):
+    import cv2
+
+    from nightloc.runtime.images import read_image
+
+    db = tmp_path / "d"
+    shutil.copytree(world["db"], db)
+    img = db / "db" / "003.png"
+    stored = [cv2.IMWRITE_PNG_COMPRESSION, 0]  # a stored PNG: its size follows from the image size
+    cv2.imwrite(str(img), world["images"][3][:, :, ::-1], stored)
+    out = tmp_path / "idx"
+    _interrupt_after(monkeypatch, 15)  # shard 0 (images 0..9) finished, shard 1 not
+    with pytest.raises(KeyboardInterrupt):
+        build_index(world["model"], db, out, threads=1, shard_size=10)
+    monkeypatch.undo()
+    st = img.stat()
+    cv2.imwrite(str(img), make_images(1, seed=99)[0][:, :, ::-1], stored)  # another image, same bytes count
+    os.utime(img, ns=(st.st_atime_ns, st.st_mtime_ns))  # and its old mtime (cp -p, rsync -a, tar)
+    assert (img.stat().st_size, img.stat().st_mtime_ns) == (st.st_size, st.st_mtime_ns)
+    s = build_index(world["model"], db, out, threads=1, shard_size=10)
+    assert (s.resumed_shards, s.changed_shards, s.indexed) == (0, 1, N)
+    ix = load_index(out, world["model"])
+    i = [r.name for r in ix.records].index("db/003.png")
+    want = Describer(world["model"], threads=1).describe_bin(read_image(img), "overcast")
+    assert float(ix.vectors([i])[0] @ want) > 0.999  # the new image's descriptor, not the old one
 
 
 def test_second_writer_of_one_index_stops_at_once(world, tmp_path, monkeypatch):
@@ -595,3 +649,16 @@ def test_links_and_gifs_in_a_folder_get_a_skip_line(world, tmp_path):
         ("loop.png", "cannot read (Too many levels of symbolic links)"),
     ):
         assert f"skipped {plain / name}: {why}" in r.output, r.output
+
+
+@pytest.mark.parametrize(
+    "flag, value, bound",
+    [("--threads", "-1", "x>=1"), ("--threads", "0", "x>=1"), ("--hnsw-m", "1", "x>=2"),
+     ("--ef-construction", "0", "x>=1"), ("--ef", "-3", "x>=1")],
+)  # fmt: skip
+def test_non_positive_counts_are_refused_before_any_work(world, tmp_path, flag, value, bound):
+    out = tmp_path / "idx"
+    r = CliRunner().invoke(cli, [*_cli_args(world, out), flag, value])
+    assert r.exit_code == 2, r.output
+    assert f"Error: Invalid value for '{flag}'" in r.output and bound in r.output, r.output
+    assert not out.exists() and not work_dir_of(out).exists()

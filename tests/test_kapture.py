@@ -20,6 +20,7 @@ from nightloc.runtime.images import header_size
 from nightloc.runtime.index import cli as index_cli
 from nightloc.runtime.pose import Pose
 from nightloc.runtime.readers import detect_kind, find_layout, open_dataset
+from nightloc.runtime.readers.robotcar import read_intrinsics
 from nightloc.runtime.run import cli as run_cli
 
 
@@ -275,7 +276,15 @@ def test_kapture_reads_back_the_database_and_the_queries(kapture_run):
         pose = kq.trajectories[names[r["name"]]]
         np.testing.assert_allclose([*pose.r_raw, *pose.t_raw], r["pose"], atol=1e-12)
         w, h = header_size(Path(r["path"]).read_bytes())
-        assert kq.sensors[names[r["name"]][1]].camera_params == [w, h]
+        cam = Path(r["path"]).parent.name  # images/night/<camera>/<ts>.png: the world's intrinsics
+        k = read_intrinsics(kapture_run["world"] / "intrinsics" / f"{cam}_intrinsics.txt")
+        sensor = kq.sensors[names[r["name"]][1]]
+        assert names[r["name"]][1] == cam and sensor.camera_type == kapture.CameraType.PINHOLE
+        assert sensor.camera_params == [w, h, k.fx, k.fy, k.cx, k.cy]
+    for sensor_id, sensor in kd.sensors.items():  # the database's cameras too
+        k = read_intrinsics(kapture_run["world"] / "intrinsics" / f"{sensor_id}_intrinsics.txt")
+        assert sensor.camera_type == kapture.CameraType.PINHOLE
+        assert sensor.camera_params[2:] == [k.fx, k.fy, k.cx, k.cy]
     # the pairs file as kapture-localization reads it: nightloc's top-k, best first, with the scores
     pf = pytest.importorskip("kapture_localization.utils.pairsfile")
     got = pf.get_ordered_pairs_from_file(str(tmp / "q" / "pairs.txt"), kq.records_camera, kd.records_camera)
@@ -333,3 +342,17 @@ def test_kapture_outputs_are_checked_before_any_work(kapture_run, monkeypatch):
         and r.output.strip() == "Error: --kapture needs the kapture package: pip install 'nightloc[kapture]'"
     )
     assert not (tmp / "r2.txt").exists() and not (tmp / "q2").exists()
+
+
+def test_dataset_cameras_of_the_layouts_with_intrinsics(tmp_path):
+    from nightloc.runtime.kapture_out import _camera_name, dataset_cameras
+
+    (tmp_path / "intrinsics.txt").write_text(
+        "# CMU\nc0 OPENCV 1024 768 868.99 866.06 525.94 420.04 -0.4 0.1 0 0\n"
+    )
+    assert dataset_cameras(tmp_path, "cmu") == {
+        "c0": ("OPENCV", [868.99, 866.06, 525.94, 420.04, -0.4, 0.1, 0.0, 0.0])
+    }
+    assert _camera_name(tmp_path / "img_00122_c0_1303398474779439us.jpg", "cmu") == "c0"
+    assert _camera_name(tmp_path / "images" / "night" / "rear" / "1.jpg", "robotcar") == "rear"
+    assert dataset_cameras(tmp_path, "folder") == {}

@@ -85,3 +85,57 @@ def test_disk_full_names_the_result_file(world, tmp_path, monkeypatch):
         == f"Error: {out}: cannot write (No space left on device); nothing was left half-written"
     )
     assert sorted(p.name for p in tmp_path.iterdir()) == []
+
+
+def test_a_looping_symlink_among_the_queries_is_a_skip_line(world, tmp_path):
+    q = tmp_path / "q"
+    q.mkdir()
+    for f in sorted(world["q"].iterdir()):
+        os.symlink(f, q / f.name)
+    os.symlink(q / "loop.png", q / "loop.png")
+    out = tmp_path / "r.txt"
+    r = _run(world, q, "--condition", "night", "-o", out)
+    assert r.exit_code == 0, r.output
+    assert f"skipped {q / 'loop.png'}: cannot read (Too many levels of symbolic links)" in r.output
+    assert "localized 3/4 images (1 failed" in r.output and "Traceback" not in r.output
+    r = _run(world, q, "--condition", "night", "-o", tmp_path / "s.txt", "--strict")
+    assert r.exit_code == 2 and len(r.output.strip().splitlines()) == 1, r.output
+    assert (
+        r.output.startswith(f"Error: {q / 'loop.png'}: cannot read (Too many levels")
+        and "--strict" in r.output
+    )
+    assert not (tmp_path / "s.txt").exists() and not (tmp_path / "s.jsonl").exists()
+
+
+def test_a_run_that_localizes_nothing_leaves_none_of_its_outputs(world, tmp_path):
+    d = tmp_path / "q"
+    d.mkdir()
+    (d / "a.png").write_bytes(b"")
+    (d / "b.jpg").write_text("not an image")
+    out, pairs = tmp_path / "out" / "r.txt", tmp_path / "out" / "pairs.txt"
+    r = _run(world, d, "--condition", "night", "-o", out, "--pairs", pairs)
+    assert r.exit_code == 1, r.output
+    assert "localized 0/2 images (2 failed" in r.output and "nothing written" in r.output
+    assert "no query image could be localized: all 2 failed" in r.output
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["q"]  # no result file, JSONL, pairs or folder
+    os.symlink(world["q"] / "000.png", d / "c.png")
+    r = _run(world, d, "--condition", "night", "-o", out, "--pairs", pairs)  # the same command reruns
+    assert r.exit_code == 0, r.output
+    assert (
+        len(out.read_text().splitlines()) == 1
+        and len(out.with_suffix(".jsonl").read_text().splitlines()) == 3
+    )
+
+
+@pytest.mark.parametrize(
+    "flag, value",
+    [("--threads", "-1"), ("--threads", "0"), ("--queue", "-1"), ("--queue", "0"), ("--topk", "0"),
+     ("--fuse-topk", "0"), ("--ef", "0")],
+)  # fmt: skip
+def test_non_positive_counts_are_refused_before_any_work(world, tmp_path, flag, value):
+    out = tmp_path / "r.txt"
+    args = ["--model", str(world["model"]), "--index", str(world["idx"]), "-q", str(world["q"])]
+    r = CliRunner().invoke(cli, [*args, "--condition", "night", "-o", str(out), flag, value])
+    assert r.exit_code == 2, r.output
+    assert f"Error: Invalid value for '{flag}'" in r.output and "x>=1" in r.output, r.output
+    assert "Traceback" not in r.output and not out.exists()
