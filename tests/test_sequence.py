@@ -581,3 +581,21 @@ def test_sequence_benchmark_cost_part_and_its_report(tmp_path):
     assert {x["graph"] for x in rows} == {"order", "pose"} and all(x["online_ms"]["p50_ms"] > 0 for x in rows)
     text = section_sequence(doc)
     assert "| 1,000 | order |" in text and "--parts cost" in text
+
+
+def test_rig_messages_say_what_is_wrong():
+    from types import SimpleNamespace
+
+    from nightloc.runtime.errors import FormatError
+    from nightloc.runtime.readers.robotcar import dataset_name
+    from nightloc.runtime.sequence_run import SequenceOptions, SequenceRunner
+
+    with pytest.raises(FormatError, match="camera folder 'front' is not one of the RobotCar Seasons rig's"):
+        dataset_name("images/night/front/1418235223450115.png")
+    with pytest.raises(FormatError, match="not under images/<condition>/<camera>/"):
+        dataset_name("images/night/1418235223450115.png")
+    recs = [ImageRecord(f"db/{i}.jpg", Path("x"), "overcast-reference", place=i) for i in range(3)]
+    loc = SimpleNamespace(index=SimpleNamespace(records=recs, path=Path("IDX")), k=10)
+    with pytest.raises(NightlocError) as e:
+        SequenceRunner(loc, SequenceOptions(None, rig=Rig({"rear": np.eye(4)})))  # type: ignore[arg-type]
+    assert str(e.value) == "IDX: --rig needs database poses, and 3 of the index's 3 images have none"

@@ -99,20 +99,34 @@ def read_intrinsics(path: str | os.PathLike) -> Intrinsics:
 
 
 def read_extrinsics(path: str | os.PathLike) -> np.ndarray:
-    """A comma-separated 4x4 ``[R c; 0 1]`` (R camera-to-car, c camera position on the car)."""
+    """A comma-separated 4x4 ``[R c; 0 1]`` (R camera-to-car, c camera position on the car),
+    checked like a pose: finite numbers, R a rotation within :data:`ROTATION_TOLERANCE`
+    (:func:`rotation_problem`), last row ``0 0 0 1`` (FormatError with file and line)."""
     path = Path(path)
-    rows = []
+    rows, at = [], []
     for i, s in _lines(path):
         toks = [t for t in re.split(r"[,\s]+", s) if t]
         if len(toks) != 4:
             raise FormatError(path, f"expected 4 comma-separated numbers, got {len(toks)}", i)
         try:
-            rows.append([float(t) for t in toks])
+            row = [float(t) for t in toks]
         except ValueError:
             raise FormatError(path, f"bad number in {s!r}", i) from None
+        if not all(np.isfinite(row)):
+            raise FormatError(path, f"non-finite number in {s!r}", i)
+        rows.append(row)
+        at.append(i)
     if len(rows) != 4:
         raise FormatError(path, f"expected 4 rows, got {len(rows)}")
-    return np.asarray(rows)
+    E = np.asarray(rows)
+    if not np.allclose(E[3], [0, 0, 0, 1], atol=1e-6):
+        raise FormatError(
+            path, f"the last row must be 0 0 0 1 (the matrix is [R c; 0 0 0 1]), got {rows[3]}", at[3]
+        )
+    why = rotation_problem(E[:3, :3])
+    if why is not None:
+        raise FormatError(path, f"{why} (rows on lines {at[0]}-{at[2]})", at[0])
+    return E
 
 
 def read_calibration(root: str | os.PathLike) -> dict[str, tuple[Intrinsics, np.ndarray | None]]:
@@ -348,8 +362,12 @@ def dataset_name(rel: str) -> str:
     parts = rel.split("/")
     if parts[0] == "images":
         parts = parts[1:]
-    if len(parts) != 3 or parts[1] not in CAMERAS:
+    if len(parts) != 3:
         raise FormatError(rel, "not under images/<condition>/<camera>/ of the RobotCar Seasons root")
+    if parts[1] not in CAMERAS:
+        raise FormatError(
+            rel, f"camera folder {parts[1]!r} is not one of the RobotCar Seasons rig's ({', '.join(CAMERAS)})"
+        )
     return f"{parts[0]}/{parts[1]}/{os.path.splitext(parts[2])[0]}.jpg"
 
 
