@@ -106,7 +106,14 @@ def test_fit_lowers_loss_and_raises_validation_recall(trained, world):
     assert [h["epoch"] for h in hist] == [0, 1, 2, 3]
     assert all(h["val"]["n"] > 20 and "raw R@1" in h["val"] for h in hist)  # whitened and raw
     best = best_epoch(hist)
-    assert best[0] > 0 and best[1]["R@1"] > hist[0]["val"]["R@1"]  # training beats the untrained net
+    # training ranks the true places higher than the untrained net. R@1 alone moves by one query
+    # of ~90 with the CPU's kernels (AVX2 tied the untrained 0.382 where AVX-512 gave 0.393), so
+    # the margins are on the rank-aware measures: measured MRR 0.502 -> 0.568 (avx2, avx512) /
+    # 0.596 (default kernels), R@5 0.607 -> 0.81 / 0.76
+    trained = hist[1:]
+    assert max(h["val"]["MRR"] for h in trained) >= hist[0]["val"]["MRR"] + 0.03
+    assert max(h["val"]["R@5"] for h in trained) >= hist[0]["val"]["R@5"] + 0.05
+    assert best[0] > 0  # so a trained epoch is the kept model (ties go to R@5 and MRR)
     assert hist[-1]["loss"] < hist[1]["loss"]
     assert all(h["tuples"] == 24 for h in hist[1:])
 
