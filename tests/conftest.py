@@ -104,3 +104,17 @@ def int8_cosines(graph: Path, recipes: dict, out_dir: Path) -> dict:
         cos[name] = graph_cosines(graph, out, test)
         _INT8_RUNS[(graph, recipe)] = (out, cos[name])
     return cos
+
+
+def fail_fsync_of(monkeypatch, name: str) -> None:
+    """Make ``os.fsync`` of a temporary of ``name`` fail as on a full disk (ENOSPC)."""
+    import errno
+
+    real = os.fsync
+
+    def fsync(fd):
+        if f".{name}.pid" in os.readlink(f"/proc/self/fd/{fd}"):
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(fd)
+
+    monkeypatch.setattr(os, "fsync", fsync)

@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from conftest import fail_fsync_of
 from nightloc.runtime.errors import FormatError
 from nightloc.runtime.evaluate import cli, evaluate, evaluate_poses, evaluate_recall, match_line, plot_cdfs
 from nightloc.runtime.pose import Pose, quat_to_rot, rot_to_quat
@@ -521,21 +522,12 @@ def test_cli_split_train_on_the_synthetic_world(tmp_path):
 
 @pytest.mark.parametrize("failing", ["cdf_rotation.png", "rep.json"])
 def test_a_write_failure_leaves_no_plots_folder_nor_report(tmp_path, monkeypatch, failing):
-    import errno
-    import os
 
     pytest.importorskip("matplotlib")
     gt = _gt_folder(tmp_path / "gt")
     res = tmp_path / "results.txt"
     write_results(res, _results(_queries()))
-    real = os.fsync
-
-    def fsync(fd):
-        if f".{failing}.pid" in os.readlink(f"/proc/self/fd/{fd}"):
-            raise OSError(errno.ENOSPC, "No space left on device")
-        return real(fd)
-
-    monkeypatch.setattr(os, "fsync", fsync)
+    fail_fsync_of(monkeypatch, failing)
     plots, rep = tmp_path / "out" / "plots", tmp_path / "rep.json"
     r = CliRunner().invoke(cli, [str(res), "--gt", str(gt), "--plots", str(plots), "--json", str(rep)])
     assert r.exit_code == 2, r.output

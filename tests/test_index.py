@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import errno
 import hashlib
 import json
 import os
@@ -12,6 +11,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
+from conftest import fail_fsync_of
 from nightloc.runtime import index as index_mod
 from nightloc.runtime import index_hnsw
 from nightloc.runtime.describe import Describer
@@ -562,22 +562,10 @@ def test_non_finite_descriptors_are_never_indexed_nor_searched(world, tmp_path, 
         ix.search(np.full(ix.dim, np.nan, np.float32))
 
 
-def _fail_fsync_of(monkeypatch, name: str) -> None:
-    """Make os.fsync of a temporary of ``name`` fail as on a full disk."""
-    real = os.fsync
-
-    def fsync(fd):
-        if f".{name}.pid" in os.readlink(f"/proc/self/fd/{fd}"):
-            raise OSError(errno.ENOSPC, "No space left on device")
-        return real(fd)
-
-    monkeypatch.setattr(os, "fsync", fsync)
-
-
 @pytest.mark.parametrize("name", ["shard_00000.npz", "records.jsonl"])
 def test_disk_full_names_the_file_and_leaves_nothing_half_written(world, tmp_path, monkeypatch, name):
     out = tmp_path / "idx"
-    _fail_fsync_of(monkeypatch, name)
+    fail_fsync_of(monkeypatch, name)
     r = CliRunner().invoke(cli, _cli_args(world, out))
     assert r.exit_code == 2
     where = work_dir_of(out) / name if name.startswith("shard") else out / name
