@@ -98,8 +98,13 @@ def test_readme_starts_with_the_two_commands_ci_runs() -> None:
     blocks = re.findall(r"```bash\n(.*?)\n```", text, re.S)
     assert blocks[:2] == [DEMO, TESTS]
     assert text.index(DEMO) < text.index("## ")  # before any section
-    ci = (ROOT / ".ci" / "run").read_text().strip().splitlines()
-    assert ci[-1] == TESTS
+    ci = [line.strip() for line in (ROOT / ".ci" / "run").read_text().strip().splitlines()]
+    assert TESTS in ci  # CI runs exactly the README's test command ...
+    others = [line for line in ci if "pytest" in line and line != TESTS]
+    # ... and then only the training tests again under torch's other CPU kernels
+    assert others == [
+        "ATEN_CPU_CAPABILITY=$cap .venv/bin/python -m pytest -q -p no:cacheprovider tests/test_fit.py"
+    ]
 
 
 def test_links_in_readme_and_docs_resolve() -> None:
