@@ -110,36 +110,41 @@ def check_backend_options(backend: str, options: dict[str, Any]) -> Any:
     bad = [k for k in options if k not in back.OPTIONS]
     if not bad:
         return back
+    takes = ", ".join(back.OPTIONS.values())
+    raise NightlocError(f"{'; '.join(_whose(bad, backend))} (the {backend} index backend takes {takes})")
+
+
+def _whose(options: Sequence[str], backend: str) -> list[str]:
+    """For each option that ``backend`` does not take, which backend's flag it is."""
     owners: dict[str, tuple[str, str]] = {}
     for other in BACKENDS:
         try:
-            mod = backend_module(other) if other != backend else back
+            mod = backend_module(other)
         except NightlocError:  # its optional extra is not installed
             continue
-        owners.update({k: (other, mod.OPTIONS[k]) for k in bad if k in mod.OPTIONS and k not in owners})
-    said = [
+        owners.update({k: (other, mod.OPTIONS[k]) for k in options if k in mod.OPTIONS and k not in owners})
+    return [
         f"{owners[k][1]} is an option of --backend {owners[k][0]}"
         if k in owners
         else f"{k!r} is not an option of the {backend} index backend"
-        for k in bad
+        for k in options
     ]
-    raise NightlocError(
-        f"{'; '.join(said)} (the {backend} index backend takes {', '.join(back.OPTIONS.values())})"
-    )
 
 
-#: the search options of ``nightloc-run`` / :func:`load_index` -> the backend that takes each
-SEARCH_OPTIONS = {"ef": "hnsw", "nprobe": "faiss"}
+#: the search settings ``nightloc-run`` / :func:`load_index` may override (each backend's
+#: ``OPTIONS`` says which is whose)
+SEARCH_OPTIONS = ("ef", "nprobe")
 
 
 def _check_search_options(meta: dict[str, Any], where: Path, options: dict[str, Any]) -> None:
     """NightlocError when a given search option (not None) belongs to another backend."""
     backend = ix_backend(meta)
-    bad = [k for k, v in options.items() if v is not None and SEARCH_OPTIONS.get(k) != backend]
+    takes = backend_module(backend).OPTIONS
+    bad = [k for k, v in options.items() if v is not None and k not in takes]
     if not bad:
         return
-    said = "; ".join(f"--{k} is an option of --backend {SEARCH_OPTIONS.get(k, '?')}" for k in bad)
-    own = ", ".join(f"--{k}" for k, b in SEARCH_OPTIONS.items() if b == backend) or "none"
+    own = ", ".join(takes[k] for k in SEARCH_OPTIONS if k in takes) or "none"
+    said = "; ".join(_whose(bad, backend))
     raise NightlocError(f"{said}: {where} is an index of --backend {backend} (its search option: {own})")
 
 

@@ -62,8 +62,6 @@ class Localizer:
             raise ValueError("k and fuse_topk must be >= 1")
         self.k = k
         self.fuse_topk = fuse_topk
-        #: candidates each query keeps for a sequence model (``cand_ids``; 0 = just ``k``)
-        self.candidates = 0
 
     @property
     def classifier(self) -> ConditionClassifier:
@@ -87,8 +85,8 @@ class Localizer:
     ) -> Localization:
         """Localize one image (an RGB uint8 array, or a path decoded with OpenCV).
 
-        ``candidates``: index candidates kept in ``cand_ids`` for a sequence model (default
-        the localizer's ``candidates``, at least ``k``).
+        ``candidates``: index candidates kept in ``cand_ids`` for a sequence model (at least
+        ``k``; None: ``k``).
 
         An array must be ``(H, W)``, ``(H, W, 1|3|4)`` uint8 or uint16 with ``H, W >= 1`` and at
         most ``NIGHTLOC_MAX_PIXELS`` pixels (ImageError otherwise, also a ValueError).
@@ -115,7 +113,7 @@ class Localizer:
         candidates: int | None = None,
     ) -> Localization:
         k = k or self.k
-        cands = self.candidates if candidates is None else candidates
+        cands = candidates or 0
         fuse = fuse_topk or self.fuse_topk
         t = {"decode": decode_s}
         choice = None

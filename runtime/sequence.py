@@ -26,6 +26,7 @@ decided by :mod:`.sequence_run`.
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import lru_cache
@@ -49,10 +50,8 @@ class SequenceParams:
     max_step: float = 4.0
     #: speed bins per direction, from ``max_step`` down by factors of sqrt(2)
     speeds: int = 9
-    #: position noise per frame (spacings), and its share that grows with the speed (a speed
-    #: between two bins)
+    #: position noise per frame (spacings)
     sigma: float = 0.5
-    speed_noise: float = 0.0
     #: per frame: chance that the speed moves to a neighbouring bin / reverses direction
     speed_change: float = 0.005
     reverse: float = 1e-3
@@ -66,8 +65,6 @@ class SequenceParams:
     #: support kept per frame: tracked states and newborn states
     max_states: int = 256
     newborn: int = 64
-    #: newborn states that start stopped
-    born_stopped: float = 0.0
     #: fallback (:mod:`.sequence_run`): frames over which the sequence answer must be confirmed
     #: by retrieval (within ``agree`` spacings of one of the frame's top-10), and the share of
     #: them needed online and offline; below it the single-image answer stands
@@ -75,17 +72,13 @@ class SequenceParams:
     confirm_online: float = 0.9
     confirm_offline: float = 0.7
     agree: float = 1.5
-    #: candidates that can confirm, the posterior the sequence's answer needs, and how near
-    #: (spacings) a candidate must be for the answer to move to it (the best-scoring one)
+    #: candidates that can confirm, and how near (spacings) a candidate must be for the answer
+    #: to move to it (the best-scoring one)
     confirm_top: int = 10
-    min_posterior: float = 0.0
     snap: float = 0.5
     #: the sequence's answer may score at most this many spreads (of the frame's top-K scores)
     #: below the single-image top-1
     max_deficit: float = 3.0
-    #: the mean evidence (log predictive ratio against a uniform guess) over the window that
-    #: the sequence's answer needs
-    min_evidence: float = -1e9
 
     def __post_init__(self) -> None:
         checks = {
@@ -94,7 +87,6 @@ class SequenceParams:
             "max_step": _finite(self.max_step) and 0 < self.max_step <= 1000,
             "speeds": 1 <= self.speeds <= 32,
             "sigma": _finite(self.sigma) and self.sigma > 0,
-            "speed_noise": _finite(self.speed_noise) and 0 <= self.speed_noise < 1,
             "speed_change": 0 <= self.speed_change < 0.5,
             "reverse": 0 <= self.reverse < 0.5,
             "stop": 0 <= self.stop < 1,
@@ -103,13 +95,11 @@ class SequenceParams:
             "max_turn": 0 < self.max_turn <= 180,
             "max_states": self.max_states >= 1,
             "newborn": self.newborn >= 1,
-            "born_stopped": 0 <= self.born_stopped < 1,
             "window": self.window >= 1,
             "confirm_online": 0 <= self.confirm_online <= 1,
             "confirm_offline": 0 <= self.confirm_offline <= 1,
             "agree": _finite(self.agree) and self.agree > 0,
             "confirm_top": self.confirm_top >= 1,
-            "min_posterior": 0 <= self.min_posterior <= 1,
             "snap": _finite(self.snap) and self.snap >= 0,
             "max_deficit": self.max_deficit > 0,
         }
@@ -226,8 +216,6 @@ class StepResult:
     weight: np.ndarray
     jump: float  # the step's jump probability
     n_all: int  # database size
-    #: log of how much better the motion model predicted this frame than a uniform guess
-    evidence: float = 0.0
 
     def marginal(self, posterior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(database ids, probability) of each position in the support, summed over motion."""
@@ -261,12 +249,8 @@ class Motion:
         self.v = params.velocities
         self.bins = len(self.v)
         self.codes = 2 * self.bins
-        self.base_born = np.concatenate(
-            [
-                np.full(self.bins, (1 - params.born_stopped) / self.bins),
-                np.full(self.bins, params.born_stopped / self.bins),
-            ]
-        )
+        #: newborn motion with no pace to keep: any speed, moving
+        self.base_born = np.concatenate([np.full(self.bins, 1.0 / self.bins), np.zeros(self.bins)])
 
     def matrix(self, frames: int) -> np.ndarray:
         """``(codes, codes)`` transition probabilities over ``frames`` frames."""
@@ -283,7 +267,7 @@ class Motion:
         count = np.append(count, len(born_to))
         start = np.append(start, len(to))
         to, prob = np.concatenate([to, born_to]), np.concatenate([prob, born[born_to]])
-        row, at = _expand(start[rows], count[rows])
+        row, at = expand_ranges(start[rows], count[rows])
         return row, to[at], prob[at]
 
     def column(self, codes: np.ndarray) -> np.ndarray:
@@ -347,7 +331,7 @@ class SequenceFilter:
         self.code = np.zeros(0, np.int64)
         self.belief = np.ones(1)  # all mass elsewhere = the uniform prior
         self.born = self.motion.base_born
-        self._gaps: list[float] = []
+        self._gaps: deque[float] = deque(maxlen=64)  # the latest time gaps (seconds)
 
     def frames_of(self, step: Step) -> float:
         """The step in frames: its positions, or with timestamps its gap over the sequence's
@@ -355,7 +339,7 @@ class SequenceFilter:
         if step.seconds is None or not math.isfinite(step.seconds) or step.seconds <= 0:
             return float(max(1, step.frames))
         self._gaps.append(float(step.seconds))
-        tau = float(np.median(self._gaps[-64:]))
+        tau = float(np.median(self._gaps))
         return float(np.clip(step.seconds / tau, 0.25, 64.0))
 
     def step(self, obs: Observation, step: Step | None = None) -> StepResult:
@@ -411,8 +395,6 @@ def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult
     e_state = e_pos[pos_local]
     post = np.append(prior * e_state, prior_else * e_else)
     total = float(post.sum())
-    uniform = (float(e_pos.sum()) + e_else * max(n_all - len(positions), 0)) / n_all
-    evidence = math.log(max(total, 1e-300)) - math.log(max(uniform, 1e-300))
     post = post / total if total > 0 and math.isfinite(total) else np.append(np.zeros(n), 1.0)
     keep = _prune(p, post[:-1], newborn)
     lost = float(post[:-1].sum() - post[:-1][keep].sum())
@@ -431,11 +413,10 @@ def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult
         weight=(1 - eps) * w[kept],
         jump=eps,
         n_all=n_all,
-        evidence=evidence,
     )
 
 
-def _expand(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def expand_ranges(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """(row, index) for every index in ``start[row] .. start[row] + count[row] - 1``."""
     row = np.repeat(np.arange(len(count)), count)
     return row, start[row] + (np.arange(len(row)) - np.repeat(np.cumsum(count) - count, count))
@@ -463,30 +444,27 @@ def _moves(
     sig = p.sigma * math.sqrt(k)
     upos, src_u = _runs(filt.pos)  # the support is sorted by position
     disp = np.append(motion.v * k, 0.0)  # per column: moving bins, then stopped
-    reach = float(np.abs(disp).max() + 3 * math.hypot(sig, p.speed_noise * np.abs(disp).max()))
+    reach = float(np.abs(disp).max() + 3 * sig)
     nb = filt.chart.neighbours(upos, reach)
     positions = np.unique(np.concatenate([nb.dst, extra]))
     # kernel over (column, pair), normalised per (source, column) over the whole database;
     # column-major nonzeros are sorted by (column, source): pairs come sorted by source
     ncol, nsrc = len(disp), len(upos)
-    sigc = np.sqrt(sig * sig + (p.speed_noise * disp) ** 2)  # per column: speeds between bins
     diff = disp[:, None] - nb.along[None, :]
-    col, pr = np.nonzero(np.abs(diff) <= 3 * sigc[:, None])
+    col, pr = np.nonzero(np.abs(diff) <= 3 * sig)
     kkey = col * nsrc + nb.owner[pr]
-    kern = np.exp((diff[col, pr] ** 2 + nb.lateral2[pr]) * (-0.5 / (sigc[col] * sigc[col])))
+    kern = np.exp((diff[col, pr] ** 2 + nb.lateral2[pr]) * (-0.5 / (sig * sig)))
     count = np.bincount(kkey, minlength=ncol * nsrc)
     # normalised over the states reached, but never by less than a route with a state every
     # spacing would give: a move off the database's end (or into a gap) is mostly lost to
     # "elsewhere" instead of piling up on the last state
-    z = np.maximum(
-        np.bincount(kkey, kern, minlength=ncol * nsrc), 0.9 * math.sqrt(2 * math.pi) * np.repeat(sigc, nsrc)
-    )
+    z = np.maximum(np.bincount(kkey, kern, minlength=ncol * nsrc), 0.9 * math.sqrt(2 * math.pi) * sig)
     kern /= z[kkey]
     start = np.cumsum(count) - count
     # code transitions of each support state (newborn: the born distribution)
     s_idx, c2, prob = motion.transitions(filt.code, int(round(k)), filt.born)
     want = motion.column(c2) * nsrc + src_u[s_idx]
-    rep, at = _expand(start[want], count[want])
+    rep, at = expand_ranges(start[want], count[want])
     pair = pr[at]
     c2 = c2[rep]
     dcode = np.where(nb.flip[pair], motion.mirror(c2), c2)

@@ -23,7 +23,7 @@ import numpy as np
 
 from .frames import natural_key
 from .records import ImageRecord
-from .sequence import Chart, Neighbours, SequenceParams
+from .sequence import Chart, Neighbours, SequenceParams, expand_ranges
 
 
 class OrderChart(Chart):
@@ -43,9 +43,7 @@ class OrderChart(Chart):
         r = reach * self.unit
         lo = np.searchsorted(self._sorted, o - r, side="left")
         hi = np.searchsorted(self._sorted, o + r, side="right")
-        cnt = hi - lo
-        owner = np.repeat(np.arange(len(src)), cnt)
-        at = lo[owner] + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        owner, at = expand_ranges(lo, hi - lo)
         along = (self._sorted[at] - o[owner]) / self.unit
         return Neighbours(owner, self._sort[at], along, np.zeros(len(at)), np.zeros(len(at), bool))
 
@@ -67,33 +65,45 @@ class PoseChart(Chart):
         self.cos_turn = math.cos(math.radians(max_turn))
         self._grids: dict[float, _Grid] = {}
         self._tables: dict[float, _Table] = {}
-        self._heading_count: np.ndarray | None = None
-        self._heading_bin = np.zeros(0, np.int64)
-        self._tangent = np.full((self.n, 3), np.nan)
         self.unit = self._spacing()
-        for lo in range(0, self.n, 8192):  # every state's route direction, in batches
-            self.tangent(np.arange(lo, min(lo + 8192, self.n)))
+        #: every state's route direction, in batches
+        self._tangent = (
+            np.concatenate(
+                [
+                    self._route_direction(np.arange(lo, min(lo + 8192, self.n)))
+                    for lo in range(0, self.n, 8192)
+                ]
+            )
+            if self.n
+            else np.zeros((0, 3))
+        )
+        # states per heading bin (45 degrees of azimuth, looking up or not): :meth:`same_way`
+        az = np.degrees(np.arctan2(self.axes[:, 1], self.axes[:, 0]))
+        self._heading_bin = (np.floor((az + 180) / 45).astype(np.int64) % 8) * 2 + (self.axes[:, 2] > 0.7)
+        self._heading_count = np.bincount(self._heading_bin, minlength=16)
 
     def _spacing(self) -> float:
-        """Median distance to the nearest state looking the same way (over up to 2,000 states)."""
+        """Median distance to the nearest state looking the same way (over up to 2,000 states):
+        searched in grids of growing cells, each built for the search only."""
         if self.n < 2:
             return 1.0
-        pick = np.random.default_rng(0).choice(self.n, min(self.n, 2000), replace=False)
+        todo = np.random.default_rng(0).choice(self.n, min(self.n, 2000), replace=False)
         cell = max(float(np.ptp(self.centres, axis=0).max()) * 4 / self.n, 1e-3)
-        found: dict[int, float] = {}
+        found: list[np.ndarray] = []
         for _ in range(12):
-            todo = [int(i) for i in pick if int(i) not in found]
-            if not todo:
+            if not len(todo):
                 break
-            grid = self._grid(cell)
-            for i in todo:
-                cand = grid.block(i)
-                dist = np.linalg.norm(self.centres[cand] - self.centres[i], axis=1)
-                ok = (self.axes[cand] @ self.axes[i] >= self.cos_turn) & (dist > 1e-2) & (dist <= cell)
-                if ok.any():
-                    found[i] = float(dist[ok].min())
+            owner, cand = _Grid(self.centres, 2.0 ** math.ceil(math.log2(cell))).blocks(todo)
+            dist = np.linalg.norm(self.centres[cand] - self.centres[todo][owner], axis=1)
+            same = np.einsum("ij,ij->i", self.axes[cand], self.axes[todo][owner]) >= self.cos_turn
+            ok = same & (dist > 1e-2) & (dist <= cell)
+            nearest = np.full(len(todo), np.inf)
+            np.minimum.at(nearest, owner[ok], dist[ok])
+            found.append(nearest[np.isfinite(nearest)])
+            todo = todo[~np.isfinite(nearest)]
             cell *= 4
-        return float(np.median(list(found.values()))) if found else 1.0
+        d = np.concatenate(found) if found else np.zeros(0)
+        return float(np.median(d)) if len(d) else 1.0
 
     def _grid(self, radius: float) -> _Grid:
         cell = 2.0 ** math.ceil(math.log2(max(radius, 1e-3)))
@@ -102,37 +112,38 @@ class PoseChart(Chart):
         return self._grids[cell]
 
     def tangent(self, ids: np.ndarray) -> np.ndarray:
-        """Route direction of each state (computed on first use, in batches): the principal
-        axis of the centres within 3 spacings that look the same way; the viewing direction
-        for a state alone. Oriented along the view where the view is not across the route."""
-        todo = np.unique(ids[np.isnan(self._tangent[ids, 0])])
-        if len(todo):
-            r = 3 * self.unit
-            grid = self._grid(r)
-            owner, cand = grid.blocks(todo)
-            diff = self.centres[cand] - self.centres[todo][owner]
-            ok = (np.einsum("ij,ij->i", diff, diff) <= r * r) & (
-                np.einsum("ij,ij->i", self.axes[cand], self.axes[todo][owner]) >= self.cos_turn
-            )
-            owner, diff = owner[ok], diff[ok]
-            count = np.bincount(owner, minlength=len(todo)).astype(np.float64)
-            mean = np.stack([np.bincount(owner, diff[:, a], minlength=len(todo)) for a in range(3)], 1)
-            mean /= np.maximum(count, 1)[:, None]
-            d = diff - mean[owner]
-            cov = np.zeros((len(todo), 3, 3))
-            for a in range(3):
-                for b in range(a, 3):
-                    cov[:, a, b] = cov[:, b, a] = np.bincount(owner, d[:, a] * d[:, b], minlength=len(todo))
-            vals, vecs = np.linalg.eigh(cov)
-            u = vecs[:, :, 2]  # the largest eigenvalue's vector
-            alone = (count < 2) | (vals[:, 2] <= 1e-12)
-            view = self.axes[todo]
-            u[alone] = view[alone]
-            along_view = np.abs(np.einsum("ij,ij->i", u, view)) > 0.1
-            ref = np.where(along_view[:, None], view, np.array([1.0, 1e-3, 1e-6]))
-            sign = np.where(np.einsum("ij,ij->i", u, ref) >= 0, 1.0, -1.0)
-            self._tangent[todo] = u * sign[:, None]
+        """Route direction of each state (see :meth:`_route_direction`)."""
         return self._tangent[ids]
+
+    def _route_direction(self, todo: np.ndarray) -> np.ndarray:
+        """The principal axis of the centres within 3 spacings that look the same way; the
+        viewing direction for a state alone. Oriented along the view where the view is not
+        across the route."""
+        r = 3 * self.unit
+        grid = self._grid(r)
+        owner, cand = grid.blocks(todo)
+        diff = self.centres[cand] - self.centres[todo][owner]
+        ok = (np.einsum("ij,ij->i", diff, diff) <= r * r) & (
+            np.einsum("ij,ij->i", self.axes[cand], self.axes[todo][owner]) >= self.cos_turn
+        )
+        owner, diff = owner[ok], diff[ok]
+        count = np.bincount(owner, minlength=len(todo)).astype(np.float64)
+        mean = np.stack([np.bincount(owner, diff[:, a], minlength=len(todo)) for a in range(3)], 1)
+        mean /= np.maximum(count, 1)[:, None]
+        d = diff - mean[owner]
+        cov = np.zeros((len(todo), 3, 3))
+        for a in range(3):
+            for b in range(a, 3):
+                cov[:, a, b] = cov[:, b, a] = np.bincount(owner, d[:, a] * d[:, b], minlength=len(todo))
+        vals, vecs = np.linalg.eigh(cov)
+        u = vecs[:, :, 2]  # the largest eigenvalue's vector
+        alone = (count < 2) | (vals[:, 2] <= 1e-12)
+        view = self.axes[todo]
+        u[alone] = view[alone]
+        along_view = np.abs(np.einsum("ij,ij->i", u, view)) > 0.1
+        ref = np.where(along_view[:, None], view, np.array([1.0, 1e-3, 1e-6]))
+        sign = np.where(np.einsum("ij,ij->i", u, ref) >= 0, 1.0, -1.0)
+        return u * sign[:, None]
 
     def neighbours(self, src: np.ndarray, reach: float) -> Neighbours:
         if self.n > PRECOMPUTE_MAX:
@@ -164,10 +175,6 @@ class PoseChart(Chart):
         return Neighbours(owner, cand, along / self.unit, lateral2, flip)
 
     def same_way(self, state: int) -> int:
-        if self._heading_count is None:  # states per heading bin (45 deg of azimuth, up or down)
-            az = np.degrees(np.arctan2(self.axes[:, 1], self.axes[:, 0]))
-            self._heading_bin = (np.floor((az + 180) / 45).astype(np.int64) % 8) * 2 + (self.axes[:, 2] > 0.7)
-            self._heading_count = np.bincount(self._heading_bin, minlength=16)
         return int(self._heading_count[self._heading_bin[state]])
 
     def close(self, a: np.ndarray, b: np.ndarray, spacings: float) -> np.ndarray:
@@ -194,9 +201,7 @@ class _Table:
         self.start = np.cumsum(self.count) - self.count
 
     def gather(self, src: np.ndarray) -> Neighbours:
-        cnt = self.count[src]
-        owner = np.repeat(np.arange(len(src)), cnt)
-        at = self.start[src][owner] + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        owner, at = expand_ranges(self.start[src], self.count[src])
         return Neighbours(owner, self.dst[at], self.along[at], self.lateral2[at], self.flip[at])
 
 
@@ -228,17 +233,10 @@ class _Grid:
         self._off = np.cumsum(self._len) - self._len
         self._flat = np.concatenate(blocks) if blocks else np.zeros(0, np.int64)
 
-    def block(self, i: int) -> np.ndarray:
-        """The block of state ``i``."""
-        c = self.cell_of[i]
-        return self._flat[self._off[c] : self._off[c] + self._len[c]]
-
     def blocks(self, states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(owner, candidate) pairs: every state of each of ``states``'s blocks."""
         cells = self.cell_of[states]
-        cnt = self._len[cells]
-        owner = np.repeat(np.arange(len(states)), cnt)
-        at = self._off[cells][owner] + (np.arange(cnt.sum()) - np.repeat(np.cumsum(cnt) - cnt, cnt))
+        owner, at = expand_ranges(self._off[cells], self._len[cells])
         return owner, self._flat[at]
 
 

@@ -117,24 +117,24 @@ class Decider:
     """Which answer to trust, frame by frame: the sequence's most likely position while
     retrieval keeps confirming the sequence's answers (a share ``confirm_online`` of the last
     ``window`` frames online; ``confirm_offline`` of the ``window`` frames on either side
-    offline), else the single-image top-1. Where both agree (within ``agree`` spacings) the
-    sequence's answer stands."""
+    offline) and it scores at most ``max_deficit`` spreads below the top-1, else the
+    single-image top-1. Where both agree (within ``agree`` spacings), a posed database answers
+    with the single image's match (the best pose of that place), a place set with the
+    sequence's place."""
 
     def __init__(self, chart: Chart, params: SequenceParams) -> None:
         self.chart, self.params = chart, params
         self.recent: deque[bool] = deque(maxlen=params.window)
-        self.evidence: deque[float] = deque(maxlen=params.window)
 
     def reset(self) -> None:
         self.recent.clear()
-        self.evidence.clear()
 
     def best(
         self, res: StepResult, obs: Observation, post: np.ndarray | None = None
-    ) -> tuple[int, float, bool]:
-        """(sequence answer, its posterior, whether retrieval confirms it)."""
-        j, m, _ = res.best(post)
-        return j, m, confirmed(self.chart, j, obs.ids[: self.confirming(j)], self.params.agree)
+    ) -> tuple[int, float, float, bool]:
+        """(sequence answer, its posterior, its score, whether retrieval confirms it)."""
+        j, m, score = res.best(post)
+        return j, m, score, confirmed(self.chart, j, obs.ids[: self.confirming(j)], self.params.agree)
 
     def confirming(self, j: int) -> int:
         """Retrieved candidates that may confirm an answer at ``j``: ``confirm_top``, fewer in a
@@ -144,27 +144,24 @@ class Decider:
 
     def online(self, res: StepResult, obs: Observation) -> Decision:
         """The answer of the newest frame, from the frames so far."""
-        j, m, ok = self.best(res, obs)
+        j, m, score, ok = self.best(res, obs)
         self.recent.append(ok)
-        self.evidence.append(res.evidence)
-        ev = float(np.mean(self.evidence))
-        return self._choose(res, obs, j, m, float(np.mean(self.recent)), self.params.confirm_online, None, ev)
+        return self._choose(res, obs, j, m, score, float(np.mean(self.recent)), self.params.confirm_online)
 
     def offline(self, results: Sequence[StepResult], observations: Sequence[Observation]) -> list[Decision]:
         """Every frame's answer given the whole sequence (forward-backward posteriors)."""
         posts = smooth(list(results))
         best = [self.best(r, o, q) for r, o, q in zip(results, observations, posts, strict=True)]
-        ok = np.array([b[2] for b in best], float)
-        ev = np.array([r.evidence for r in results])
+        ok = np.array([b[3] for b in best], float)
         w = self.params.window
-        out = []
-        for t, (r, o, q, (j, m, _)) in enumerate(zip(results, observations, posts, best, strict=True)):
-            lo, hi = max(0, t - w + 1), t + w
-            support = float(ok[lo:hi].mean())
-            out.append(
-                self._choose(r, o, j, m, support, self.params.confirm_offline, q, float(ev[lo:hi].mean()))
+        return [
+            self._choose(
+                r, o, j, m, score, float(ok[max(0, t - w + 1) : t + w].mean()), self.params.confirm_offline, q
             )
-        return out
+            for t, (r, o, q, (j, m, score, _)) in enumerate(
+                zip(results, observations, posts, best, strict=True)
+            )
+        ]
 
     def _choose(
         self,
@@ -172,32 +169,25 @@ class Decider:
         obs: Observation,
         j: int,
         m: float,
+        score: float,
         support: float,
         need: float,
-        post: np.ndarray | None,
-        evidence: float = 0.0,
+        post: np.ndarray | None = None,
     ) -> Decision:
         single = int(obs.ids[0])
         p = self.params
         speed = res.speed(j, p.velocities, post)
         agrees = confirmed(self.chart, j, obs.ids[:1], p.agree)
-        strong = evidence >= p.min_evidence and m >= p.min_posterior
         if agrees and self.chart.metric:  # a posed database: the best-matching image of that place
             return Decision(single, m, support, None, speed)
-        if agrees or (support >= need and strong and self._deficit(res, obs, j) <= p.max_deficit):
+        deficit = (float(obs.scores[0]) - score) / obs.spread  # in spreads below the top-1
+        if agrees or (support >= need and deficit <= p.max_deficit):
             # at the sequence's place, the best-scoring retrieved image (within ``snap``)
             near = obs.ids[self.chart.close(np.full(len(obs.ids), j), obs.ids, p.snap)] if p.snap else []
             return Decision(int(near[0]) if len(near) else j, m, support, None, speed)
         ids, mass = res.marginal(post)
         at = np.flatnonzero(ids == single)
         return Decision(single, float(mass[at[0]]) if len(at) else 0.0, support, "single", None)
-
-    @staticmethod
-    def _deficit(res: StepResult, obs: Observation, j: int) -> float:
-        """How far (in spreads) the score of state ``j`` is below the frame's top-1."""
-        at = np.flatnonzero(res.pos == j)
-        score = float(res.scores[at[0]]) if len(at) else obs.floor
-        return (float(obs.scores[0]) - score) / obs.spread
 
 
 def decide(
