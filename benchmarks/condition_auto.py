@@ -2,7 +2,7 @@
 
     .venv/bin/python benchmarks/condition_auto.py --json benchmarks/results/condition_auto.json
 
-1. **Real day/night** — the built-in classifier (``runtime/daynight.onnx``) on the real images
+1. **Real day/night** — the built-in classifier (``runtime/describe/daynight.onnx``) on the real images
    that no part of its training saw (Gardens Point places 170..199, the RobotCar frames, the
    odd-indexed SPED pairs), per source, with the confusion matrix; and a model's own
    classifier trained on Gardens Point places 100..169 alone, on places 170..199 and on the
@@ -41,9 +41,9 @@ import click  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import DATA, log, machine_info, machine_line, result_doc, summarize, write_result  # noqa: E402
-from nightloc.runtime.condition import BinChoice, BuiltinDayNight, load_classifier  # noqa: E402
-from nightloc.runtime.conditions import BinTable  # noqa: E402
-from nightloc.runtime.images import read_image  # noqa: E402
+from nightloc.runtime.core.conditions import BinTable  # noqa: E402
+from nightloc.runtime.describe.classifier import BinChoice, BuiltinDayNight, load_classifier  # noqa: E402
+from nightloc.runtime.imaging.images import read_image  # noqa: E402
 
 
 def tally(rows: list[tuple[str, str, str]], classes: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -136,8 +136,8 @@ def localization(demo_dir: Path) -> dict[str, Any]:
 def cost(tmp: Path, reps: int, demo_dir: Path) -> dict[str, Any]:
     """Describe vs classify one 1024x1024 RobotCar night query, interleaved."""
     from benchmarks.models import export_dir, offtheshelf_checkpoint
-    from nightloc.runtime.describe import Describer
-    from nightloc.runtime.manifest import load_manifest
+    from nightloc.runtime.describe.describer import Describer
+    from nightloc.runtime.describe.manifest import load_manifest
 
     img = read_image(DATA / "robotcar-night-demo" / "query" / "query1.jpg")
     model = export_dir(offtheshelf_checkpoint(tmp / "m.pt", "efficientnet_lite0"), tmp / "onnx")

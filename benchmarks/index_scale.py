@@ -500,7 +500,7 @@ class FaissConfig:
 
 def faiss_configs(n: int, dim: int) -> list[FaissConfig]:
     """The indexes measured at size ``n``: the automatic choice around its steps, PQ with refinement."""
-    from nightloc.runtime import index_faiss as F
+    from nightloc.runtime.index import faiss_ivf as F
 
     nlist = F.default_nlist(n)
     m = F.pq_m(dim)
@@ -579,7 +579,7 @@ def run_faiss_row(
     measure memory, recall@1/@10 against exact search and single-query latency (1 thread)."""
     import faiss
 
-    from nightloc.runtime import index_faiss as F
+    from nightloc.runtime.index import faiss_ivf as F
 
     n = data.n
     load_start = list(os.getloadavg())
@@ -760,7 +760,7 @@ def _faiss_memory(index: Any, dim: int) -> dict[str, int]:
     """Bytes the index holds: codes, ids and the coarse quantizer (what search needs in RAM)."""
     import faiss
 
-    from nightloc.runtime import index_faiss as F
+    from nightloc.runtime.index import faiss_ivf as F
 
     ivf = faiss.try_extract_index_ivf(index)
     n = int(index.ntotal)

@@ -1,4 +1,4 @@
-"""Throughput of ``nightloc-index`` (``nightloc.runtime.index.build_index``) in images per second.
+"""Throughput of ``nightloc-index`` (``nightloc.runtime.index.build.build_index``) in images per second.
 
 The database is the RobotCar night demo's 1024x1024 images, repeated under distinct names to
 ``--images`` records (decode + describe + HNSW insert + atomic write, as the CLI does).
@@ -47,9 +47,9 @@ from benchmarks.common import log, machine_info, machine_line, result_doc, write
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None)
 def main(quick, archs, model_dirs, n_images, max_side, int8, cores, json_out) -> None:
     """Images per second of build_index, per backbone and precision."""
-    from nightloc.runtime.index import build_index
-    from nightloc.runtime.manifest import load_manifest
-    from nightloc.runtime.records import ImageRecord
+    from nightloc.runtime.core.records import ImageRecord
+    from nightloc.runtime.describe.manifest import load_manifest
+    from nightloc.runtime.index.build import build_index
 
     started = time.time()
     machine = machine_info()

@@ -17,12 +17,12 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import DATA, cores, torch_threads
-from nightloc.runtime.conditions import DAY_CONDITIONS, PAPER_BINS, BinTable
-from nightloc.runtime.images import read_image
-from nightloc.runtime.io_utils import sha256_file, write_json_atomic
-from nightloc.runtime.manifest import MANIFEST_NAME, load_manifest
-from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
-from nightloc.runtime.whitening import apply_whitening
+from nightloc.runtime.core.conditions import DAY_CONDITIONS, PAPER_BINS, BinTable
+from nightloc.runtime.core.io_utils import sha256_file, write_json_atomic
+from nightloc.runtime.describe.manifest import MANIFEST_NAME, load_manifest
+from nightloc.runtime.describe.whitening import apply_whitening
+from nightloc.runtime.imaging.images import read_image
+from nightloc.runtime.imaging.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
 
 DEMO = DATA / "robotcar-night-demo"
 MULTI_SCALES = [1.0, 0.7071, 0.5]
@@ -192,8 +192,8 @@ DB_CONDITION = "overcast-reference"
 
 def build_demo_index(model_dir: Path, db: list[Path], out: Path, precision: str = "fp32") -> Path:
     """An index of the demo's database images (``db/<name>``, condition overcast-reference)."""
-    from nightloc.runtime.index import build_index
-    from nightloc.runtime.records import ImageRecord
+    from nightloc.runtime.core.records import ImageRecord
+    from nightloc.runtime.index.build import build_index
 
     recs = [ImageRecord(name=f"db/{p.name}", path=p, condition=DB_CONDITION) for p in db]
     build_index(model_dir, recs, out, precision=precision, threads=cores(), overwrite=True)

@@ -17,7 +17,7 @@ Descriptors come from the exported model (``--model``, or the off-the-shelf Imag
 EfficientNet-Lite0 exported at ``--side``); each database is searched exactly in memory (what
 the HNSW index approximates) so that one set of descriptors serves every route, and the
 sequence model and its fallback are the product's own
-(:class:`~nightloc.runtime.sequence_run.SequenceRunner`).
+(:class:`~nightloc.runtime.sequence.runner.SequenceRunner`).
 
     .venv/bin/python benchmarks/sequence.py --json benchmarks/results/sequence.json
 """
@@ -53,15 +53,15 @@ from benchmarks.common import (  # noqa: E402
     summarize,
     write_result,
 )
-from nightloc.runtime.describe import Describer  # noqa: E402
-from nightloc.runtime.images import read_image  # noqa: E402
-from nightloc.runtime.pose import localized, pose_errors  # noqa: E402
-from nightloc.runtime.records import ImageRecord  # noqa: E402
-from nightloc.runtime.rig import Rig  # noqa: E402
-from nightloc.runtime.run import Localization  # noqa: E402
-from nightloc.runtime.sequence import Observation, SequenceFilter, SequenceParams, Step  # noqa: E402
-from nightloc.runtime.sequence_graph import OrderChart, PoseChart  # noqa: E402
-from nightloc.runtime.sequence_run import SequenceOptions, SequenceRunner, decide  # noqa: E402
+from nightloc.runtime.core.pose import localized, pose_errors  # noqa: E402
+from nightloc.runtime.core.records import ImageRecord  # noqa: E402
+from nightloc.runtime.describe.describer import Describer  # noqa: E402
+from nightloc.runtime.imaging.images import read_image  # noqa: E402
+from nightloc.runtime.localize.run import Localization  # noqa: E402
+from nightloc.runtime.sequence.graph import OrderChart, PoseChart  # noqa: E402
+from nightloc.runtime.sequence.hmm import Observation, SequenceFilter, SequenceParams, Step  # noqa: E402
+from nightloc.runtime.sequence.rig import Rig  # noqa: E402
+from nightloc.runtime.sequence.runner import SequenceOptions, SequenceRunner, decide  # noqa: E402
 
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 K = 10

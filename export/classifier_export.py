@@ -11,10 +11,10 @@ import onnx
 import onnxruntime as ort
 import torch
 
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import NightlocError
-from nightloc.runtime.image_stats import N_STATS
-from nightloc.runtime.io_utils import sha256_file
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import NightlocError
+from nightloc.runtime.core.io_utils import sha256_file
+from nightloc.runtime.imaging.image_stats import N_STATS
 from nightloc.train.classifier import FILE, unpack
 
 from .same_padding import fold_same_padding

@@ -6,9 +6,9 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.cli_common import friendly_errors, scales_option
-from nightloc.runtime.manifest import MAX_SIDE_RANGE
-from nightloc.runtime.outputs import Output, check_outputs
+from nightloc.runtime.cli.common import friendly_errors, scales_option
+from nightloc.runtime.core.outputs import Output, check_outputs
+from nightloc.runtime.describe.manifest import MAX_SIDE_RANGE
 
 
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})

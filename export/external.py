@@ -19,7 +19,7 @@ from pathlib import Path
 import onnx
 from onnx import TensorProto
 
-from nightloc.runtime.manifest import SHARED_DATA, SHARED_INT8_DATA
+from nightloc.runtime.describe.manifest import SHARED_DATA, SHARED_INT8_DATA
 
 __all__ = ["SHARED_DATA", "SHARED_INT8_DATA", "data_name", "share_weights"]
 

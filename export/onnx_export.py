@@ -24,9 +24,15 @@ import onnxruntime as ort
 import torch
 from torch import nn
 
-from nightloc.runtime.errors import NightlocError
-from nightloc.runtime.io_utils import atomic_dir, sha256_file, write_json_atomic
-from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest, max_side_problem, scales_problem
+from nightloc.runtime.core.errors import NightlocError
+from nightloc.runtime.core.io_utils import atomic_dir, sha256_file, write_json_atomic
+from nightloc.runtime.describe.manifest import (
+    MANIFEST_NAME,
+    BranchFile,
+    Manifest,
+    max_side_problem,
+    scales_problem,
+)
 from nightloc.train.checkpoint import checkpoint_parts, nightloc_version, read_checkpoint
 from nightloc.train.functional import l2n
 from nightloc.train.model import ConditionExpertNet

@@ -16,8 +16,8 @@ import onnx
 import onnxruntime as ort
 from onnx import NodeProto, TensorProto, helper
 
-from nightloc.runtime.io_utils import atomic_open
-from nightloc.runtime.session import session_options
+from nightloc.runtime.core.io_utils import atomic_open
+from nightloc.runtime.describe.session import session_options
 
 #: the input of every exported descriptor graph: float32 (N, 3, H, W) RGB in [0, 1]
 INPUT_NAME = "image"
@@ -27,7 +27,7 @@ OUTPUT_NAMES = ("descriptor", "pooled")
 
 def session(path: str | os.PathLike, threads: int = 2) -> ort.InferenceSession:
     """A CPU onnxruntime session with ``threads`` intra-op threads, set up as the runtime's
-    (:func:`nightloc.runtime.session.session_options`), so export checks run what deploys."""
+    (:func:`nightloc.runtime.describe.session.session_options`), so export checks run what deploys."""
     return ort.InferenceSession(str(path), session_options(threads), providers=["CPUExecutionProvider"])
 
 

@@ -27,12 +27,12 @@ from onnxruntime.quantization import (
     quantize_static,
 )
 
-from nightloc.runtime.conditions import BinTable, UnknownConditionError
-from nightloc.runtime.errors import ImageError, NightlocError
-from nightloc.runtime.images import IMAGE_SUFFIXES, list_images, read_image
-from nightloc.runtime.preprocess import resize_max_side, scale_sides, to_input
+from nightloc.runtime.core.conditions import BinTable, UnknownConditionError
+from nightloc.runtime.core.errors import ImageError, NightlocError
+from nightloc.runtime.describe.session import cpu_flags
+from nightloc.runtime.imaging.images import IMAGE_SUFFIXES, list_images, read_image
+from nightloc.runtime.imaging.preprocess import resize_max_side, scale_sides, to_input
 from nightloc.runtime.readers import detect_kind, open_dataset
-from nightloc.runtime.session import cpu_flags
 
 from .bias_correction import METHODS as BIAS_METHODS
 from .bias_correction import correct_bias_model

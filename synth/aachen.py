@@ -19,9 +19,9 @@ from __future__ import annotations
 import shutil
 from pathlib import Path
 
-from nightloc.runtime.conditions import NIGHT_CONDITIONS, REFERENCE_CONDITION
-from nightloc.runtime.io_utils import write_text_atomic
-from nightloc.runtime.pose import Pose
+from nightloc.runtime.core.conditions import NIGHT_CONDITIONS, REFERENCE_CONDITION
+from nightloc.runtime.core.io_utils import write_text_atomic
+from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.readers import aachen
 from nightloc.runtime.readers.robotcar import NVM_PATH, load_robotcar
 

@@ -18,9 +18,9 @@ import datetime as dt
 import shutil
 from pathlib import Path
 
-from nightloc.runtime.conditions import REFERENCE_CONDITION
-from nightloc.runtime.io_utils import write_text_atomic
-from nightloc.runtime.pose import Pose
+from nightloc.runtime.core.conditions import REFERENCE_CONDITION
+from nightloc.runtime.core.io_utils import write_text_atomic
+from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.readers import cmu
 from nightloc.runtime.readers.robotcar import load_robotcar
 

@@ -14,11 +14,11 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.cli_common import friendly_errors
-from nightloc.runtime.conditions import REFERENCE_CONDITION
-from nightloc.runtime.io_utils import atomic_dir, write_json_atomic
-from nightloc.runtime.outputs import Output, check_outputs
-from nightloc.runtime.progress import progress_bar
+from nightloc.runtime.cli.common import friendly_errors
+from nightloc.runtime.core.conditions import REFERENCE_CONDITION
+from nightloc.runtime.core.io_utils import atomic_dir, write_json_atomic
+from nightloc.runtime.core.outputs import Output, check_outputs
+from nightloc.runtime.core.progress import progress_bar
 
 from .aachen import write_aachen
 from .cmu import write_cmu

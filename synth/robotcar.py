@@ -26,9 +26,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from nightloc.runtime.conditions import REFERENCE_CONDITION
-from nightloc.runtime.io_utils import write_json_atomic, write_text_atomic
-from nightloc.runtime.pose import Pose
+from nightloc.runtime.core.conditions import REFERENCE_CONDITION
+from nightloc.runtime.core.io_utils import write_json_atomic, write_text_atomic
+from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.readers.nvm import write_nvm
 
 from .world import (

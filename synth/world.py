@@ -32,7 +32,7 @@ from dataclasses import dataclass, field
 import cv2
 import numpy as np
 
-from nightloc.runtime.conditions import DAY_CONDITIONS, NIGHT_CONDITIONS, REFERENCE_CONDITION
+from nightloc.runtime.core.conditions import DAY_CONDITIONS, NIGHT_CONDITIONS, REFERENCE_CONDITION
 
 CAMERAS = ("left", "rear", "right")
 #: real RobotCar Seasons intrinsics at 1024 x 1024: (fx, fy, cx, cy)

@@ -29,8 +29,8 @@ def data_dir(name: str) -> Path:
 
 def gp_night(places: range, side: int) -> list:
     """Gardens Point ``night_right`` images of ``places`` as graph inputs at ``side`` px."""
-    from nightloc.runtime.images import read_image
-    from nightloc.runtime.preprocess import resize_max_side, to_input
+    from nightloc.runtime.imaging.images import read_image
+    from nightloc.runtime.imaging.preprocess import resize_max_side, to_input
 
     gp = data_dir("gardens-point-100-199")
     return [
@@ -44,7 +44,7 @@ def offtheshelf_graph(tmp_path_factory) -> Path:
     from click.testing import CliRunner
 
     from nightloc.export.cli import main as export_cli
-    from nightloc.runtime.manifest import load_manifest
+    from nightloc.runtime.describe.manifest import load_manifest
     from nightloc.train.cli import main as train_cli
 
     tmp = tmp_path_factory.mktemp("offtheshelf")
@@ -64,7 +64,7 @@ def graph_cosines(a_path: Path, b_path: Path, inputs: list):
     """Per input, the cosine between the ``descriptor`` outputs of two graphs."""
     import numpy as np
 
-    from nightloc.runtime.session import open_session
+    from nightloc.runtime.describe.session import open_session
 
     a, b = open_session(a_path, 2), open_session(b_path, 2)
     out = []

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 
 from conftest import data_dir
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.images import read_image
-from nightloc.runtime.preprocess import resize_max_side
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.imaging.images import read_image
+from nightloc.runtime.imaging.preprocess import resize_max_side
 from nightloc.runtime.readers import open_dataset
 from nightloc.train.augment import (
     SYNTHETIC_NIGHT,

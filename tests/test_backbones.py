@@ -11,11 +11,11 @@ import pytest
 import torch
 
 from conftest import data_dir
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import FormatError
-from nightloc.runtime.images import read_image
-from nightloc.runtime.preprocess import resize_max_side, to_input
-from nightloc.runtime.records import ImageRecord
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import FormatError
+from nightloc.runtime.core.records import ImageRecord
+from nightloc.runtime.imaging.images import read_image
+from nightloc.runtime.imaging.preprocess import resize_max_side, to_input
 from nightloc.train.backbones import create_backbone, efficientnet, normalization, resnet
 from nightloc.train.extract import extract_descriptors
 from nightloc.train.model import build_model

@@ -11,8 +11,8 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import NightlocError
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import NightlocError
 from nightloc.train.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from nightloc.train.cli import main as train_cli
 from nightloc.train.model import build_model

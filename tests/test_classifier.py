@@ -11,15 +11,15 @@ import torch
 from click.testing import CliRunner
 
 from nightloc.export.onnx_export import export_model
-from nightloc.runtime.condition import ModelClassifier, load_classifier
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import FormatError, MismatchError, NightlocError
-from nightloc.runtime.images import read_image
-from nightloc.runtime.index import build_index
-from nightloc.runtime.manifest import load_manifest
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import FormatError, MismatchError, NightlocError
+from nightloc.runtime.core.records import ImageRecord
+from nightloc.runtime.describe.classifier import ModelClassifier, load_classifier
+from nightloc.runtime.describe.manifest import load_manifest
+from nightloc.runtime.imaging.images import read_image
+from nightloc.runtime.index.build import build_index
+from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.readers import open_dataset
-from nightloc.runtime.records import ImageRecord
-from nightloc.runtime.run import cli as run_cli
 from nightloc.synth import SynthConfig, synthesize
 from nightloc.train.checkpoint import read_checkpoint, replace_classifier, save_checkpoint
 from nightloc.train.classifier import fit_head, labelled_records, train_classifier

@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from nightloc.runtime.errors import FormatError
+from nightloc.runtime.core.errors import FormatError
 from nightloc.runtime.readers import detect_kind, find_layout, open_dataset
 from nightloc.runtime.readers.cmu import CONDITIONS_FILE, camera_and_time, read_ground_truth
 from nightloc.synth import synthesize
@@ -65,9 +65,9 @@ def test_without_a_date_table_queries_are_one_condition(cmu_world, tmp_path):
 
 
 def test_run_and_eval_name_queries_by_file_name(cmu_world, tmp_path):
-    from nightloc.runtime.evaluate import evaluate
-    from nightloc.runtime.index import cli as index_cli
-    from nightloc.runtime.run import cli as run_cli
+    from nightloc.runtime.evaluation.evaluate import evaluate
+    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.localize.run import cli as run_cli
     from tiny_model import make_tiny_model
 
     cw = cmu_world["cmu"]

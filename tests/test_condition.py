@@ -9,7 +9,9 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
-from nightloc.runtime.condition import (
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import FormatError, NightlocError
+from nightloc.runtime.describe.classifier import (
     BUILTIN_FILE,
     BinChoice,
     BuiltinDayNight,
@@ -17,9 +19,7 @@ from nightloc.runtime.condition import (
     day_night_bins,
     no_classifier_message,
 )
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import FormatError, NightlocError
-from nightloc.runtime.images import list_images, read_image
+from nightloc.runtime.imaging.images import list_images, read_image
 
 
 def test_bin_choice_falls_back_to_two_bins_below_the_threshold():

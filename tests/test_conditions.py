@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pytest
 
-from nightloc.runtime.conditions import (
+from nightloc.runtime.core.conditions import (
     DAY_CONDITIONS,
     NIGHT_CONDITIONS,
     REFERENCE_CONDITION,
@@ -13,7 +13,7 @@ from nightloc.runtime.conditions import (
     is_night,
     load_bins,
 )
-from nightloc.runtime.errors import FormatError, UnknownConditionError
+from nightloc.runtime.core.errors import FormatError, UnknownConditionError
 
 
 def test_robotcar_names_partition_into_reference_day_night():

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from nightloc.runtime.errors import FormatError
+from nightloc.runtime.core.errors import FormatError
 from nightloc.train.config import TrainConfig, load_config
 
 

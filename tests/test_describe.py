@@ -7,9 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from nightloc.runtime.describe import Describer
-from nightloc.runtime.errors import MismatchError, UnknownConditionError
-from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, to_input
+from nightloc.runtime.core.errors import MismatchError, UnknownConditionError
+from nightloc.runtime.describe.describer import Describer
+from nightloc.runtime.imaging.preprocess import l2n, power_mean, resize_max_side, to_input
 from tiny_model import make_images, make_tiny_model
 
 

@@ -165,7 +165,7 @@ def test_a_tiny_fit_peaks_under_1_5_gib_per_process(tmp_path):
 
 def test_gloo_interface_when_the_host_name_is_loopback(monkeypatch):
     """The known trap: a host name resolving to 127.x makes gloo bind to loopback."""
-    from nightloc.runtime.errors import NightlocError
+    from nightloc.runtime.core.errors import NightlocError
     from nightloc.train import distributed
 
     addr = {"vm": "127.0.1.1", "node2": "10.0.0.2", "localhost": "127.0.0.1"}

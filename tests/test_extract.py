@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 import torch
 
-from nightloc.runtime.images import read_image
-from nightloc.runtime.preprocess import resize_max_side
-from nightloc.runtime.records import ImageRecord
+from nightloc.runtime.core.records import ImageRecord
+from nightloc.runtime.imaging.images import read_image
+from nightloc.runtime.imaging.preprocess import resize_max_side
 from nightloc.train.extract import EVAL_BATCH_PIXELS, ImageLoader, extract_descriptors, largest_side
 from tiny_model import make_images, write_rgb
 

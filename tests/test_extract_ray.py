@@ -18,12 +18,12 @@ from click.testing import CliRunner
 
 ray = pytest.importorskip("ray", reason="engine ray needs the [ray] extra (pip install 'nightloc[ray]')")
 
-from nightloc.runtime import extract_ray  # noqa: E402
-from nightloc.runtime import index as index_mod  # noqa: E402
-from nightloc.runtime.describe import Describer  # noqa: E402
-from nightloc.runtime.errors import FormatError, ImageError, NightlocError  # noqa: E402
-from nightloc.runtime.extract_ray import ShardWorker, plan_actors, plan_object_store  # noqa: E402
-from nightloc.runtime.index import build_index, cli, work_dir_of  # noqa: E402
+from nightloc.runtime.core.errors import FormatError, ImageError, NightlocError  # noqa: E402
+from nightloc.runtime.describe.describer import Describer  # noqa: E402
+from nightloc.runtime.index import build as index_mod  # noqa: E402
+from nightloc.runtime.index import ray_extract as extract_ray  # noqa: E402
+from nightloc.runtime.index.build import build_index, cli, work_dir_of  # noqa: E402
+from nightloc.runtime.index.ray_extract import ShardWorker, plan_actors, plan_object_store  # noqa: E402
 from tiny_model import make_db_folder, make_images, make_tiny_model  # noqa: E402
 
 N = 24

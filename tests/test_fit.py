@@ -11,7 +11,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from nightloc.runtime.errors import FormatError, NightlocError, UnknownConditionError
+from nightloc.runtime.core.errors import FormatError, NightlocError, UnknownConditionError
 from nightloc.runtime.readers import open_dataset
 from nightloc.synth import SynthConfig, synthesize
 from nightloc.train import fit as fit_module

@@ -6,8 +6,8 @@ import cv2
 import numpy as np
 import pytest
 
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import FormatError
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import FormatError
 from nightloc.runtime.readers import open_dataset
 from nightloc.runtime.readers.folder import load_folder
 

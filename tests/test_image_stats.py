@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 
 from conftest import data_dir
-from nightloc.runtime.image_stats import N_STATS, image_stats
-from nightloc.runtime.images import list_images, read_image
+from nightloc.runtime.imaging.image_stats import N_STATS, image_stats
+from nightloc.runtime.imaging.images import list_images, read_image
 
 
 @pytest.mark.parametrize(

@@ -10,9 +10,9 @@ import numpy as np
 import pytest
 
 from conftest import data_dir
-from nightloc.runtime import images as images_mod
-from nightloc.runtime.errors import ImageArrayError, ImageError
-from nightloc.runtime.images import check_array, header_size, list_images, read_image, to_rgb8
+from nightloc.runtime.core.errors import ImageArrayError, ImageError
+from nightloc.runtime.imaging import images as images_mod
+from nightloc.runtime.imaging.images import check_array, header_size, list_images, read_image, to_rgb8
 
 
 def _write(path, arr):
@@ -224,7 +224,7 @@ def test_check_array(arr, problem):
 
 # -- issue 33 ------------------------------------------------------------------------------
 def test_max_pixels_from_the_environment_is_read_when_used(tmp_path, monkeypatch):
-    from nightloc.runtime.errors import NightlocError
+    from nightloc.runtime.core.errors import NightlocError
 
     p = _write(tmp_path / "a.png", np.zeros((20, 30, 3), np.uint8))
     monkeypatch.setenv("NIGHTLOC_MAX_PIXELS", "500")
@@ -250,7 +250,7 @@ def test_bad_max_pixels_is_no_import_traceback_and_help_works(tmp_path):
 
     env = {**os.environ, "NIGHTLOC_MAX_PIXELS": "abc"}
     r = subprocess.run(
-        [sys.executable, "-c", "from nightloc.runtime.index import cli; cli()", "-h"],
+        [sys.executable, "-c", "from nightloc.runtime.index.build import cli; cli()", "-h"],
         capture_output=True,
         text=True,
         env=env,

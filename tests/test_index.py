@@ -12,17 +12,17 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import fail_fsync_of
-from nightloc.runtime import index as index_mod
-from nightloc.runtime import index_hnsw
-from nightloc.runtime.describe import Describer
-from nightloc.runtime.errors import (
+from nightloc.runtime.core.errors import (
     FormatError,
     ImageError,
     MismatchError,
     NightlocError,
     UnknownConditionError,
 )
-from nightloc.runtime.index import build_index, cli, load_index, work_dir_of
+from nightloc.runtime.describe.describer import Describer
+from nightloc.runtime.index import build as index_mod
+from nightloc.runtime.index import hnsw as index_hnsw
+from nightloc.runtime.index.build import build_index, cli, load_index, work_dir_of
 from tiny_model import make_db_folder, make_images, make_pose, make_tiny_model, noisy, write_rgb
 
 N = 24
@@ -439,7 +439,7 @@ def _interrupt_after(monkeypatch, n: int) -> None:
 
 
 def test_resumed_shard_whose_image_changed_is_described_again(world, tmp_path, monkeypatch):
-    from nightloc.runtime.images import read_image
+    from nightloc.runtime.imaging.images import read_image
 
     db = tmp_path / "d"
     shutil.copytree(world["db"], db)
@@ -475,7 +475,7 @@ def test_resumed_shard_whose_image_was_replaced_with_same_size_and_mtime_is_redo
 ):
     import cv2
 
-    from nightloc.runtime.images import read_image
+    from nightloc.runtime.imaging.images import read_image
 
     db = tmp_path / "d"
     shutil.copytree(world["db"], db)
@@ -500,7 +500,7 @@ def test_resumed_shard_whose_image_was_replaced_with_same_size_and_mtime_is_redo
 
 
 def test_second_writer_of_one_index_stops_at_once(world, tmp_path, monkeypatch):
-    from nightloc.runtime.io_utils import exclusive_lock
+    from nightloc.runtime.core.io_utils import exclusive_lock
 
     out = tmp_path / "idx"
     with exclusive_lock(index_mod.lock_file_of(out), str(out)):  # another build is running
@@ -592,7 +592,7 @@ def test_disk_full_names_the_file_and_leaves_nothing_half_written(world, tmp_pat
 def test_another_backends_option_is_a_one_line_error_before_any_work(
     world, tmp_path, monkeypatch, flags, named
 ):
-    import nightloc.runtime.index as index_mod
+    import nightloc.runtime.index.build as index_mod
 
     def no_work(*a, **k):
         raise AssertionError("the database was opened before the options were checked")

@@ -13,12 +13,12 @@ from click.testing import CliRunner
 
 pytest.importorskip("faiss")
 
-from nightloc.runtime import index as index_mod  # noqa: E402
-from nightloc.runtime import index_faiss as F  # noqa: E402
-from nightloc.runtime.describe import Describer  # noqa: E402
-from nightloc.runtime.errors import FormatError, NightlocError  # noqa: E402
-from nightloc.runtime.index import build_index, cli, load_index, work_dir_of  # noqa: E402
-from nightloc.runtime.run import cli as run_cli  # noqa: E402
+from nightloc.runtime.core.errors import FormatError, NightlocError  # noqa: E402
+from nightloc.runtime.describe.describer import Describer  # noqa: E402
+from nightloc.runtime.index import build as index_mod  # noqa: E402
+from nightloc.runtime.index import faiss_ivf as F  # noqa: E402
+from nightloc.runtime.index.build import build_index, cli, load_index, work_dir_of  # noqa: E402
+from nightloc.runtime.localize.run import cli as run_cli  # noqa: E402
 from tiny_model import make_db_folder, make_images, make_tiny_model, noisy, write_rgb  # noqa: E402
 
 N = 96  # enough for IVF2 (39 training vectors per list)
@@ -169,7 +169,7 @@ def test_cli_index_then_run_unchanged(world, tmp_path):
 def test_run_refuses_the_other_backends_search_option_before_any_work(
     world, tmp_path, monkeypatch, index, flag, named
 ):
-    from nightloc.runtime import run as run_mod
+    from nightloc.runtime.localize import run as run_mod
 
     def no_work(*a, **k):
         raise AssertionError("the model or index was loaded before the options were checked")
@@ -375,7 +375,7 @@ def test_automatic_factory_and_nprobe_by_size():
 
 def test_missing_faiss_is_one_line_before_any_work(world, tmp_path, monkeypatch):
     monkeypatch.setitem(sys.modules, "faiss", None)  # import faiss -> ImportError
-    monkeypatch.delitem(sys.modules, "nightloc.runtime.index_faiss")
+    monkeypatch.delitem(sys.modules, "nightloc.runtime.index.faiss_ivf")
 
     def refuse(*a, **k):
         raise AssertionError("work started")

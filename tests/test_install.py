@@ -91,11 +91,11 @@ def test_runtime_install_has_no_torch(tmp_path: Path) -> None:
         pytest.fail(f"pip install of the project copy failed:\n{inst.stderr[-4000:]}")
     assert _build_artefacts() == before  # the build ran in the copy, not in the checkout
     probe = (
-        "import importlib.util, nightloc.runtime.manifest, nightloc.runtime.conditions;"
+        "import importlib.util, nightloc.runtime.describe.manifest, nightloc.runtime.core.conditions;"
         "import onnxruntime, hnswlib, cv2, click, numpy;"
-        "from nightloc.runtime.condition import BuiltinDayNight;"
-        "BuiltinDayNight(nightloc.runtime.conditions.BinTable.paper());"
-        "print(nightloc.runtime.manifest.__file__);"
+        "from nightloc.runtime.describe.classifier import BuiltinDayNight;"
+        "BuiltinDayNight(nightloc.runtime.core.conditions.BinTable.paper());"
+        "print(nightloc.runtime.describe.manifest.__file__);"
         "print('torch' if importlib.util.find_spec('torch') else 'no-torch')"
     )
     out = subprocess.run([py, "-c", probe], check=True, capture_output=True, text=True, cwd=tmp_path)

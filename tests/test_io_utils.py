@@ -10,7 +10,7 @@ import sys
 
 import pytest
 
-from nightloc.runtime.io_utils import (
+from nightloc.runtime.core.io_utils import (
     atomic_dir,
     atomic_open,
     clean_stale_temps,

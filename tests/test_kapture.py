@@ -15,13 +15,13 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
-from nightloc.runtime.errors import FormatError
-from nightloc.runtime.images import header_size
-from nightloc.runtime.index import cli as index_cli
-from nightloc.runtime.pose import Pose
+from nightloc.runtime.core.errors import FormatError
+from nightloc.runtime.core.pose import Pose
+from nightloc.runtime.imaging.images import header_size
+from nightloc.runtime.index.build import cli as index_cli
+from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.readers import detect_kind, find_layout, open_dataset
 from nightloc.runtime.readers.robotcar import read_intrinsics
-from nightloc.runtime.run import cli as run_cli
 
 
 @pytest.fixture()
@@ -78,8 +78,8 @@ def _write_kapture(world, out):
 
 
 def test_a_kapture_of_the_synthetic_world_is_indexed_and_run(tmp_path):
-    from nightloc.runtime.index import cli as index_cli
-    from nightloc.runtime.run import cli as run_cli
+    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.synth import synthesize
     from tiny_model import make_tiny_model
 
@@ -110,7 +110,7 @@ def test_a_kapture_of_the_synthetic_world_is_indexed_and_run(tmp_path):
     ltvl.export_ltvl(str(kroot / "query"), str(tmp_path / "ltvl.txt"), prepend_camera_name=True)
     exported = {line.split()[0] for line in (tmp_path / "ltvl.txt").read_text().splitlines()}
     assert set(names) <= exported and len(exported) == len(k.queries)
-    from nightloc.runtime.evaluate import evaluate
+    from nightloc.runtime.evaluation.evaluate import evaluate
 
     rep = evaluate(res, kroot)
     assert rep["poses"]["results_not_in_gt"] == 0 and rep["poses"]["gt_with_result"] == len(names)
@@ -120,8 +120,8 @@ def test_a_kapture_of_the_synthetic_world_is_indexed_and_run(tmp_path):
 @pytest.fixture(scope="module")
 def aachen_kapture(tmp_path_factory):
     """The sample's kapture twin indexed and run with --images (its images lie in images_upright/)."""
-    from nightloc.runtime.index import cli as index_cli
-    from nightloc.runtime.run import cli as run_cli
+    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.localize.run import cli as run_cli
     from tiny_model import make_tiny_model
 
     sample = data_dir("aachen-day-night-sample")
@@ -213,8 +213,8 @@ def _script(name):
 @pytest.fixture(scope="module")
 def kapture_run(tmp_path_factory):
     """The synthetic world indexed and its night queries run with --kapture (and --h5 to compare)."""
-    from nightloc.runtime.index import cli as index_cli
-    from nightloc.runtime.run import cli as run_cli
+    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.synth import synthesize
     from tiny_model import make_tiny_model
 
@@ -252,7 +252,7 @@ def kapture_run(tmp_path_factory):
 
 
 def test_kapture_reads_back_the_database_and_the_queries(kapture_run):
-    from nightloc.runtime.index import load_index
+    from nightloc.runtime.index.build import load_index
 
     tmp = kapture_run["tmp"]
     ix = load_index(tmp / "i")
@@ -323,7 +323,7 @@ def test_kapture_localization_runs_on_the_written_kapture(kapture_run):
 
 
 def test_kapture_outputs_are_checked_before_any_work(kapture_run, monkeypatch):
-    from nightloc.runtime.run import cli as run_cli
+    from nightloc.runtime.localize.run import cli as run_cli
 
     tmp = kapture_run["tmp"]
     args = [a if a != str(tmp / "r.txt") else str(tmp / "r2.txt") for a in kapture_run["args"]]
@@ -345,7 +345,7 @@ def test_kapture_outputs_are_checked_before_any_work(kapture_run, monkeypatch):
 
 
 def test_dataset_cameras_of_the_layouts_with_intrinsics(tmp_path):
-    from nightloc.runtime.kapture_out import _camera_name, dataset_cameras
+    from nightloc.runtime.formats.kapture_out import _camera_name, dataset_cameras
 
     (tmp_path / "intrinsics.txt").write_text(
         "# CMU\nc0 OPENCV 1024 768 868.99 866.06 525.94 420.04 -0.4 0.1 0 0\n"

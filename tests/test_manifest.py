@@ -7,10 +7,16 @@ import json
 import numpy as np
 import pytest
 
-from nightloc.runtime.conditions import BinTable, UnknownConditionError
-from nightloc.runtime.errors import FormatError, MismatchError
-from nightloc.runtime.io_utils import sha256_file
-from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest, load_manifest, manifest_sha256
+from nightloc.runtime.core.conditions import BinTable, UnknownConditionError
+from nightloc.runtime.core.errors import FormatError, MismatchError
+from nightloc.runtime.core.io_utils import sha256_file
+from nightloc.runtime.describe.manifest import (
+    MANIFEST_NAME,
+    BranchFile,
+    Manifest,
+    load_manifest,
+    manifest_sha256,
+)
 
 
 def _model_dir(tmp_path):

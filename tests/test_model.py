@@ -8,7 +8,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from nightloc.runtime.conditions import BinTable
+from nightloc.runtime.core.conditions import BinTable
 from nightloc.train.cli import main as train_cli
 from nightloc.train.layers import GeM
 from nightloc.train.model import build_model, freeze_batchnorm, parameter_counts
@@ -115,7 +115,7 @@ def test_branch_accepts_condition_names_and_rejects_unknown_ones() -> None:
     model = build_model("efficientnet_lite0", 1, BINS).eval()
     assert model.branch("night-rain").specific is model.specific[1]
     assert model.bin_index(["snow", "night", "sun"]).tolist() == [2, 1, 0]
-    from nightloc.runtime.errors import UnknownConditionError
+    from nightloc.runtime.core.errors import UnknownConditionError
 
     with pytest.raises(UnknownConditionError, match="dusk"):
         model.branch("dusk")

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nightloc.runtime.errors import FormatError
-from nightloc.runtime.pose import Pose
+from nightloc.runtime.core.errors import FormatError
+from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.readers.nvm import normalize_name, read_nvm, write_nvm
 
 # the spec's literal Aachen-style camera line

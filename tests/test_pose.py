@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from nightloc.runtime.pose import (
+from nightloc.runtime.core.pose import (
     THRESHOLDS,
     Pose,
     average_poses,

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nightloc.runtime.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
+from nightloc.runtime.imaging.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
 
 
 def test_resize_max_side_keeps_aspect():

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import io
 
-from nightloc.runtime.progress import LineProgress, progress_bar
+from nightloc.runtime.core.progress import LineProgress, progress_bar
 
 
 class _Tty(io.StringIO):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 
 from conftest import data_dir
-from nightloc.runtime.errors import FormatError
+from nightloc.runtime.core.errors import FormatError
 from nightloc.runtime.readers import detect_kind, open_dataset
 
 

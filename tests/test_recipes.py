@@ -11,7 +11,7 @@ import pytest
 import torch
 from click.testing import CliRunner
 
-from nightloc.runtime.errors import FormatError
+from nightloc.runtime.core.errors import FormatError
 from nightloc.synth import SynthConfig, synthesize
 from nightloc.train.backbones.resnet import ResNet50
 from nightloc.train.checkpoint import read_checkpoint

@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
-from nightloc.runtime.index import build_index
-from nightloc.runtime.pose import Pose
-from nightloc.runtime.records import ImageRecord
-from nightloc.runtime.report import correct
-from nightloc.runtime.run import cli as run_cli
+from nightloc.runtime.core.pose import Pose
+from nightloc.runtime.core.records import ImageRecord
+from nightloc.runtime.formats.report import correct
+from nightloc.runtime.index.build import build_index
+from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.synth import synthesize
 from tiny_model import make_tiny_model
 
@@ -109,7 +109,7 @@ def _cdf_points(svg: str) -> list[tuple[float, float]]:
 def test_error_cdf_ends_at_the_true_fraction_and_captions_are_labelled(tmp_path):
     import numpy as np
 
-    from nightloc.runtime.report import ReportRow, write_report
+    from nightloc.runtime.formats.report import ReportRow, write_report
     from tiny_model import write_rgb
 
     img = write_rgb(tmp_path / "i.png", np.full((8, 8, 3), 90, np.uint8))

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nightloc.runtime.errors import FormatError
-from nightloc.runtime.pose import Pose
+from nightloc.runtime.core.errors import FormatError
+from nightloc.runtime.core.pose import Pose
+from nightloc.runtime.formats.results import read_results, write_results
 from nightloc.runtime.readers.robotcar import submission_name
-from nightloc.runtime.results import read_results, write_results
 
 SPEC = (
     "rear/1417178853389469.jpg 0.655230866337965 -0.536609290501044 -0.340346549997501 "

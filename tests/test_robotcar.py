@@ -8,8 +8,8 @@ import numpy as np
 import pytest
 
 from conftest import DATA
-from nightloc.runtime.errors import FormatError
-from nightloc.runtime.pose import Pose
+from nightloc.runtime.core.errors import FormatError
+from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.readers import open_dataset
 from nightloc.runtime.readers.robotcar import (
     read_extrinsics,

@@ -16,11 +16,18 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
-from nightloc.runtime import run as run_mod
-from nightloc.runtime.errors import ImageError, MismatchError
-from nightloc.runtime.index import build_index
-from nightloc.runtime.pose import Pose
-from nightloc.runtime.run import Localizer, QueryItem, cli, list_line_path, resolve_inputs, run_queries
+from nightloc.runtime.core.errors import ImageError, MismatchError
+from nightloc.runtime.core.pose import Pose
+from nightloc.runtime.index.build import build_index
+from nightloc.runtime.localize import run as run_mod
+from nightloc.runtime.localize.run import (
+    Localizer,
+    QueryItem,
+    cli,
+    list_line_path,
+    resolve_inputs,
+    run_queries,
+)
 from tiny_model import make_db_folder, make_images, make_pose, make_tiny_model, noisy, write_rgb
 
 N = 16
@@ -258,7 +265,7 @@ def test_strict_api_raises_image_error(world, tmp_path):
 def test_robotcar_demo_smoke(tmp_path):
     demo = data_dir("robotcar-night-demo")
     model = make_tiny_model(tmp_path / "m")
-    from nightloc.runtime.index import cli as index_cli
+    from nightloc.runtime.index.build import cli as index_cli
 
     r = CliRunner().invoke(
         index_cli,
@@ -434,7 +441,7 @@ def test_killed_run_leaves_a_temp_that_the_next_run_removes(world, tmp_path):
     out = tmp_path / "r.txt"
     script = (
         "import os, signal, sys\n"
-        "from nightloc.runtime.io_utils import atomic_open\n"
+        "from nightloc.runtime.core.io_utils import atomic_open\n"
         "with atomic_open(sys.argv[1]) as f:\n"
         "    f.write('half a line'); f.flush(); os.kill(os.getpid(), signal.SIGKILL)\n"
     )

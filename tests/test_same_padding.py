@@ -11,7 +11,7 @@ import torch
 
 from nightloc.export.onnx_export import DescriptorGraph, export_graph, session
 from nightloc.export.same_padding import fold_same_padding
-from nightloc.runtime.conditions import BinTable
+from nightloc.runtime.core.conditions import BinTable
 from nightloc.train.model import build_model
 
 torch.set_num_threads(2)

@@ -12,16 +12,16 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
-from nightloc.runtime.errors import NightlocError
-from nightloc.runtime.frames import natural_key, split_sequences, timestamp
-from nightloc.runtime.index import cli as index_cli
-from nightloc.runtime.pose import Pose
-from nightloc.runtime.records import ImageRecord
-from nightloc.runtime.rig import Rig, camera_answers, hypotheses, vehicle_of
-from nightloc.runtime.run import cli as run_cli
-from nightloc.runtime.sequence import Motion, Observation, SequenceFilter, SequenceParams, Step, smooth
-from nightloc.runtime.sequence_graph import OrderChart, PoseChart, database_chart
-from nightloc.runtime.sequence_run import decide
+from nightloc.runtime.core.errors import NightlocError
+from nightloc.runtime.core.pose import Pose
+from nightloc.runtime.core.records import ImageRecord
+from nightloc.runtime.index.build import cli as index_cli
+from nightloc.runtime.localize.run import cli as run_cli
+from nightloc.runtime.sequence.frames import natural_key, split_sequences, timestamp
+from nightloc.runtime.sequence.graph import OrderChart, PoseChart, database_chart
+from nightloc.runtime.sequence.hmm import Motion, Observation, SequenceFilter, SequenceParams, Step, smooth
+from nightloc.runtime.sequence.rig import Rig, camera_answers, hypotheses, vehicle_of
+from nightloc.runtime.sequence.runner import decide
 
 
 # -- the model ---------------------------------------------------------------------------------
@@ -424,8 +424,8 @@ def test_sequence_options_are_checked_with_or_without_sequence(gp_layout, tmp_pa
 
 
 def test_stream_localizer_gives_the_online_runs_answers(gp_layout, tmp_path):
-    from nightloc.runtime.run import Localizer
-    from nightloc.runtime.sequence_run import StreamLocalizer
+    from nightloc.runtime.localize.run import Localizer
+    from nightloc.runtime.sequence.runner import StreamLocalizer
 
     q = gp_layout["root"] / "every1" / "night_right"
     r = _run(gp_layout, 1, tmp_path / "o.txt", "--sequence", "online")
@@ -452,8 +452,8 @@ def test_stream_localizer_gives_the_online_runs_answers(gp_layout, tmp_path):
     ],
 )
 def test_stream_localizer_refuses_bad_timestamps(gp_layout, stamps, message):
-    from nightloc.runtime.run import Localizer
-    from nightloc.runtime.sequence_run import StreamLocalizer
+    from nightloc.runtime.localize.run import Localizer
+    from nightloc.runtime.sequence.runner import StreamLocalizer
 
     q = gp_layout["root"] / "every1" / "night_right"
     stream = StreamLocalizer(Localizer(gp_layout["model"], gp_layout["root"] / "idx1", threads=2), "night")
@@ -484,7 +484,7 @@ def synth_world(tmp_path_factory, offtheshelf_graph):
 
 def _night_hits(world: Path, results: Path) -> dict[str, int]:
     """Night queries per camera within (5 m, 10 deg) of their true pose."""
-    from nightloc.runtime.pose import localized, pose_errors
+    from nightloc.runtime.core.pose import localized, pose_errors
     from nightloc.runtime.readers import open_ground_truth
 
     gt = {q.submission_name: q for q in open_ground_truth(world).queries if q.condition == "night"}
@@ -586,9 +586,9 @@ def test_sequence_benchmark_cost_part_and_its_report(tmp_path):
 def test_rig_messages_say_what_is_wrong():
     from types import SimpleNamespace
 
-    from nightloc.runtime.errors import FormatError
+    from nightloc.runtime.core.errors import FormatError
     from nightloc.runtime.readers.robotcar import dataset_name
-    from nightloc.runtime.sequence_run import SequenceOptions, SequenceRunner
+    from nightloc.runtime.sequence.runner import SequenceOptions, SequenceRunner
 
     with pytest.raises(FormatError, match="camera folder 'front' is not one of the RobotCar Seasons rig's"):
         dataset_name("images/night/front/1418235223450115.png")

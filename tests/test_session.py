@@ -7,9 +7,9 @@ import os
 import numpy as np
 import pytest
 
-from nightloc.runtime.errors import FormatError, NightlocError
-from nightloc.runtime.manifest import load_manifest
-from nightloc.runtime.session import BranchSessions, open_session
+from nightloc.runtime.core.errors import FormatError, NightlocError
+from nightloc.runtime.describe.manifest import load_manifest
+from nightloc.runtime.describe.session import BranchSessions, open_session
 from tiny_model import make_tiny_model
 
 
@@ -81,7 +81,7 @@ def exported(tmp_path_factory):
     import torch
 
     from nightloc.export.onnx_export import export_model
-    from nightloc.runtime.conditions import BinTable
+    from nightloc.runtime.core.conditions import BinTable
     from nightloc.train.checkpoint import save_checkpoint
     from nightloc.train.model import build_model
 
@@ -127,7 +127,7 @@ def test_second_branch_shares_the_first_ones_weights(exported):
 
 def test_weight_sharing_needs_shared_files_and_onnx(exported, model, monkeypatch):
     """Self-contained graphs (and a runtime without the onnx package) load plain sessions."""
-    from nightloc.runtime import shared_weights
+    from nightloc.runtime.describe import shared_weights
 
     assert not BranchSessions(model, load_manifest(model)).share_weights
     monkeypatch.setattr(shared_weights, "available", lambda: False)

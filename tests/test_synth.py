@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from click.testing import CliRunner
 
-from nightloc.runtime.conditions import NIGHT_CONDITIONS, REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
-from nightloc.runtime.io_utils import sha256_file
+from nightloc.runtime.core.conditions import NIGHT_CONDITIONS, REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
+from nightloc.runtime.core.io_utils import sha256_file
 from nightloc.runtime.readers import open_dataset
 from nightloc.runtime.readers.nvm import read_nvm
 from nightloc.runtime.readers.robotcar import read_calibration, read_query_locations, rig_poses

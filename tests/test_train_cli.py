@@ -97,7 +97,7 @@ def _read_only(folder: Path, monkeypatch) -> None:
     """Make ``folder`` read-only, also for root (whom chmod does not stop): os.access says so."""
     import os
 
-    from nightloc.runtime import outputs
+    from nightloc.runtime.core import outputs
 
     folder.mkdir()
     folder.chmod(0o555)

@@ -9,9 +9,9 @@ import numpy as np
 import pytest
 
 from conftest import data_dir
-from nightloc.runtime.errors import NightlocError
-from nightloc.runtime.pose import Pose
-from nightloc.runtime.records import Dataset, ImageRecord
+from nightloc.runtime.core.errors import NightlocError
+from nightloc.runtime.core.pose import Pose
+from nightloc.runtime.core.records import Dataset, ImageRecord
 from nightloc.train.config import TupleConfig
 from nightloc.train.tuples import (
     TupleMiner,

@@ -110,7 +110,7 @@ def test_round_weights_reports_less_output_error_and_leaves_float_graphs_alone(o
 
 
 def test_unknown_rounding_is_refused(offtheshelf_graph, tmp_path):
-    from nightloc.runtime.errors import NightlocError
+    from nightloc.runtime.core.errors import NightlocError
 
     calib = Calibration(calibrate=gp_night(range(100, 101), 160))
     with pytest.raises(NightlocError, match="unknown weight rounding 'stochastic'"):

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from nightloc.runtime.preprocess import l2n
+from nightloc.runtime.imaging.preprocess import l2n
 from nightloc.train.whitening import apply_whitening, check_whitening, learn_whitening
 
 
@@ -159,11 +159,11 @@ def test_torch_whiten_equals_apply_whitening():
 def test_one_numpy_whitening_for_runtime_training_and_benchmarks(tmp_path):
     """train.whitening, the runtime's Describer and the benchmarks apply the same function,
     and a whitening.npz with NaN is refused on loading, naming the file."""
-    import nightloc.runtime.describe as describe
+    import nightloc.runtime.describe.describer as describe
     import nightloc.train.extract as extract
     import nightloc.train.whitening as tw
-    from nightloc.runtime import whitening as rw
-    from nightloc.runtime.errors import FormatError
+    from nightloc.runtime.core.errors import FormatError
+    from nightloc.runtime.describe import whitening as rw
 
     assert tw.apply_whitening is rw.apply_whitening is extract.apply_whitening is describe.apply_whitening
     rng = np.random.default_rng(0)

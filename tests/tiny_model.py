@@ -15,8 +15,8 @@ import numpy as np
 import onnx
 from onnx import TensorProto, helper, numpy_helper
 
-from nightloc.runtime.io_utils import sha256_file
-from nightloc.runtime.manifest import MANIFEST_NAME, BranchFile, Manifest
+from nightloc.runtime.core.io_utils import sha256_file
+from nightloc.runtime.describe.manifest import MANIFEST_NAME, BranchFile, Manifest
 
 GRID = 8
 POOLED_DIM = 3 * GRID * GRID

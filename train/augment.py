@@ -17,8 +17,8 @@ from dataclasses import replace
 import cv2
 import numpy as np
 
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.records import ImageRecord
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.records import ImageRecord
 
 #: condition of the synthetic night twins (a training-only condition, never in a bin table)
 SYNTHETIC_NIGHT = "synthetic-night"

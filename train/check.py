@@ -16,10 +16,10 @@ from pathlib import Path
 
 import numpy as np
 
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import NightlocError
-from nightloc.runtime.preprocess import scale_sides
-from nightloc.runtime.records import Dataset, ImageRecord
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import NightlocError
+from nightloc.runtime.core.records import Dataset, ImageRecord
+from nightloc.runtime.imaging.preprocess import scale_sides
 
 from .augment import SYNTHETIC_NIGHT
 from .config import TrainConfig

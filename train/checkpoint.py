@@ -22,9 +22,9 @@ from typing import Any
 import numpy as np
 import torch
 
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import FormatError
-from nightloc.runtime.io_utils import atomic_open
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import FormatError
+from nightloc.runtime.core.io_utils import atomic_open
 
 from .model import ConditionExpertNet, build_model
 

@@ -2,7 +2,7 @@
 
 Features of an image: the first three blocks of a fixed ImageNet EfficientNet-Lite0 at
 :data:`SIDE` px (stride 16, mean and std pooled: 224 numbers) and the 60
-:func:`~nightloc.runtime.image_stats.image_stats`; a linear softmax head over the model's bins,
+:func:`~nightloc.runtime.imaging.image_stats.image_stats`; a linear softmax head over the model's bins,
 class-balanced, L2-regularised, fitted full-batch (L-BFGS) on the images' condition bins.
 Stored in ``model.pt`` as tensors (``classifier``) and exported as one small ONNX graph:
 inputs ``image`` (1, 3, H, W) in [0, 1] at ``SIDE`` px and ``stats`` (1, 60), output
@@ -21,14 +21,14 @@ import numpy as np
 import torch
 from torch import nn
 
-from nightloc.runtime.cli_common import friendly_errors
-from nightloc.runtime.conditions import BinTable
-from nightloc.runtime.errors import FormatError, NightlocError, UnknownConditionError
-from nightloc.runtime.image_stats import STATS_VERSION, classifier_inputs
-from nightloc.runtime.images import read_image
-from nightloc.runtime.outputs import Output, check_outputs
-from nightloc.runtime.progress import progress_bar
-from nightloc.runtime.records import ImageRecord
+from nightloc.runtime.cli.common import friendly_errors
+from nightloc.runtime.core.conditions import BinTable
+from nightloc.runtime.core.errors import FormatError, NightlocError, UnknownConditionError
+from nightloc.runtime.core.outputs import Output, check_outputs
+from nightloc.runtime.core.progress import progress_bar
+from nightloc.runtime.core.records import ImageRecord
+from nightloc.runtime.imaging.image_stats import STATS_VERSION, classifier_inputs
+from nightloc.runtime.imaging.images import read_image
 
 from .backbones import efficientnet
 

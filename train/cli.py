@@ -8,10 +8,10 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.cli_common import friendly_errors, scales_option
-from nightloc.runtime.conditions import load_bins
-from nightloc.runtime.manifest import MAX_SIDE_RANGE
-from nightloc.runtime.outputs import Output, check_outputs
+from nightloc.runtime.cli.common import friendly_errors, scales_option
+from nightloc.runtime.core.conditions import load_bins
+from nightloc.runtime.core.outputs import Output, check_outputs
+from nightloc.runtime.describe.manifest import MAX_SIDE_RANGE
 
 from .backbones import ARCHS
 
@@ -42,7 +42,7 @@ def main() -> None:
 @friendly_errors
 def params(arch: str, n_specific: int) -> None:
     """Print the backbone parameter counts as JSON {"agnostic", "specific_per_condition"}."""
-    from nightloc.runtime.conditions import BinTable
+    from nightloc.runtime.core.conditions import BinTable
 
     from .model import build_model, parameter_counts
 

@@ -36,8 +36,8 @@ from dataclasses import dataclass, field, fields
 from pathlib import Path
 from typing import Any
 
-from nightloc.runtime.errors import FormatError
-from nightloc.runtime.io_utils import read_toml
+from nightloc.runtime.core.errors import FormatError
+from nightloc.runtime.core.io_utils import read_toml
 
 
 @dataclass

@@ -2,7 +2,7 @@
 
 The same classifier form as a model's own ``condition.onnx`` (:mod:`nightloc.train.classifier`:
 fixed ImageNet EfficientNet-Lite0 blocks 0..2 at 128 px, mean and std pooled, plus
-:func:`~nightloc.runtime.image_stats.image_stats`; a class-balanced linear softmax head, L-BFGS)
+:func:`~nightloc.runtime.imaging.image_stats.image_stats`; a class-balanced linear softmax head, L-BFGS)
 with two classes, day and night, trained on every labelled day and night image at hand and
 checked on real images that no part of training saw:
 
@@ -13,7 +13,7 @@ checked on real images that no part of training saw:
 * held out: Gardens Point places 170..199, the RobotCar frames (robotcar-day-night-unpaired,
   robotcar-night-demo), the labelled SPED pairs with an odd index.
 
-Writes ``runtime/daynight.onnx`` and ``runtime/daynight.json`` (or ``-o FILE.json`` and the
+Writes ``runtime/describe/daynight.onnx`` and ``runtime/describe/daynight.json`` (or ``-o FILE.json`` and the
 ``.onnx`` beside it): the graph, and its hash, feature version, what it was trained on and its
 held-out accuracy per source (measured with the exported graph). Deterministic.
 """
@@ -29,11 +29,11 @@ from pathlib import Path
 import click
 import numpy as np
 
-from nightloc.runtime.cli_common import friendly_errors
-from nightloc.runtime.condition import BUILTIN_CLASSES, BUILTIN_FILE, ClassifierGraph, write_builtin
-from nightloc.runtime.errors import NightlocError
-from nightloc.runtime.images import list_images, read_image
-from nightloc.runtime.progress import progress_bar
+from nightloc.runtime.cli.common import friendly_errors
+from nightloc.runtime.core.errors import NightlocError
+from nightloc.runtime.core.progress import progress_bar
+from nightloc.runtime.describe.classifier import BUILTIN_CLASSES, BUILTIN_FILE, ClassifierGraph, write_builtin
+from nightloc.runtime.imaging.images import list_images, read_image
 from nightloc.runtime.readers.placeset import SPED_NIGHT_PAIRS, read_sped_night_pairs, sped_night_sides
 
 from .classifier import SIDE, ConditionFeatures, fit_head, image_features

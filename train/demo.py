@@ -15,9 +15,9 @@ from pathlib import Path
 
 import click
 
-from nightloc.runtime.cli_common import friendly_errors
-from nightloc.runtime.errors import OutputError
-from nightloc.runtime.io_utils import write_json_atomic, write_text_atomic
+from nightloc.runtime.cli.common import friendly_errors
+from nightloc.runtime.core.errors import OutputError
+from nightloc.runtime.core.io_utils import write_json_atomic, write_text_atomic
 
 #: the first line of the training config the demo writes: how it knows a folder is its own
 DEMO_HEADER = "# nightloc-demo training config (every other field keeps its default; see train/config.py)"
@@ -109,8 +109,8 @@ def _test_queries(world: Path, out: Path) -> Path:
 
 def auto_bins(jsonl: Path, model_dir: Path) -> dict:
     """How often ``--condition auto`` chose each query's true bin (condition from its path)."""
-    from nightloc.runtime.manifest import load_manifest
-    from nightloc.runtime.run import condition_of_path
+    from nightloc.runtime.describe.manifest import load_manifest
+    from nightloc.runtime.localize.run import condition_of_path
 
     table = load_manifest(model_dir).bin_table
     confusion: dict[str, dict[str, int]] = {}
@@ -144,9 +144,9 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, 
     OUT_DIR is new, empty or an earlier demo's folder; the demo never writes over a file it did
     not write (a train.toml of your own) unless --overwrite."""
     from nightloc.export.cli import main as export_cli
-    from nightloc.runtime.evaluate import cli as eval_cli
-    from nightloc.runtime.index import cli as index_cli
-    from nightloc.runtime.run import cli as run_cli
+    from nightloc.runtime.evaluation.evaluate import cli as eval_cli
+    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.synth import cli as synth_cli
 
     from .cli import main as train_cli

@@ -21,7 +21,7 @@ from typing import Any, TypeVar
 import torch
 import torch.distributed as tdist
 
-from nightloc.runtime.errors import NightlocError
+from nightloc.runtime.core.errors import NightlocError
 
 T = TypeVar("T")
 

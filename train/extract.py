@@ -19,12 +19,12 @@ import click
 import numpy as np
 import torch
 
-from nightloc.runtime.errors import ImageError
-from nightloc.runtime.images import header_size, read_image
-from nightloc.runtime.preprocess import power_mean, resize_max_side, scale_sides, to_input
-from nightloc.runtime.progress import progress_bar
-from nightloc.runtime.records import ImageRecord
-from nightloc.runtime.whitening import apply_whitening
+from nightloc.runtime.core.errors import ImageError
+from nightloc.runtime.core.progress import progress_bar
+from nightloc.runtime.core.records import ImageRecord
+from nightloc.runtime.describe.whitening import apply_whitening
+from nightloc.runtime.imaging.images import header_size, read_image
+from nightloc.runtime.imaging.preprocess import power_mean, resize_max_side, scale_sides, to_input
 
 #: cache key "side" of an image kept at its own size (see :meth:`ImageLoader.load`)
 SOURCE = 0

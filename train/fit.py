@@ -49,12 +49,12 @@ import torch
 from torch import nn
 from torch.nn.parallel import DistributedDataParallel
 
-from nightloc.runtime.cli_common import friendly_errors
-from nightloc.runtime.conditions import DAY, REFERENCE_CONDITION, ROBOTCAR_CONDITIONS, BinTable
-from nightloc.runtime.errors import FormatError, ImageError, NightlocError, UnknownConditionError
-from nightloc.runtime.io_utils import atomic_open, write_json_atomic
-from nightloc.runtime.outputs import Output, check_outputs
-from nightloc.runtime.records import Dataset, ImageRecord
+from nightloc.runtime.cli.common import friendly_errors
+from nightloc.runtime.core.conditions import DAY, REFERENCE_CONDITION, ROBOTCAR_CONDITIONS, BinTable
+from nightloc.runtime.core.errors import FormatError, ImageError, NightlocError, UnknownConditionError
+from nightloc.runtime.core.io_utils import atomic_open, write_json_atomic
+from nightloc.runtime.core.outputs import Output, check_outputs
+from nightloc.runtime.core.records import Dataset, ImageRecord
 
 from .augment import SYNTHETIC_NIGHT, AugmentingLoader, find_night_bin, night_twins
 from .check import Setup, data_plan, plan

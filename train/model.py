@@ -16,7 +16,7 @@ from collections.abc import Sequence
 import torch
 from torch import nn
 
-from nightloc.runtime.conditions import BinTable
+from nightloc.runtime.core.conditions import BinTable
 
 from .backbones import ARCHS, create_backbone, normalization
 from .layers import L2N, GeM

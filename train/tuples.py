@@ -32,8 +32,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from nightloc.runtime.errors import NightlocError
-from nightloc.runtime.records import Dataset, ImageRecord
+from nightloc.runtime.core.errors import NightlocError
+from nightloc.runtime.core.records import Dataset, ImageRecord
 
 from .config import TupleConfig
 

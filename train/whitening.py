@@ -11,14 +11,14 @@ takes the Ledoit-Wolf intensity estimated from the pair differences: close to 0 
 more pairs than dimensions (the exact method), large when the pairs are few.
 
 The result is the checkpoint/export dict ``{"mean": (D,), "proj": (d, D)}`` (float32);
-apply it with ``y = l2n(proj @ (x - mean))``: :func:`nightloc.runtime.whitening.apply_whitening`.
+apply it with ``y = l2n(proj @ (x - mean))``: :func:`nightloc.runtime.describe.whitening.apply_whitening`.
 """
 
 from __future__ import annotations
 
 import numpy as np
 
-from nightloc.runtime.whitening import apply_whitening, check_whitening
+from nightloc.runtime.describe.whitening import apply_whitening, check_whitening
 
 #: apply_whitening and check_whitening are the runtime's (one numpy form for every caller)
 __all__ = ["apply_whitening", "check_whitening", "learn_whitening", "ledoit_wolf_shrinkage"]

@@ -29,9 +29,9 @@ from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
-from ..errors import FormatError
-from ..images import IMAGE_SUFFIXES
-from ..records import Dataset
+from ..core.errors import FormatError
+from ..core.records import Dataset
+from ..imaging.images import IMAGE_SUFFIXES
 from . import aachen, cmu, kapture_dataset, robotcar
 from .aachen import is_aachen_root, load_aachen
 from .cmu import is_cmu_root, load_cmu

@@ -9,7 +9,7 @@ Layout under the root::
     queries/{day,night}_time_queries_with_intrinsics.txt   ``path SIMPLE_RADIAL w h f cx cy k``
                                                      (or ``..._without_intrinsics.txt``)
 
-:func:`load_aachen` builds a :class:`~nightloc.runtime.records.Dataset`: the database is
+:func:`load_aachen` builds a :class:`~nightloc.runtime.core.records.Dataset`: the database is
 every camera of the NVM model (condition ``overcast-reference``, the day database as in
 RobotCar Seasons, so every bin table maps it to its day bin), with its pose and the ids of
 the 3D points it sees (co-visibility); the queries are the images of the query lists,
@@ -29,11 +29,11 @@ import logging
 import os
 from pathlib import Path
 
-from ..conditions import REFERENCE_CONDITION
-from ..errors import FormatError
-from ..pose import Pose
-from ..records import Dataset, ImageRecord
-from ..results import read_results
+from ..core.conditions import REFERENCE_CONDITION
+from ..core.errors import FormatError
+from ..core.pose import Pose
+from ..core.records import Dataset, ImageRecord
+from ..formats.results import read_results
 from .nvm import read_nvm
 
 log = logging.getLogger(__name__)

@@ -27,11 +27,11 @@ import os
 import re
 from pathlib import Path
 
-from ..conditions import REFERENCE_CONDITION
-from ..errors import FormatError
-from ..pose import Pose
-from ..records import Dataset, ImageRecord
-from ..results import read_pose_lines
+from ..core.conditions import REFERENCE_CONDITION
+from ..core.errors import FormatError
+from ..core.pose import Pose
+from ..core.records import Dataset, ImageRecord
+from ..formats.results import read_pose_lines
 
 log = logging.getLogger(__name__)
 

@@ -30,11 +30,11 @@ import math
 import os
 from pathlib import Path
 
-from ..conditions import REFERENCE_CONDITION, BinTable
-from ..errors import FormatError, UnknownConditionError
-from ..images import list_images
-from ..pose import Pose, quaternion_problem
-from ..records import Dataset, ImageRecord
+from ..core.conditions import REFERENCE_CONDITION, BinTable
+from ..core.errors import FormatError, UnknownConditionError
+from ..core.pose import Pose, quaternion_problem
+from ..core.records import Dataset, ImageRecord
+from ..imaging.images import list_images
 
 log = logging.getLogger(__name__)
 

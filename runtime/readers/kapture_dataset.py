@@ -27,10 +27,10 @@ from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
-from ..conditions import DAY, REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
-from ..errors import FormatError, NightlocError
-from ..pose import Pose
-from ..records import Dataset, ImageRecord
+from ..core.conditions import DAY, REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
+from ..core.errors import FormatError, NightlocError
+from ..core.pose import Pose
+from ..core.records import Dataset, ImageRecord
 
 log = logging.getLogger(__name__)
 

@@ -31,9 +31,9 @@ from pathlib import Path
 
 import numpy as np
 
-from ..errors import FormatError
-from ..io_utils import atomic_open
-from ..pose import Pose, quaternion_problem
+from ..core.errors import FormatError
+from ..core.io_utils import atomic_open
+from ..core.pose import Pose, quaternion_problem
 
 log = logging.getLogger(__name__)
 

@@ -24,9 +24,9 @@ import logging
 import os
 from pathlib import Path
 
-from ..errors import FormatError
-from ..images import IMAGE_SUFFIXES
-from ..records import Dataset, ImageRecord
+from ..core.errors import FormatError
+from ..core.records import Dataset, ImageRecord
+from ..imaging.images import IMAGE_SUFFIXES
 
 log = logging.getLogger(__name__)
 

@@ -8,7 +8,7 @@ Layout under the root (``../shared/specs/datasets.md``)::
     intrinsics/{left,rear,right}_intrinsics.txt     extrinsics/{left,rear,right}_extrinsics.txt
     robotcar_v2_train.txt   robotcar_v2_test.txt     (v2 only)
 
-:func:`load_robotcar` builds a :class:`~nightloc.runtime.records.Dataset`:
+:func:`load_robotcar` builds a :class:`~nightloc.runtime.core.records.Dataset`:
 
 * database = the ``overcast-reference`` images of ``all.nvm``: pose from the NVM camera,
   ``points`` = ids of the 3D points the image sees (co-visibility);
@@ -35,10 +35,10 @@ from pathlib import Path
 
 import numpy as np
 
-from ..conditions import REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
-from ..errors import FormatError
-from ..pose import Pose
-from ..records import Dataset, ImageRecord
+from ..core.conditions import REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
+from ..core.errors import FormatError
+from ..core.pose import Pose
+from ..core.records import Dataset, ImageRecord
 from .nvm import normalize_name, read_nvm
 
 log = logging.getLogger(__name__)

@@ -15,7 +15,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from nightloc.runtime.errors import FormatError
+from nightloc.runtime.core.errors import FormatError
 
 from .resnet import Normalize, load_matching
 

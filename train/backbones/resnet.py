@@ -13,7 +13,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from nightloc.runtime.errors import FormatError
+from nightloc.runtime.core.errors import FormatError
 
 #: torchvision's ImageNet normalisation (RGB in [0, 1])
 IMAGENET_MEAN = (0.485, 0.456, 0.406)

@@ -1,0 +1,1 @@
+"""Images to descriptors: the model's manifest, ONNX sessions, shared weights, whitening, conditions."""

@@ -1,0 +1,1 @@
+"""Image files in, network input out: decoding, preprocessing, prefetching and image statistics."""

@@ -1,0 +1,1 @@
+"""The database index: its interface, building in resumable shards, search, HNSW/faiss backends, Ray."""

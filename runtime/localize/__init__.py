@@ -1,0 +1,1 @@
+"""Queries to answers: collecting query images, the Localizer, and the batch driver with its run files."""

@@ -1,0 +1,474 @@
+"""Sequence and rig answers for localized queries (``nightloc-run --sequence``, ``--rig``).
+
+The per-image localizations come first (:class:`~nightloc.runtime.localize.run.Localizer`, each
+keeping its index top-K); this module orders them into sequences (:mod:`.frames`), runs the
+sequence model (:mod:`.sequence`) over each and writes its answer into every localization:
+``topk_names[0]`` and the pose become the sequence's, and the single-image answer stays in
+``single_topk_names`` / ``single_topk_scores``. :class:`StreamLocalizer` is the same model
+for a robot that feeds frames one by one.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import time
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from ..core.errors import NightlocError
+from ..core.localization import Localization
+from ..core.pose import Pose
+from ..core.records import ImageRecord
+from .frames import Frame, FrameSequence, split_sequences
+from .graph import database_chart
+from .hmm import MODES, Chart, Observation, SequenceFilter, SequenceParams, Step, StepResult, smooth
+from .rig import Hypotheses, Rig, RigParams, camera_answers, hypotheses, vehicle_of
+
+#: a :class:`~nightloc.runtime.localize.run.Localizer` (or anything with its ``index`` and ``k``)
+Localizer = Any
+
+
+@dataclass(frozen=True)
+class SequenceOptions:
+    """What ``--sequence``/``--rig`` ask for: ``mode`` None = each timestamp alone (rig only)."""
+
+    mode: str | None = "online"
+    params: SequenceParams = field(default_factory=SequenceParams)
+    #: seconds between two frames that start a new sequence (None: never)
+    max_gap: float | None = 10.0
+    rig: Rig | None = None
+    rig_params: RigParams = field(default_factory=RigParams)
+
+    def __post_init__(self) -> None:
+        if self.mode is not None and self.mode not in MODES:
+            raise ValueError(f"unknown sequence mode {self.mode!r}; expected {' or '.join(MODES)}")
+        if self.mode is None and self.rig is None:
+            raise ValueError("SequenceOptions needs a mode, a rig or both")
+
+    @property
+    def candidates(self) -> int:
+        """Database candidates each query must keep for the model."""
+        return self.params.topk
+
+
+@dataclass
+class SequenceReport:
+    """What the sequence step did, for the run's summary."""
+
+    sequences: int = 0
+    frames: int = 0
+    changed: int = 0
+    #: frames whose sequence evidence was too weak: they kept the single-image answer
+    fallbacks: int = 0
+    notes: list[str] = field(default_factory=list)
+
+    def line(self, options: SequenceOptions) -> str:
+        what = " + ".join(
+            x for x in (options.mode and f"sequence {options.mode}", options.rig and "rig") if x
+        )
+        kept = (
+            f"; {self.fallbacks} kept the single-image answer (weak sequence evidence)"
+            if options.mode
+            else ""
+        )
+        return (
+            f"{what}: {self.frames} frames in {self.sequences} sequences; the answer differs from the "
+            f"single-image top-1 for {self.changed}{kept}"
+        )
+
+
+def observation(loc: Localization, localizer: Localizer) -> Observation:
+    """The sequence model's evidence of one localized query: its top-K and, for predicted
+    states outside it, their similarity to the query's descriptor."""
+    if loc.descriptor is None:
+        return Observation(loc.cand_ids, loc.cand_scores)
+    return Observation(loc.cand_ids, loc.cand_scores, lambda ids: similarity(loc, ids, localizer))
+
+
+def similarity(loc: Localization, ids: Sequence[int] | np.ndarray, localizer: Localizer) -> np.ndarray:
+    """The query descriptor's inner product with the stored descriptors of ``ids``."""
+    return localizer.index.vectors([int(i) for i in ids]) @ np.asarray(loc.descriptor, np.float32)
+
+
+@dataclass(frozen=True)
+class Decision:
+    """One frame's answer: the database id, its posterior, and where it came from."""
+
+    db_id: int
+    posterior: float
+    #: share of the window's frames whose sequence answer retrieval confirmed
+    support: float
+    #: None: the sequence's answer; "single": the single-image top-1 (the sequence was weak)
+    fallback: str | None
+    speed: float | None
+
+
+def confirmed(chart: Chart, db_id: int, candidates: np.ndarray, spacings: float) -> bool:
+    """Whether ``db_id`` lies within ``spacings`` of one of the retrieved ``candidates``."""
+    return bool(np.any(chart.close(np.full(len(candidates), db_id), candidates, spacings)))
+
+
+class Decider:
+    """Which answer to trust, frame by frame: the sequence's most likely position while
+    retrieval keeps confirming the sequence's answers (a share ``confirm_online`` of the last
+    ``window`` frames online; ``confirm_offline`` of the ``window`` frames on either side
+    offline) and it scores at most ``max_deficit`` spreads below the top-1, else the
+    single-image top-1. Where both agree (within ``agree`` spacings), a posed database answers
+    with the single image's match (the best pose of that place), a place set with the
+    sequence's place."""
+
+    def __init__(self, chart: Chart, params: SequenceParams) -> None:
+        self.chart, self.params = chart, params
+        self.recent: deque[bool] = deque(maxlen=params.window)
+
+    def reset(self) -> None:
+        self.recent.clear()
+
+    def best(
+        self, res: StepResult, obs: Observation, post: np.ndarray | None = None
+    ) -> tuple[int, float, float, bool]:
+        """(sequence answer, its posterior, its score, whether retrieval confirms it)."""
+        j, m, score = res.best(post)
+        return j, m, score, confirmed(self.chart, j, obs.ids[: self.confirming(j)], self.params.agree)
+
+    def confirming(self, j: int) -> int:
+        """Retrieved candidates that may confirm an answer at ``j``: ``confirm_top``, fewer in a
+        small database, where they would cover half of it by chance."""
+        p = self.params
+        return max(1, min(p.confirm_top, int(0.5 * self.chart.same_way(j) / (2 * p.agree + 1))))
+
+    def online(self, res: StepResult, obs: Observation) -> Decision:
+        """The answer of the newest frame, from the frames so far."""
+        j, m, score, ok = self.best(res, obs)
+        self.recent.append(ok)
+        return self._choose(res, obs, j, m, score, float(np.mean(self.recent)), self.params.confirm_online)
+
+    def offline(self, results: Sequence[StepResult], observations: Sequence[Observation]) -> list[Decision]:
+        """Every frame's answer given the whole sequence (forward-backward posteriors)."""
+        posts = smooth(list(results))
+        best = [self.best(r, o, q) for r, o, q in zip(results, observations, posts, strict=True)]
+        ok = np.array([b[3] for b in best], float)
+        w = self.params.window
+        return [
+            self._choose(
+                r, o, j, m, score, float(ok[max(0, t - w + 1) : t + w].mean()), self.params.confirm_offline, q
+            )
+            for t, (r, o, q, (j, m, score, _)) in enumerate(
+                zip(results, observations, posts, best, strict=True)
+            )
+        ]
+
+    def _choose(
+        self,
+        res: StepResult,
+        obs: Observation,
+        j: int,
+        m: float,
+        score: float,
+        support: float,
+        need: float,
+        post: np.ndarray | None = None,
+    ) -> Decision:
+        single = int(obs.ids[0])
+        p = self.params
+        speed = res.speed(j, p.velocities, post)
+        agrees = confirmed(self.chart, j, obs.ids[:1], p.agree)
+        if agrees and self.chart.metric:  # a posed database: the best-matching image of that place
+            return Decision(single, m, support, None, speed)
+        deficit = (float(obs.scores[0]) - score) / obs.spread  # in spreads below the top-1
+        if agrees or (support >= need and deficit <= p.max_deficit):
+            # at the sequence's place, the best-scoring retrieved image (within ``snap``)
+            near = obs.ids[self.chart.close(np.full(len(obs.ids), j), obs.ids, p.snap)] if p.snap else []
+            return Decision(int(near[0]) if len(near) else j, m, support, None, speed)
+        ids, mass = res.marginal(post)
+        at = np.flatnonzero(ids == single)
+        return Decision(single, float(mass[at[0]]) if len(at) else 0.0, support, "single", None)
+
+
+def decide(
+    chart: Chart,
+    params: SequenceParams,
+    results: Sequence[StepResult],
+    observations: Sequence[Observation],
+    mode: str,
+) -> list[Decision]:
+    """Every frame's answer of one sequence (see :class:`Decider`)."""
+    d = Decider(chart, params)
+    if mode == "offline":
+        return d.offline(results, observations)
+    return [d.online(r, o) for r, o in zip(results, observations, strict=True)]
+
+
+def answer(
+    loc: Localization,
+    records: Sequence[ImageRecord],
+    db_id: int,
+    score: float,
+    pose: Pose | None,
+    info: dict[str, Any],
+    k: int,
+) -> None:
+    """Make ``db_id`` the answer of ``loc`` (first of ``topk_names``, its pose), keeping the
+    single-image answer in ``single_topk_*``."""
+    loc.single_topk_names = list(loc.topk_names)
+    loc.single_topk_scores = list(loc.topk_scores)
+    ids = [db_id] + [i for i in loc.topk_ids if i != db_id]
+    sc = [score] + [s for i, s in zip(loc.topk_ids, loc.topk_scores, strict=True) if i != db_id]
+    loc.topk_ids = ids[:k]
+    loc.topk_scores = sc[:k]
+    loc.topk_names = [records[i].name for i in loc.topk_ids]
+    loc.pose = pose
+    loc.sequence = info
+
+
+class SequenceRunner:
+    """Runs the sequence model (and/or the rig) over the localized queries of a run."""
+
+    def __init__(self, localizer: Localizer, options: SequenceOptions) -> None:
+        self.localizer = localizer
+        self.options = options
+        self.records: list[ImageRecord] = localizer.index.records
+        if options.rig is not None and any(r.pose is None for r in self.records):
+            missing = sum(r.pose is None for r in self.records)
+            raise NightlocError(
+                f"{localizer.index.path}: --rig needs database poses, and {missing} of the index's "
+                f"{len(self.records)} images have none"
+            )
+        rig = options.rig.extrinsics if options.rig is not None else None
+        self.chart, self.geometry = database_chart(self.records, options.params, rig)
+
+    def split(self, names: Sequence[str], listed: bool) -> tuple[list[FrameSequence], list[str]]:
+        """The sequences of ``names``; with a rig, every camera must be one of the rig's."""
+        seqs, notes = split_sequences(names, listed, self.options.max_gap, rig=self.options.rig is not None)
+        if self.options.rig is not None:
+            for seq in seqs:
+                for f in seq.frames:
+                    self.options.rig.camera(f.camera, f.name)
+        if self.options.mode is not None and self.geometry == "name order":
+            notes.append(
+                "the index has neither poses nor places: its images are taken as one traversal per "
+                "folder, in name order"
+            )
+        return seqs, notes
+
+    def apply(
+        self,
+        names: Sequence[str],
+        locs: Sequence[Localization | None],
+        listed: bool = False,
+        split: tuple[list[FrameSequence], list[str]] | None = None,
+    ) -> SequenceReport:
+        """Order ``names`` into sequences and answer every localized one of ``locs`` (the same
+        order; None = the image failed, and the sequence goes on around it). ``split``: what
+        :meth:`split` already made of ``names``."""
+        seqs, notes = split if split is not None else self.split(names, listed)
+        rep = SequenceReport(notes=list(notes))
+        for seq in seqs:
+            n = self._one(seq, locs, rep)
+            rep.sequences += n > 0
+            rep.frames += n
+        for loc in locs:
+            if loc is None or loc.sequence is None:
+                continue
+            rep.fallbacks += loc.sequence.get("fallback") is not None
+            if loc.single_topk_names and loc.topk_names[0] != loc.single_topk_names[0]:
+                rep.changed += 1
+        return rep
+
+    def _groups(
+        self, seq: FrameSequence, locs: Sequence[Localization | None]
+    ) -> list[tuple[list[tuple[Frame, Localization]], Step]]:
+        """The sequence's localized timestamps (groups of frames) and the step to each."""
+        groups = [[(f, locs[f.index]) for f in g if locs[f.index] is not None] for g in seq.groups]
+        out: list[tuple[list[tuple[Frame, Localization]], Step]] = []
+        prev: tuple[int, float | None] | None = None
+        for i, g in enumerate(groups):
+            if not g:
+                continue
+            t = g[0][0].time
+            gap = t - prev[1] if prev and t is not None and prev[1] is not None else None
+            out.append((g, Step(i - prev[0] if prev else 1, gap)))  # type: ignore[misc]
+            prev = (i, t)
+        return out
+
+    def _one(self, seq: FrameSequence, locs: Sequence[Localization | None], rep: SequenceReport) -> int:
+        steps = self._groups(seq, locs)
+        if not steps:
+            return 0
+        frames = sum(len(g) for g, _ in steps)
+        base = {"id": seq.id, "order": seq.order}
+        if self.options.mode is not None and len(steps) == 1 and self.options.rig is None:
+            rep.notes.append(f"sequence {seq.id} has one image: it keeps its single-image answer")
+            return frames
+        if self.options.mode is None:  # the rig alone: each timestamp by itself
+            for g, _ in steps:
+                t0 = time.perf_counter()
+                hyp, obs = self._rig_obs(g)
+                self._write(g, int(obs.ids[0]), float(obs.scores[0]), hyp, base, time.perf_counter() - t0)
+            return frames
+        params = self.options.params
+        filt = SequenceFilter(self.chart, params)
+        results: list[StepResult] = []
+        observations: list[Observation] = []
+        hyps: list[Any] = []
+        spent: list[float] = []
+        for g, step in steps:
+            t0 = time.perf_counter()
+            hyp, obs = (
+                self._rig_obs(g)
+                if self.options.rig is not None
+                else (None, observation(g[0][1], self.localizer))
+            )
+            results.append(filt.step(obs, step))
+            observations.append(obs)
+            hyps.append(hyp)
+            spent.append(time.perf_counter() - t0)
+        t0 = time.perf_counter()
+        mode = self.options.mode
+        decisions = decide(self.chart, params, results, observations, mode)
+        extra = (time.perf_counter() - t0) / len(results)
+        for pos, ((g, _), d, hyp, dt) in enumerate(zip(steps, decisions, hyps, spent, strict=True)):
+            info = {**base, "index": pos, "mode": mode, **decision_json(d)}
+            score = own_score(g[0][1], d.db_id, self.localizer) if hyp is None else _rig_support(hyp, d.db_id)
+            self._write(g, d.db_id, score, hyp, info, dt + extra)
+        return frames
+
+    def _rig_obs(self, group: list[tuple[Frame, Localization]]) -> tuple[Hypotheses, Observation]:
+        assert self.options.rig is not None
+        cands = {f.camera: (loc.cand_ids, loc.cand_scores) for f, loc in group}
+        hyp = hypotheses(cands, self.records, self.options.rig, self.options.rig_params)
+        ids, support, _ = hyp.per_state()
+        scale = float(np.mean([np.std(loc.cand_scores) for _, loc in group]))
+        return hyp, Observation(ids, support, scale=scale)
+
+    def _write(
+        self,
+        group: list[tuple[Frame, Localization]],
+        db_id: int,
+        score: float,
+        hyp: Hypotheses | None,
+        info: dict[str, Any],
+        seconds: float,
+    ) -> None:
+        """Make ``db_id`` the answer of the group's localizations (a rig: the vehicle's, each
+        camera's pose through its extrinsics); ``seconds``: the sequence step's time."""
+        per = seconds / len(group)
+        k = self.localizer.k
+        if hyp is None:
+            loc = group[0][1]
+            answer(loc, self.records, db_id, score, self.records[db_id].pose, info, k)
+            loc.timings["sequence"] = per
+            return
+        rig = self.options.rig
+        assert rig is not None
+        vehicle = vehicle_of(hyp, db_id, self.records, rig)
+        cams = camera_answers(hyp, vehicle, rig, [f.camera for f, _ in group], self.options.rig_params)
+        rig_info = {**info, "rig_support": score, "rig_cameras": len(group)}
+        for f, loc in group:
+            pose, j, s = cams[f.camera]
+            own = s if math.isfinite(s) else own_score(loc, j, self.localizer)
+            answer(loc, self.records, j, own, pose, rig_info, k)
+            loc.timings["sequence"] = per
+
+
+def decision_json(d: Decision) -> dict[str, Any]:
+    """A decision's facts for the JSONL's ``sequence`` object."""
+    return {"posterior": d.posterior, "support": d.support, "fallback": d.fallback, "speed": d.speed}
+
+
+def _rig_support(hyp: Hypotheses, db_id: int) -> float:
+    mine = np.flatnonzero(hyp.ids == db_id)
+    return float(hyp.support[mine].max()) if len(mine) else 0.0
+
+
+def own_score(loc: Localization, db_id: int, localizer: Localizer) -> float:
+    """The query's similarity to database image ``db_id`` (from its top-K, else computed)."""
+    hit = np.flatnonzero(loc.cand_ids == db_id)
+    if len(hit):
+        return float(loc.cand_scores[hit[0]])
+    if loc.descriptor is None:
+        return float("nan")
+    return float(similarity(loc, [db_id], localizer)[0])
+
+
+class StreamLocalizer:
+    """Online sequence localization for a robot that feeds frames one by one.
+
+    ``push(image, timestamp=...)`` localizes a frame and returns its sequence answer, which
+    uses only the frames pushed before it (with the same fallback as ``--sequence online``);
+    ``skip()`` counts a frame that could not be used; ``reset()`` starts a new sequence (also
+    done on a time gap over ``max_gap``). Timestamps are seconds, finite and increasing.
+    """
+
+    def __init__(
+        self,
+        localizer: Localizer,
+        condition: str,
+        params: SequenceParams | None = None,
+        max_gap: float | None = 10.0,
+    ) -> None:
+        self.localizer = localizer
+        self.condition = condition
+        self.options = SequenceOptions("online", params or SequenceParams(), max_gap)
+        self.chart, _ = database_chart(localizer.index.records, self.options.params)
+        self.filter = SequenceFilter(self.chart, self.options.params)
+        self.decider = Decider(self.chart, self.options.params)
+        self._last: float | None = None
+        self._frames = 0
+        self._index = 0
+
+    def reset(self) -> None:
+        """Start a new sequence."""
+        self.filter.reset()
+        self.decider.reset()
+        self._last, self._frames, self._index = None, 0, 0
+
+    def skip(self) -> None:
+        """Count a frame that could not be used (the next step is one frame longer)."""
+        self._frames += 1
+
+    def push(
+        self, image: np.ndarray | str | os.PathLike, timestamp: float | None = None, name: str | None = None
+    ) -> Localization:
+        """Localize one frame and answer it from the frames pushed so far."""
+        label = name or (str(image) if isinstance(image, (str, os.PathLike)) else "frame")
+        gap = self._gap(timestamp, label)
+        loc = self.localizer.localize(image, self.condition, name=name, candidates=self.options.candidates)
+        if gap is not None and self.options.max_gap is not None and gap > self.options.max_gap:
+            self.reset()
+            gap = None
+        t0 = time.perf_counter()
+        obs = observation(loc, self.localizer)
+        res = self.filter.step(obs, Step(self._frames + 1, gap))
+        d = self.decider.online(res, obs)
+        info = {"id": "stream", "index": self._index, "mode": "online", "order": "pushed", **decision_json(d)}
+        recs = self.localizer.index.records
+        score = own_score(loc, d.db_id, self.localizer)
+        answer(loc, recs, d.db_id, score, recs[d.db_id].pose, info, self.localizer.k)
+        loc.timings["sequence"] = time.perf_counter() - t0
+        self._last = timestamp if timestamp is not None else self._last
+        self._frames, self._index = 0, self._index + 1
+        return loc
+
+    def _gap(self, timestamp: float | None, label: str) -> float | None:
+        """Seconds since the previous frame (None without timestamps); bad ones are errors."""
+        if timestamp is None:
+            return None
+        if isinstance(timestamp, bool) or not isinstance(timestamp, (int, float, np.integer, np.floating)):
+            raise NightlocError(f"{label}: timestamp must be a number of seconds, got {timestamp!r}")
+        if not math.isfinite(float(timestamp)):
+            raise NightlocError(f"{label}: timestamp must be a finite number of seconds, got {timestamp}")
+        if self._last is None:
+            return None
+        gap = float(timestamp) - self._last
+        if gap < 0:
+            raise NightlocError(
+                f"{label}: timestamp {timestamp} is before the previous frame's ({self._last}); "
+                "call reset() to start a new sequence"
+            )
+        return gap
