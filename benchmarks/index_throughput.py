@@ -49,7 +49,7 @@ def main(quick, archs, model_dirs, n_images, max_side, int8, cores, json_out) ->
     """Images per second of build_index, per backbone and precision."""
     from nightloc.runtime.core.records import ImageRecord
     from nightloc.runtime.describe.manifest import load_manifest
-    from nightloc.runtime.index.build import build_index
+    from nightloc.runtime.index import build_index
 
     started = time.time()
     machine = machine_info()

@@ -193,7 +193,7 @@ DB_CONDITION = "overcast-reference"
 def build_demo_index(model_dir: Path, db: list[Path], out: Path, precision: str = "fp32") -> Path:
     """An index of the demo's database images (``db/<name>``, condition overcast-reference)."""
     from nightloc.runtime.core.records import ImageRecord
-    from nightloc.runtime.index.build import build_index
+    from nightloc.runtime.index import build_index
 
     recs = [ImageRecord(name=f"db/{p.name}", path=p, condition=DB_CONDITION) for p in db]
     build_index(model_dir, recs, out, precision=precision, threads=cores(), overwrite=True)

@@ -56,7 +56,7 @@ def test_missing_query_image_names_list_and_line(sample, tmp_path):
 
 
 def test_index_the_real_sample(sample, tmp_path):
-    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.cli.index import cli as index_cli
     from tiny_model import make_tiny_model
 
     model = make_tiny_model(tmp_path / "m")
@@ -106,8 +106,8 @@ def test_synthetic_aachen_is_the_robotcar_world_relaid(aachen_world):
 def test_synthetic_aachen_train_index_run_eval(aachen_world, tmp_path):
     """fit (condition experts, day-night bins) -> export -> index -> run night queries -> eval."""
     from nightloc.export.onnx_export import export_model
+    from nightloc.runtime.cli.index import cli as index_cli
     from nightloc.runtime.evaluation.evaluate import evaluate
-    from nightloc.runtime.index.build import cli as index_cli
     from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.train.config import TrainConfig
     from nightloc.train.fit import fit

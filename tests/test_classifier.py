@@ -17,7 +17,7 @@ from nightloc.runtime.core.records import ImageRecord
 from nightloc.runtime.describe.classifier import ModelClassifier, load_classifier
 from nightloc.runtime.describe.manifest import load_manifest
 from nightloc.runtime.imaging.images import read_image
-from nightloc.runtime.index.build import build_index
+from nightloc.runtime.index import build_index
 from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.readers import open_dataset
 from nightloc.synth import SynthConfig, synthesize

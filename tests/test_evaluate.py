@@ -192,8 +192,8 @@ def test_empty_result_file_is_an_error_naming_it(tmp_path):
 def test_synthetic_world_end_to_end(tmp_path):
     """synthesize -> index the reference traversal -> run every query -> eval (tiny model: plumbing)."""
     from nightloc import synth
+    from nightloc.runtime.cli.index import cli as index_cli
     from nightloc.runtime.core.conditions import ROBOTCAR_CONDITIONS
-    from nightloc.runtime.index.build import cli as index_cli
     from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.runtime.readers import open_dataset
     from tiny_model import TINY_BINS, make_tiny_model
@@ -416,7 +416,7 @@ def _frame(p: int) -> str:
 @pytest.fixture(scope="module")
 def nordland_run(tmp_path_factory):
     """A Nordland-style folder (summer database, winter queries), indexed and run with a tiny model."""
-    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.cli.index import cli as index_cli
     from nightloc.runtime.localize.run import cli as run_cli
     from tiny_model import make_images, make_tiny_model, noisy
 

@@ -18,12 +18,15 @@ from click.testing import CliRunner
 
 ray = pytest.importorskip("ray", reason="engine ray needs the [ray] extra (pip install 'nightloc[ray]')")
 
+from nightloc.runtime.cli.index import cli  # noqa: E402
 from nightloc.runtime.core.errors import FormatError, ImageError, NightlocError  # noqa: E402
 from nightloc.runtime.describe.describer import Describer  # noqa: E402
-from nightloc.runtime.index import build as index_mod  # noqa: E402
+from nightloc.runtime.index import build_index  # noqa: E402
 from nightloc.runtime.index import ray_extract as extract_ray  # noqa: E402
-from nightloc.runtime.index.build import build_index, cli, work_dir_of  # noqa: E402
+from nightloc.runtime.index import shards as index_mod  # noqa: E402
+from nightloc.runtime.index.database import load_database  # noqa: E402
 from nightloc.runtime.index.ray_extract import ShardWorker, plan_actors, plan_object_store  # noqa: E402
+from nightloc.runtime.index.shards import work_dir_of  # noqa: E402
 from tiny_model import make_db_folder, make_images, make_tiny_model  # noqa: E402
 
 N = 24
@@ -174,7 +177,7 @@ def test_ray_build_is_byte_identical_to_local(world, tmp_path):
 def test_actor_threads_do_not_change_the_bits(world, tmp_path):
     """Actors left to choose their threads (2 here) give the shards a 1-thread local run gives."""
     d = Describer(world["model"], threads=1)
-    recs = index_mod.load_database(world["db"])[1]
+    recs = load_database(world["db"])[1]
     bins = [d.bin_for(r.condition) for r in recs]
     jobs = [
         index_mod.ShardJob(i, lo, min(N, lo + SHARD), tmp_path / f"s{i}.npz")

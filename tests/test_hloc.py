@@ -14,14 +14,14 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
+from nightloc.runtime.cli.index import cli as index_cli
 from nightloc.runtime.formats.hloc import (
     read_global_descriptors,
     read_pairs,
     write_global_descriptors,
     write_pairs,
 )
-from nightloc.runtime.index.build import cli as index_cli
-from nightloc.runtime.index.build import load_index
+from nightloc.runtime.index import load_index
 from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.readers import open_dataset
 from nightloc.synth import synthesize

@@ -250,7 +250,7 @@ def test_bad_max_pixels_is_no_import_traceback_and_help_works(tmp_path):
 
     env = {**os.environ, "NIGHTLOC_MAX_PIXELS": "abc"}
     r = subprocess.run(
-        [sys.executable, "-c", "from nightloc.runtime.index.build import cli; cli()", "-h"],
+        [sys.executable, "-c", "from nightloc.runtime.cli.index import cli; cli()", "-h"],
         capture_output=True,
         text=True,
         env=env,

@@ -12,6 +12,7 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import fail_fsync_of
+from nightloc.runtime.cli.index import cli
 from nightloc.runtime.core.errors import (
     FormatError,
     ImageError,
@@ -21,8 +22,9 @@ from nightloc.runtime.core.errors import (
 )
 from nightloc.runtime.describe.describer import Describer
 from nightloc.runtime.index import build as index_mod
+from nightloc.runtime.index import build_index, load_index
 from nightloc.runtime.index import hnsw as index_hnsw
-from nightloc.runtime.index.build import build_index, cli, load_index, work_dir_of
+from nightloc.runtime.index.shards import work_dir_of
 from tiny_model import make_db_folder, make_images, make_pose, make_tiny_model, noisy, write_rgb
 
 N = 24

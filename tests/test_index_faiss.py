@@ -13,11 +13,13 @@ from click.testing import CliRunner
 
 pytest.importorskip("faiss")
 
+from nightloc.runtime.cli.index import cli  # noqa: E402
 from nightloc.runtime.core.errors import FormatError, NightlocError  # noqa: E402
 from nightloc.runtime.describe.describer import Describer  # noqa: E402
 from nightloc.runtime.index import build as index_mod  # noqa: E402
+from nightloc.runtime.index import build_index, load_index  # noqa: E402
 from nightloc.runtime.index import faiss_ivf as F  # noqa: E402
-from nightloc.runtime.index.build import build_index, cli, load_index, work_dir_of  # noqa: E402
+from nightloc.runtime.index.shards import work_dir_of  # noqa: E402
 from nightloc.runtime.localize.run import cli as run_cli  # noqa: E402
 from tiny_model import make_db_folder, make_images, make_tiny_model, noisy, write_rgb  # noqa: E402
 

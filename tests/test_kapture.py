@@ -15,10 +15,10 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
+from nightloc.runtime.cli.index import cli as index_cli
 from nightloc.runtime.core.errors import FormatError
 from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.imaging.images import header_size
-from nightloc.runtime.index.build import cli as index_cli
 from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.readers import detect_kind, find_layout, open_dataset
 from nightloc.runtime.readers.robotcar import read_intrinsics
@@ -78,7 +78,7 @@ def _write_kapture(world, out):
 
 
 def test_a_kapture_of_the_synthetic_world_is_indexed_and_run(tmp_path):
-    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.cli.index import cli as index_cli
     from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.synth import synthesize
     from tiny_model import make_tiny_model
@@ -120,7 +120,7 @@ def test_a_kapture_of_the_synthetic_world_is_indexed_and_run(tmp_path):
 @pytest.fixture(scope="module")
 def aachen_kapture(tmp_path_factory):
     """The sample's kapture twin indexed and run with --images (its images lie in images_upright/)."""
-    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.cli.index import cli as index_cli
     from nightloc.runtime.localize.run import cli as run_cli
     from tiny_model import make_tiny_model
 
@@ -213,7 +213,7 @@ def _script(name):
 @pytest.fixture(scope="module")
 def kapture_run(tmp_path_factory):
     """The synthetic world indexed and its night queries run with --kapture (and --h5 to compare)."""
-    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.cli.index import cli as index_cli
     from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.synth import synthesize
     from tiny_model import make_tiny_model
@@ -252,7 +252,7 @@ def kapture_run(tmp_path_factory):
 
 
 def test_kapture_reads_back_the_database_and_the_queries(kapture_run):
-    from nightloc.runtime.index.build import load_index
+    from nightloc.runtime.index import load_index
 
     tmp = kapture_run["tmp"]
     ix = load_index(tmp / "i")

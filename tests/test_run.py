@@ -18,7 +18,7 @@ from click.testing import CliRunner
 from conftest import data_dir
 from nightloc.runtime.core.errors import ImageError, MismatchError
 from nightloc.runtime.core.pose import Pose
-from nightloc.runtime.index.build import build_index
+from nightloc.runtime.index import build_index
 from nightloc.runtime.localize import run as run_mod
 from nightloc.runtime.localize.run import (
     Localizer,
@@ -265,7 +265,7 @@ def test_strict_api_raises_image_error(world, tmp_path):
 def test_robotcar_demo_smoke(tmp_path):
     demo = data_dir("robotcar-night-demo")
     model = make_tiny_model(tmp_path / "m")
-    from nightloc.runtime.index.build import cli as index_cli
+    from nightloc.runtime.cli.index import cli as index_cli
 
     r = CliRunner().invoke(
         index_cli,

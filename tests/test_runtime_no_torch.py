@@ -34,7 +34,7 @@ SCRIPT = textwrap.dedent(
     for m in pkgutil.walk_packages(rt.__path__, "nightloc.runtime."):
         importlib.import_module(m.name)
     from tiny_model import make_db_folder, make_images, make_tiny_model, noisy
-    from nightloc.runtime.index.build import build_index
+    from nightloc.runtime.index import build_index
     from nightloc.runtime.localize.run import Localizer
 
     imgs = make_images(8, seed=4)

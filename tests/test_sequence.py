@@ -12,10 +12,10 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
+from nightloc.runtime.cli.index import cli as index_cli
 from nightloc.runtime.core.errors import NightlocError
 from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.core.records import ImageRecord
-from nightloc.runtime.index.build import cli as index_cli
 from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.sequence.frames import natural_key, split_sequences, timestamp
 from nightloc.runtime.sequence.graph import OrderChart, PoseChart, database_chart

@@ -144,8 +144,8 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, 
     OUT_DIR is new, empty or an earlier demo's folder; the demo never writes over a file it did
     not write (a train.toml of your own) unless --overwrite."""
     from nightloc.export.cli import main as export_cli
+    from nightloc.runtime.cli.index import cli as index_cli
     from nightloc.runtime.evaluation.evaluate import cli as eval_cli
-    from nightloc.runtime.index.build import cli as index_cli
     from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.synth import cli as synth_cli
 

@@ -252,7 +252,7 @@ def _cameras_of(root: Path) -> dict[str, CameraModel]:
 
 
 def write_index_kapture(index: Any, out: str | os.PathLike, overwrite: bool = False) -> int:
-    """The database of a loaded index (:class:`~nightloc.runtime.index.build.ImageIndex`) as a
+    """The database of a loaded index (:class:`~nightloc.runtime.index.store.ImageIndex`) as a
     kapture folder (the "mapping" of kapture-localization), with the dataset's intrinsics
     where its layout has them."""
     vecs = index.vectors()

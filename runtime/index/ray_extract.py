@@ -1,7 +1,7 @@
 """``--engine ray``: describe the resumable shards of nightloc-index with Ray actors.
 
 Each of K actors builds one :class:`Describer` (the model is loaded once per actor) and runs
-:func:`index.describe_shard` on the shards it is given; the driver writes every shard file as
+:func:`shards.describe_shard` on the shards it is given; the driver writes every shard file as
 its result arrives (so an interrupted build keeps them) and calls ``done`` for the progress
 bar. Results are plain arrays, so the work folder needs no shared filesystem, but the images
 (and the model folder) must be readable by every worker at the path the driver sees: on one
@@ -30,7 +30,7 @@ import numpy as np
 from ..core.errors import NightlocError
 from ..core.records import ImageRecord
 from ..describe.describer import Describer
-from . import build as index_mod
+from . import shards
 
 RAY_HINT = "engine ray needs ray: pip install 'nightloc[ray]'"
 #: resubmissions of a shard whose worker died (crash, OOM kill, lost node) before giving up
@@ -178,7 +178,7 @@ class ShardWorker:
             return {"error": self.error}
         assert self.describer is not None
         try:
-            shard = index_mod.describe_shard(
+            shard = shards.describe_shard(
                 self.describer, _Window(recs, lo), _Window(bins, lo), lo, lo + len(recs), strict
             )
         except NightlocError as e:
@@ -230,11 +230,11 @@ def _died(e: BaseException) -> bool:
 
 
 def describe_shards(
-    spec: index_mod.DescribeSpec,
+    spec: shards.DescribeSpec,
     recs: Sequence[ImageRecord],
     bins: Sequence[str],
-    todo: Sequence[index_mod.ShardJob],
-    done: Callable[[index_mod.ShardJob], None],
+    todo: Sequence[shards.ShardJob],
+    done: Callable[[shards.ShardJob], None],
     *,
     address: str | None = None,
     actors: int | None = None,
@@ -286,15 +286,15 @@ def _run(
     new_actor: Callable[[], Any],
     recs: Sequence[ImageRecord],
     bins: Sequence[str],
-    todo: Sequence[index_mod.ShardJob],
-    done: Callable[[index_mod.ShardJob], None],
+    todo: Sequence[shards.ShardJob],
+    done: Callable[[shards.ShardJob], None],
     strict: bool,
     retries: int,
 ) -> None:
     """The submit/wait loop: one shard per idle actor, results written in the order they come."""
     queue = collections.deque((job, 0) for job in todo)
     idle = collections.deque(handles)
-    pending: dict[Any, tuple[int, index_mod.ShardJob, int]] = {}
+    pending: dict[Any, tuple[int, shards.ShardJob, int]] = {}
     while queue or pending:
         while queue and idle:
             slot = idle.popleft()
@@ -327,7 +327,7 @@ def _run(
                 continue
             if "error" in out:
                 raise _rebuild_error(*out["error"])
-            index_mod.write_shard(job, {k: np.asarray(v) for k, v in out["shard"].items()})
+            shards.write_shard(job, {k: np.asarray(v) for k, v in out["shard"].items()})
             done(job)
             idle.append(slot)
 

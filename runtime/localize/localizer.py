@@ -17,7 +17,7 @@ from ..describe.classifier import AUTO, BinChoice, ConditionClassifier, check_fa
 from ..describe.describer import Describer
 from ..imaging.images import MAX_PIXELS, check_array, read_image
 from ..imaging.prefetch import prefetch_images
-from ..index.build import ImageIndex, load_index
+from ..index import ImageIndex, load_index
 from .queries import QueryItem
 
 

@@ -30,7 +30,7 @@ from ..core.pose import Pose
 from ..core.progress import progress_bar
 from ..describe.classifier import AUTO
 from ..formats.results import write_results
-from ..index.build import check_search_options
+from ..index import check_search_options
 from ..readers import find_layout
 from ..sequence.hmm import MODES, SequenceParams
 from ..sequence.rig import Rig
