@@ -500,11 +500,11 @@ class FaissConfig:
 
 def faiss_configs(n: int, dim: int) -> list[FaissConfig]:
     """The indexes measured at size ``n``: the automatic choice around its steps, PQ with refinement."""
-    from nightloc.runtime.index import faiss_ivf as F
+    from nightloc.runtime.index import faiss_plan as P
 
-    nlist = F.default_nlist(n)
-    m = F.pq_m(dim)
-    bits = "" if n >= F.MIN_PER_CENTROID * 256 else "x4"  # 8-bit PQ needs 9,984 training vectors
+    nlist = P.default_nlist(n)
+    m = P.pq_m(dim)
+    bits = "" if n >= P.MIN_PER_CENTROID * 256 else "x4"  # 8-bit PQ needs 9,984 training vectors
     raw = n * dim * 4
     room = shutil.disk_usage(tempfile.gettempdir()).free > 1.2 * raw
     if raw <= FAISS_RAW_MAX_BYTES and not room:
@@ -513,9 +513,9 @@ def faiss_configs(n: int, dim: int) -> list[FaissConfig]:
             f"{tempfile.gettempdir()}"
         )
     pq = FaissConfig(f"IVF{nlist},PQ{m}{bits}np", refine=raw <= FAISS_RAW_MAX_BYTES and room)
-    if n <= F.flat_max(dim):
+    if n <= P.flat_max(dim):
         return [FaissConfig("Flat"), FaissConfig(f"IVF{nlist},Flat"), pq]
-    if n <= F.ivf_flat_max(dim):
+    if n <= P.ivf_flat_max(dim):
         return [FaissConfig(f"IVF{nlist},Flat"), pq]
     return [pq]
 
@@ -580,6 +580,7 @@ def run_faiss_row(
     import faiss
 
     from nightloc.runtime.index import faiss_ivf as F
+    from nightloc.runtime.index import faiss_plan as P
 
     n = data.n
     load_start = list(os.getloadavg())
@@ -589,7 +590,7 @@ def run_faiss_row(
         q = whiten(q)
     q = np.ascontiguousarray(q, dtype=np.float32)
     nq = len(q)
-    plans = {c: F.plan_factory(n, dim, c.factory) for c in configs}
+    plans = {c: P.plan_factory(n, dim, c.factory) for c in configs}
     n_train = max(p.train_size(n) for p in plans.values())
     gc.collect()
     rss0 = rss_bytes()  # before the training sample (freed during the row) and every index

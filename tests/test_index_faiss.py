@@ -19,6 +19,7 @@ from nightloc.runtime.describe.describer import Describer  # noqa: E402
 from nightloc.runtime.index import build as index_mod  # noqa: E402
 from nightloc.runtime.index import build_index, load_index  # noqa: E402
 from nightloc.runtime.index import faiss_ivf as F  # noqa: E402
+from nightloc.runtime.index import faiss_plan as P  # noqa: E402
 from nightloc.runtime.index.shards import work_dir_of  # noqa: E402
 from nightloc.runtime.localize.run import cli as run_cli  # noqa: E402
 from tiny_model import make_db_folder, make_images, make_tiny_model, noisy, write_rgb  # noqa: E402
@@ -92,7 +93,7 @@ def test_metadata_files_and_nprobe_override(world):
     meta = json.loads((world["root"] / "ivf" / "index.json").read_text())
     assert meta["backend"] == "faiss" and meta["metric"] == "ip" and meta["factory"] == "IVF2,Flat"
     assert (meta["nlist"], meta["nprobe"], meta["ntotal"], meta["refine"]) == (2, 2, N, False)
-    assert meta["train_size"] == min(N, F.TRAIN_PER_LIST * 2) and meta["is_trained"] and meta["faiss_version"]
+    assert meta["train_size"] == min(N, P.TRAIN_PER_LIST * 2) and meta["is_trained"] and meta["faiss_version"]
     header = {"fourcc": "IwFl", "d": DIM, "ntotal": N, "is_trained": True, "metric_type": 0}
     assert meta["faiss_header"] == header
     files = ["faiss.index", "index.json", "records.jsonl"]
@@ -332,7 +333,7 @@ def test_shards_merged_like_one_sequential_add(vecs, tmp_path, monkeypatch):
     merged, _ = _build(tmp_path / "m", vecs, threads=2, factory="IVF8,Flat")
     assert sorted(s for _, s, _ in where) == list(range(0, 3000, 500)) and not any(m for m, _, _ in where)
     index = F.train_index(
-        F.plan_factory(3000, DIM, "IVF8,Flat"), DIM, F.sample_rows(vecs["chunks"], 3000, 400, 0), threads=1
+        P.plan_factory(3000, DIM, "IVF8,Flat"), DIM, F.sample_rows(vecs["chunks"], 3000, 400, 0), threads=1
     )
     index.add(vecs["x"])
     F.faiss.write_index(index, str(tmp_path / "seq.index"))
@@ -343,36 +344,36 @@ def test_polysemous_pq_is_built_without_it_and_says_so(vecs, tmp_path):
     meta, lines = _build(tmp_path, vecs, factory="IVF8,PQ8x4")
     assert meta["factory"] == "IVF8,PQ8x4np" and meta["factory_given"] == "IVF8,PQ8x4"
     assert any("polysemous" in s and "'IVF8,PQ8x4np'" in s for s in lines)
-    assert F.plan_factory(3000, DIM, "OPQ8_48,IVF8,PQ8x4").factory == "OPQ8_48,IVF8,PQ8x4np"
+    assert P.plan_factory(3000, DIM, "OPQ8_48,IVF8,PQ8x4").factory == "OPQ8_48,IVF8,PQ8x4np"
 
 
 def test_pq_training_needs_enough_descriptors():
     with pytest.raises(NightlocError, match=r"PQ of 256 centroids needs >= 9,984 descriptors .*\(PQ8x4np\)"):
-        F.plan_factory(3000, DIM, "IVF8,PQ8np")
+        P.plan_factory(3000, DIM, "IVF8,PQ8np")
     with pytest.raises(NightlocError, match=r"IVF8 needs >= 312 .* has 100: use IVF2"):
-        F.plan_factory(100, DIM, "IVF8,Flat")
+        P.plan_factory(100, DIM, "IVF8,Flat")
     with pytest.raises(NightlocError, match=r"has 20: use 'Flat'"):
-        F.plan_factory(20, DIM, "IVF1,Flat")
+        P.plan_factory(20, DIM, "IVF1,Flat")
 
 
 def test_automatic_factory_and_nprobe_by_size():
-    assert F.flat_max(512) == 50_000 and F.ivf_flat_max(512) == 1_000_000 and F.flat_max(2048) == 12_500
-    assert F.auto_factory(50_000, 512) == "Flat"
-    assert F.auto_factory(50_001, 512) == "IVF1024,Flat"
-    assert F.auto_factory(1_000_000, 512) == "IVF4096,Flat"
-    assert F.auto_factory(1_000_001, 512) == "IVF4096,PQ64np"
-    assert F.auto_factory(10_000_000, 512) == "IVF4096,PQ64np"  # nlist stops at MAX_AUTO_NLIST
-    assert F.auto_factory(20_000, 2048) == "IVF512,Flat"  # the exact scan is bounded by n x dim
-    assert F.default_nlist(200_000) == 2048 and F.default_nlist(10**8) == F.MAX_AUTO_NLIST
-    assert F.pq_m(512) == 64 and F.pq_m(2048) == 64 and F.pq_m(48) == 6 and F.pq_m(100) == 10
+    assert P.flat_max(512) == 50_000 and P.ivf_flat_max(512) == 1_000_000 and P.flat_max(2048) == 12_500
+    assert P.auto_factory(50_000, 512) == "Flat"
+    assert P.auto_factory(50_001, 512) == "IVF1024,Flat"
+    assert P.auto_factory(1_000_000, 512) == "IVF4096,Flat"
+    assert P.auto_factory(1_000_001, 512) == "IVF4096,PQ64np"
+    assert P.auto_factory(10_000_000, 512) == "IVF4096,PQ64np"  # nlist stops at MAX_AUTO_NLIST
+    assert P.auto_factory(20_000, 2048) == "IVF512,Flat"  # the exact scan is bounded by n x dim
+    assert P.default_nlist(200_000) == 2048 and P.default_nlist(10**8) == P.MAX_AUTO_NLIST
+    assert P.pq_m(512) == 64 and P.pq_m(2048) == 64 and P.pq_m(48) == 6 and P.pq_m(100) == 10
     for n in (39, 100, 5_000, 80_000, 3_000_000):
-        assert F.default_nlist(n) <= n // 39 and F.default_nlist(n) & (F.default_nlist(n) - 1) == 0
-    steps = F.NPROBE_BY_SIZE
+        assert P.default_nlist(n) <= n // 39 and P.default_nlist(n) & (P.default_nlist(n) - 1) == 0
+    steps = P.NPROBE_BY_SIZE
     for j, (limit, nprobe) in enumerate(steps):
-        assert F.default_nprobe(limit, 1 << 20) == nprobe
-        nxt = steps[j + 1][1] if j + 1 < len(steps) else F.NPROBE_LARGE
-        assert F.default_nprobe(limit + 1, 1 << 20) == nxt
-    assert F.default_nprobe(10**9, 8) == 8  # never more lists than there are
+        assert P.default_nprobe(limit, 1 << 20) == nprobe
+        nxt = steps[j + 1][1] if j + 1 < len(steps) else P.NPROBE_LARGE
+        assert P.default_nprobe(limit + 1, 1 << 20) == nxt
+    assert P.default_nprobe(10**9, 8) == 8  # never more lists than there are
 
 
 def test_missing_faiss_is_one_line_before_any_work(world, tmp_path, monkeypatch):
