@@ -306,7 +306,7 @@ def _run_peak(model_dir: Path, d: bm.Demo, work: Path, mode: str) -> int:
             "--overwrite", "--quiet"]  # fmt: skip
     # the process's own VmHWM at exit (a child's ru_maxrss would include the forking parent's RSS)
     code = (
-        "import sys, json; from nightloc.runtime.localize.run import cli\n"
+        "import sys, json; from nightloc.runtime.cli.run import cli\n"
         "try:\n    cli(sys.argv[1:], standalone_mode=False)\n"
         "finally:\n    print([l for l in open('/proc/self/status') if l.startswith('VmHWM')][0].split()[1])"
     )

@@ -1,7 +1,7 @@
 """Per-query latency on 2 cores: decode -> descriptor -> search -> pose, ONNX Runtime vs torch eager.
 
 Mode 1 (default): for each backbone (efficientnet_lite0, resnet50), single-scale and multi-scale,
-onnxruntime fp32 and int8 (``nightloc.runtime.localize.run.Localizer``, as deployed) against torch-eager
+onnxruntime fp32 and int8 (``nightloc.runtime.localize.localizer.Localizer``, as deployed) against torch-eager
 extraction of the *same* model on the same pixels (what a research codebase runs today), plus
 the same HNSW search and pose lookup. All configurations are measured round-robin, query by
 query, so machine noise hits them alike. Reported: p50/p95 per stage and in total, the speed-up,
@@ -103,7 +103,7 @@ def run_latency(
     int8: bool,
     max_calibration: int,
 ) -> dict[str, Any]:
-    from nightloc.runtime.localize.run import Localizer
+    from nightloc.runtime.localize.localizer import Localizer
 
     d = bm.demo()
     stream = [d.queries[i % len(d.queries)] for i in range(n_queries)]
@@ -244,7 +244,7 @@ def _probe(model_dir: Path, index_dir: Path, image: Path) -> dict[str, Any]:
 def run_constant_cost(
     ns: list[int], arch: str, n_specific: int, max_side: int, scales: list[float], n_queries: int, work: Path
 ) -> dict[str, Any]:
-    from nightloc.runtime.localize.run import Localizer
+    from nightloc.runtime.localize.localizer import Localizer
 
     d = bm.demo()
     stream = [d.queries[i % len(d.queries)] for i in range(n_queries)]

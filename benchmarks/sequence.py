@@ -53,11 +53,11 @@ from benchmarks.common import (  # noqa: E402
     summarize,
     write_result,
 )
+from nightloc.runtime.core.localization import Localization  # noqa: E402
 from nightloc.runtime.core.pose import localized, pose_errors  # noqa: E402
 from nightloc.runtime.core.records import ImageRecord  # noqa: E402
 from nightloc.runtime.describe.describer import Describer  # noqa: E402
 from nightloc.runtime.imaging.images import read_image  # noqa: E402
-from nightloc.runtime.localize.run import Localization  # noqa: E402
 from nightloc.runtime.sequence.graph import OrderChart, PoseChart  # noqa: E402
 from nightloc.runtime.sequence.hmm import Observation, SequenceFilter, SequenceParams, Step  # noqa: E402
 from nightloc.runtime.sequence.rig import Rig  # noqa: E402

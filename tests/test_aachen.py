@@ -107,8 +107,8 @@ def test_synthetic_aachen_train_index_run_eval(aachen_world, tmp_path):
     """fit (condition experts, day-night bins) -> export -> index -> run night queries -> eval."""
     from nightloc.export.onnx_export import export_model
     from nightloc.runtime.cli.index import cli as index_cli
+    from nightloc.runtime.cli.run import cli as run_cli
     from nightloc.runtime.evaluation.evaluate import evaluate
-    from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.train.config import TrainConfig
     from nightloc.train.fit import fit
 

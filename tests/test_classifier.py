@@ -11,6 +11,7 @@ import torch
 from click.testing import CliRunner
 
 from nightloc.export.onnx_export import export_model
+from nightloc.runtime.cli.run import cli as run_cli
 from nightloc.runtime.core.conditions import BinTable
 from nightloc.runtime.core.errors import FormatError, MismatchError, NightlocError
 from nightloc.runtime.core.records import ImageRecord
@@ -18,7 +19,6 @@ from nightloc.runtime.describe.classifier import ModelClassifier, load_classifie
 from nightloc.runtime.describe.manifest import load_manifest
 from nightloc.runtime.imaging.images import read_image
 from nightloc.runtime.index import build_index
-from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.readers import open_dataset
 from nightloc.synth import SynthConfig, synthesize
 from nightloc.train.checkpoint import read_checkpoint, replace_classifier, save_checkpoint

@@ -66,8 +66,8 @@ def test_without_a_date_table_queries_are_one_condition(cmu_world, tmp_path):
 
 def test_run_and_eval_name_queries_by_file_name(cmu_world, tmp_path):
     from nightloc.runtime.cli.index import cli as index_cli
+    from nightloc.runtime.cli.run import cli as run_cli
     from nightloc.runtime.evaluation.evaluate import evaluate
-    from nightloc.runtime.localize.run import cli as run_cli
     from tiny_model import make_tiny_model
 
     cw = cmu_world["cmu"]

@@ -12,7 +12,7 @@ import json
 import pytest
 from click.testing import CliRunner
 
-from nightloc.runtime.formats.results import read_results
+from nightloc.runtime.core.results import read_results
 from nightloc.train.demo import main as demo_main
 
 pytestmark = pytest.mark.slow

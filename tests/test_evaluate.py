@@ -11,18 +11,18 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import fail_fsync_of
+from nightloc.runtime.cli.evaluate import cli
 from nightloc.runtime.core.errors import FormatError
 from nightloc.runtime.core.pose import Pose, quat_to_rot, rot_to_quat
 from nightloc.runtime.core.records import Dataset, ImageRecord
+from nightloc.runtime.core.results import write_results
 from nightloc.runtime.evaluation.evaluate import (
-    cli,
     evaluate,
     evaluate_poses,
     evaluate_recall,
     match_line,
     plot_cdfs,
 )
-from nightloc.runtime.formats.results import write_results
 from tiny_model import make_pose, write_rgb
 
 
@@ -193,8 +193,8 @@ def test_synthetic_world_end_to_end(tmp_path):
     """synthesize -> index the reference traversal -> run every query -> eval (tiny model: plumbing)."""
     from nightloc import synth
     from nightloc.runtime.cli.index import cli as index_cli
+    from nightloc.runtime.cli.run import cli as run_cli
     from nightloc.runtime.core.conditions import ROBOTCAR_CONDITIONS
-    from nightloc.runtime.localize.run import cli as run_cli
     from nightloc.runtime.readers import open_dataset
     from tiny_model import TINY_BINS, make_tiny_model
 
@@ -417,7 +417,7 @@ def _frame(p: int) -> str:
 def nordland_run(tmp_path_factory):
     """A Nordland-style folder (summer database, winter queries), indexed and run with a tiny model."""
     from nightloc.runtime.cli.index import cli as index_cli
-    from nightloc.runtime.localize.run import cli as run_cli
+    from nightloc.runtime.cli.run import cli as run_cli
     from tiny_model import make_images, make_tiny_model, noisy
 
     root = tmp_path_factory.mktemp("nordland")

@@ -17,6 +17,7 @@ from nightloc.export.cli import main as export_cli
 from nightloc.export.onnx_export import DescriptorGraph, cosine, export_graph, export_model, session
 from nightloc.export.quantize import load_calibration
 from nightloc.runtime.cli.index import cli as index_cli
+from nightloc.runtime.cli.run import cli as run_cli
 from nightloc.runtime.core.conditions import BinTable
 from nightloc.runtime.core.errors import FormatError, MismatchError, NightlocError
 from nightloc.runtime.describe.describer import Describer
@@ -24,7 +25,6 @@ from nightloc.runtime.describe.manifest import load_manifest
 from nightloc.runtime.imaging.images import read_image
 from nightloc.runtime.imaging.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
 from nightloc.runtime.index import load_index
-from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.train.checkpoint import save_checkpoint
 from nightloc.train.model import build_model
 from tiny_model import make_db_folder, make_images, make_tiny_model, noisy, write_rgb

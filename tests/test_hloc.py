@@ -15,6 +15,7 @@ from click.testing import CliRunner
 
 from conftest import data_dir
 from nightloc.runtime.cli.index import cli as index_cli
+from nightloc.runtime.cli.run import cli as run_cli
 from nightloc.runtime.formats.hloc import (
     read_global_descriptors,
     read_pairs,
@@ -22,7 +23,6 @@ from nightloc.runtime.formats.hloc import (
     write_pairs,
 )
 from nightloc.runtime.index import load_index
-from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.readers import open_dataset
 from nightloc.synth import synthesize
 from tiny_model import make_tiny_model

@@ -11,6 +11,7 @@ import pytest
 ROOT = Path(__file__).resolve().parent.parent
 #: nightloc's packages and their folders (pyproject's package-dir)
 PACKAGES = {
+    "nightloc": "nightloc",
     "nightloc.runtime": "runtime",
     "nightloc.train": "train",
     "nightloc.export": "export",
@@ -108,3 +109,87 @@ def test_runtime_imports_no_synth_train_or_export():
     }
     assert bad == set()
     assert not (ROOT / "runtime" / "synth.py").exists()
+
+
+#: runtime/'s rooms, bottom up, and the rooms each may import (besides itself). The data model
+#: (core) and the readers never reach localization or sequences; sequences see no index at all
+#: (they work on the Localizer's answers and the database records), and only cli/ sees every room.
+ROOMS: dict[str, set[str]] = {
+    "core": set(),
+    "imaging": {"core"},
+    "readers": {"core", "imaging"},
+    "describe": {"core", "imaging"},
+    "formats": {"core", "imaging", "readers"},
+    "evaluation": {"core", "readers"},
+    "index": {"core", "imaging", "readers", "describe"},
+    "sequence": {"core", "readers"},
+    "localize": {"core", "imaging", "readers", "describe", "formats", "index", "sequence"},
+    "cli": {
+        "core",
+        "imaging",
+        "readers",
+        "describe",
+        "formats",
+        "evaluation",
+        "index",
+        "sequence",
+        "localize",
+    },
+}
+#: the index's interface (what other rooms may import from index/); backends load by name
+INDEX_INTERFACE = {"nightloc.runtime.index", "nightloc.runtime.index.base", "nightloc.runtime.index.store"}
+
+
+def _room(module: str) -> str | None:
+    parts = module.split(".")
+    return parts[2] if len(parts) > 2 and parts[:2] == ["nightloc", "runtime"] else None
+
+
+def test_runtime_is_rooms_with_a_docstring_each():
+    top = sorted(f.name for f in (ROOT / "runtime").glob("*.py"))
+    rooms = sorted(d.name for d in (ROOT / "runtime").iterdir() if (d / "__init__.py").is_file())
+    assert len(top) <= 16, top
+    assert rooms == sorted(ROOMS), rooms
+    for room in rooms:
+        doc = ast.get_docstring(ast.parse((ROOT / "runtime" / room / "__init__.py").read_text()))
+        assert doc and len(doc.splitlines()[0]) > 20, f"runtime/{room}/__init__.py needs a one-line docstring"
+
+
+def test_rooms_import_only_the_rooms_below_them():
+    bad = sorted(
+        (m, d)
+        for m, deps in import_graph().items()
+        if _room(m) is not None
+        for d in deps
+        if _room(d) not in (None, _room(m)) and _room(d) not in ROOMS[_room(m)]
+    )
+    assert bad == []
+
+
+def test_the_room_layering_has_no_circle():
+    graph = {room: {f"{d}" for d in deps} for room, deps in ROOMS.items()}
+    assert cycles({f"r.{k}": {f"r.{d}" for d in v} for k, v in graph.items()}, "r.") == []
+
+
+def test_other_rooms_see_only_the_index_interface():
+    bad = sorted(
+        (m, d)
+        for m, deps in import_graph().items()
+        if _room(m) not in (None, "index", "cli")
+        for d in deps
+        if _room(d) == "index" and d not in INDEX_INTERFACE
+    )
+    assert bad == []
+
+
+def test_the_layering_check_sees_a_wrong_import():
+    graph = import_graph()
+    graph["nightloc.runtime.readers.folder"] = {"nightloc.runtime.sequence.hmm"}
+    wrong = [
+        (m, d)
+        for m, deps in graph.items()
+        if _room(m) == "readers"
+        for d in deps
+        if _room(d) not in (None, "readers") and _room(d) not in ROOMS["readers"]
+    ]
+    assert wrong == [("nightloc.runtime.readers.folder", "nightloc.runtime.sequence.hmm")]

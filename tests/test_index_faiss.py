@@ -14,6 +14,7 @@ from click.testing import CliRunner
 pytest.importorskip("faiss")
 
 from nightloc.runtime.cli.index import cli  # noqa: E402
+from nightloc.runtime.cli.run import cli as run_cli  # noqa: E402
 from nightloc.runtime.core.errors import FormatError, NightlocError  # noqa: E402
 from nightloc.runtime.describe.describer import Describer  # noqa: E402
 from nightloc.runtime.index import build as index_mod  # noqa: E402
@@ -21,7 +22,6 @@ from nightloc.runtime.index import build_index, load_index  # noqa: E402
 from nightloc.runtime.index import faiss_ivf as F  # noqa: E402
 from nightloc.runtime.index import faiss_plan as P  # noqa: E402
 from nightloc.runtime.index.shards import work_dir_of  # noqa: E402
-from nightloc.runtime.localize.run import cli as run_cli  # noqa: E402
 from tiny_model import make_db_folder, make_images, make_tiny_model, noisy, write_rgb  # noqa: E402
 
 N = 96  # enough for IVF2 (39 training vectors per list)
@@ -172,7 +172,7 @@ def test_cli_index_then_run_unchanged(world, tmp_path):
 def test_run_refuses_the_other_backends_search_option_before_any_work(
     world, tmp_path, monkeypatch, index, flag, named
 ):
-    from nightloc.runtime.localize import run as run_mod
+    from nightloc.runtime.cli import run as run_mod
 
     def no_work(*a, **k):
         raise AssertionError("the model or index was loaded before the options were checked")

@@ -16,10 +16,10 @@ from click.testing import CliRunner
 
 from conftest import data_dir
 from nightloc.runtime.cli.index import cli as index_cli
+from nightloc.runtime.cli.run import cli as run_cli
 from nightloc.runtime.core.errors import FormatError
 from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.imaging.images import header_size
-from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.readers import detect_kind, find_layout, open_dataset
 from nightloc.runtime.readers.robotcar import read_intrinsics
 
@@ -79,7 +79,7 @@ def _write_kapture(world, out):
 
 def test_a_kapture_of_the_synthetic_world_is_indexed_and_run(tmp_path):
     from nightloc.runtime.cli.index import cli as index_cli
-    from nightloc.runtime.localize.run import cli as run_cli
+    from nightloc.runtime.cli.run import cli as run_cli
     from nightloc.synth import synthesize
     from tiny_model import make_tiny_model
 
@@ -121,7 +121,7 @@ def test_a_kapture_of_the_synthetic_world_is_indexed_and_run(tmp_path):
 def aachen_kapture(tmp_path_factory):
     """The sample's kapture twin indexed and run with --images (its images lie in images_upright/)."""
     from nightloc.runtime.cli.index import cli as index_cli
-    from nightloc.runtime.localize.run import cli as run_cli
+    from nightloc.runtime.cli.run import cli as run_cli
     from tiny_model import make_tiny_model
 
     sample = data_dir("aachen-day-night-sample")
@@ -214,7 +214,7 @@ def _script(name):
 def kapture_run(tmp_path_factory):
     """The synthetic world indexed and its night queries run with --kapture (and --h5 to compare)."""
     from nightloc.runtime.cli.index import cli as index_cli
-    from nightloc.runtime.localize.run import cli as run_cli
+    from nightloc.runtime.cli.run import cli as run_cli
     from nightloc.synth import synthesize
     from tiny_model import make_tiny_model
 
@@ -323,7 +323,7 @@ def test_kapture_localization_runs_on_the_written_kapture(kapture_run):
 
 
 def test_kapture_outputs_are_checked_before_any_work(kapture_run, monkeypatch):
-    from nightloc.runtime.localize.run import cli as run_cli
+    from nightloc.runtime.cli.run import cli as run_cli
 
     tmp = kapture_run["tmp"]
     args = [a if a != str(tmp / "r.txt") else str(tmp / "r2.txt") for a in kapture_run["args"]]

@@ -10,11 +10,11 @@ from pathlib import Path
 import pytest
 from click.testing import CliRunner
 
+from nightloc.runtime.cli.run import cli as run_cli
 from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.core.records import ImageRecord
 from nightloc.runtime.formats.report import correct
 from nightloc.runtime.index import build_index
-from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.synth import synthesize
 from tiny_model import make_tiny_model
 

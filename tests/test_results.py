@@ -7,7 +7,7 @@ import pytest
 
 from nightloc.runtime.core.errors import FormatError
 from nightloc.runtime.core.pose import Pose
-from nightloc.runtime.formats.results import read_results, write_results
+from nightloc.runtime.core.results import read_results, write_results
 from nightloc.runtime.readers.robotcar import submission_name
 
 SPEC = (

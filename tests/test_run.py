@@ -16,18 +16,14 @@ import pytest
 from click.testing import CliRunner
 
 from conftest import data_dir
+from nightloc.runtime.cli import run as run_mod
+from nightloc.runtime.cli.run import cli
 from nightloc.runtime.core.errors import ImageError, MismatchError
 from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.index import build_index
-from nightloc.runtime.localize import run as run_mod
-from nightloc.runtime.localize.run import (
-    Localizer,
-    QueryItem,
-    cli,
-    list_line_path,
-    resolve_inputs,
-    run_queries,
-)
+from nightloc.runtime.localize.localizer import Localizer
+from nightloc.runtime.localize.queries import QueryItem, list_line_path, resolve_inputs
+from nightloc.runtime.localize.run import run_queries
 from tiny_model import make_db_folder, make_images, make_pose, make_tiny_model, noisy, write_rgb
 
 N = 16

@@ -9,9 +9,10 @@ import os
 import pytest
 from click.testing import CliRunner
 
+from nightloc.runtime.cli.run import cli
 from nightloc.runtime.formats import hloc as hloc_mod
 from nightloc.runtime.index import build_index
-from nightloc.runtime.localize.run import cli, resolve_inputs
+from nightloc.runtime.localize.queries import resolve_inputs
 from tiny_model import make_db_folder, make_images, make_tiny_model, noisy, write_rgb
 
 N = 8

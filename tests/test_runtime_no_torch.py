@@ -34,8 +34,17 @@ SCRIPT = textwrap.dedent(
     for m in pkgutil.walk_packages(rt.__path__, "nightloc.runtime."):
         importlib.import_module(m.name)
     from tiny_model import make_db_folder, make_images, make_tiny_model, noisy
-    from nightloc.runtime.index import build_index
-    from nightloc.runtime.localize.run import Localizer
+    import nightloc
+    from nightloc import Localizer, StreamLocalizer, build_index, evaluate, open_dataset  # noqa: F401
+    for name in nightloc.__all__:  # every runtime name of the public API, without torch
+        if name not in ("TrainConfig", "load_config", "fit", "export_model"):
+            getattr(nightloc, name)
+    try:
+        nightloc.fit
+    except ImportError as e:
+        assert "pip install 'nightloc[train]'" in str(e), e
+    else:
+        raise SystemExit("nightloc.fit imported without torch")
 
     imgs = make_images(8, seed=4)
     model = make_tiny_model(tmp + "/model")

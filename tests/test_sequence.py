@@ -13,10 +13,10 @@ from click.testing import CliRunner
 
 from conftest import data_dir
 from nightloc.runtime.cli.index import cli as index_cli
+from nightloc.runtime.cli.run import cli as run_cli
 from nightloc.runtime.core.errors import NightlocError
 from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.core.records import ImageRecord
-from nightloc.runtime.localize.run import cli as run_cli
 from nightloc.runtime.sequence.frames import natural_key, split_sequences, timestamp
 from nightloc.runtime.sequence.graph import OrderChart, PoseChart, database_chart
 from nightloc.runtime.sequence.hmm import Motion, Observation, SequenceFilter, SequenceParams, Step, smooth
@@ -424,7 +424,7 @@ def test_sequence_options_are_checked_with_or_without_sequence(gp_layout, tmp_pa
 
 
 def test_stream_localizer_gives_the_online_runs_answers(gp_layout, tmp_path):
-    from nightloc.runtime.localize.run import Localizer
+    from nightloc.runtime.localize.localizer import Localizer
     from nightloc.runtime.sequence.runner import StreamLocalizer
 
     q = gp_layout["root"] / "every1" / "night_right"
@@ -452,7 +452,7 @@ def test_stream_localizer_gives_the_online_runs_answers(gp_layout, tmp_path):
     ],
 )
 def test_stream_localizer_refuses_bad_timestamps(gp_layout, stamps, message):
-    from nightloc.runtime.localize.run import Localizer
+    from nightloc.runtime.localize.localizer import Localizer
     from nightloc.runtime.sequence.runner import StreamLocalizer
 
     q = gp_layout["root"] / "every1" / "night_right"

@@ -110,7 +110,7 @@ def _test_queries(world: Path, out: Path) -> Path:
 def auto_bins(jsonl: Path, model_dir: Path) -> dict:
     """How often ``--condition auto`` chose each query's true bin (condition from its path)."""
     from nightloc.runtime.describe.manifest import load_manifest
-    from nightloc.runtime.localize.run import condition_of_path
+    from nightloc.runtime.localize.queries import condition_of_path
 
     table = load_manifest(model_dir).bin_table
     confusion: dict[str, dict[str, int]] = {}
@@ -144,9 +144,9 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, 
     OUT_DIR is new, empty or an earlier demo's folder; the demo never writes over a file it did
     not write (a train.toml of your own) unless --overwrite."""
     from nightloc.export.cli import main as export_cli
+    from nightloc.runtime.cli.evaluate import cli as eval_cli
     from nightloc.runtime.cli.index import cli as index_cli
-    from nightloc.runtime.evaluation.evaluate import cli as eval_cli
-    from nightloc.runtime.localize.run import cli as run_cli
+    from nightloc.runtime.cli.run import cli as run_cli
     from nightloc.synth import cli as synth_cli
 
     from .cli import main as train_cli

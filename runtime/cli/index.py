@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Any
@@ -19,7 +20,7 @@ from ..index.database import plain_folder_note
 from ..index.hnsw import default_ef_text as _default_ef_text
 from ..index.options import IndexOptions
 from ..index.shards import index_outputs, work_dir_of
-from ..index.store import load_index, write_index_descriptors
+from ..index.store import load_index
 
 
 # -- CLI ---------------------------------------------------------------------------------
@@ -240,6 +241,15 @@ def cli(
 def _given(**options: Any) -> dict[str, Any]:
     """The options the user gave (None: left to the backend or engine)."""
     return {k: v for k, v in options.items() if v is not None}
+
+
+def write_index_descriptors(index_dir: str | os.PathLike, h5: str | os.PathLike) -> int:
+    """hloc's global-descriptor file of an index's database (the vectors HNSW holds)."""
+    from ..formats.hloc import write_global_descriptors
+
+    ix = load_index(index_dir)
+    vecs = ix.vectors()
+    return write_global_descriptors(h5, zip((r.name for r in ix.records), vecs, strict=True))
 
 
 if __name__ == "__main__":  # pragma: no cover

@@ -1,1 +1,1 @@
-"""The data model every room shares: records, poses, conditions, answers, errors, all-or-nothing files."""
+"""The data model every room shares: records, poses, answers, result files, errors, safe writes."""

@@ -7,8 +7,30 @@ from typing import Any
 
 import numpy as np
 
-from ..describe.classifier import BinChoice
 from .pose import Pose
+
+
+@dataclass(frozen=True)
+class BinChoice:
+    """What the classifier said about one image: every bin's probability, best first."""
+
+    probabilities: dict[str, float]
+
+    @property
+    def ranked(self) -> list[str]:
+        return sorted(self.probabilities, key=lambda b: -self.probabilities[b])
+
+    @property
+    def top(self) -> str:
+        return self.ranked[0]
+
+    def to_search(self, fallback: float | None) -> list[str]:
+        """The bins to describe with: the top one, and the second when the top one's
+        probability is below ``fallback``."""
+        ranked = self.ranked
+        if fallback is not None and self.probabilities[ranked[0]] < fallback and len(ranked) > 1:
+            return ranked[:2]
+        return ranked[:1]
 
 
 @dataclass

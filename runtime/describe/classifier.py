@@ -19,7 +19,6 @@ mean and std pooled, plus the image statistics, into a linear softmax head.
 from __future__ import annotations
 
 import os
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Protocol
 
@@ -156,29 +155,6 @@ def load_classifier(
     if manifest.classifier:
         return ModelClassifier(model_dir, manifest, threads)
     return BuiltinDayNight(manifest.bin_table, threads=threads)
-
-
-@dataclass(frozen=True)
-class BinChoice:
-    """What the classifier said about one image: every bin's probability, best first."""
-
-    probabilities: dict[str, float]
-
-    @property
-    def ranked(self) -> list[str]:
-        return sorted(self.probabilities, key=lambda b: -self.probabilities[b])
-
-    @property
-    def top(self) -> str:
-        return self.ranked[0]
-
-    def to_search(self, fallback: float | None) -> list[str]:
-        """The bins to describe with: the top one, and the second when the top one's
-        probability is below ``fallback``."""
-        ranked = self.ranked
-        if fallback is not None and self.probabilities[ranked[0]] < fallback and len(ranked) > 1:
-            return ranked[:2]
-        return ranked[:1]
 
 
 def check_fallback(p: float | None) -> float | None:

@@ -1,1 +1,1 @@
-"""What runs write for other tools: the benchmark result file, hloc, kapture and the HTML report."""
+"""What runs write for other tools: hloc's descriptors and pairs, kapture, the HTML report."""

@@ -273,7 +273,7 @@ def write_run_kapture(
     overwrite: bool = False,
     layouts: Sequence[tuple[Path, str] | None] | None = None,
 ) -> int:
-    """The localized queries of a run (``found``: :class:`~nightloc.runtime.localize.run.Localization`,
+    """The localized queries of a run (``found``: :class:`~nightloc.runtime.core.localization.Localization`,
     ``paths`` their image files) as a kapture folder: results as trajectories, descriptors as
     global features, the ``k`` best matches of each (default all kept) as the pairs file.
     ``layouts``: the (root, kind) of each query's dataset, for its camera's intrinsics."""

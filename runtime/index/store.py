@@ -202,12 +202,3 @@ def load_index(
     )
     ix = ImageIndex(index_dir, meta, records, ann)
     return ix
-
-
-def write_index_descriptors(index_dir: str | os.PathLike, h5: str | os.PathLike) -> int:
-    """hloc's global-descriptor file of an index's database (the vectors HNSW holds)."""
-    from ..formats.hloc import write_global_descriptors
-
-    ix = load_index(index_dir)
-    vecs = ix.vectors()
-    return write_global_descriptors(h5, zip((r.name for r in ix.records), vecs, strict=True))

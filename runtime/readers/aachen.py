@@ -33,7 +33,7 @@ from ..core.conditions import REFERENCE_CONDITION
 from ..core.errors import FormatError
 from ..core.pose import Pose
 from ..core.records import Dataset, ImageRecord
-from ..formats.results import read_results
+from ..core.results import read_results
 from .nvm import read_nvm
 
 log = logging.getLogger(__name__)

@@ -31,7 +31,7 @@ from ..core.conditions import REFERENCE_CONDITION
 from ..core.errors import FormatError
 from ..core.pose import Pose
 from ..core.records import Dataset, ImageRecord
-from ..formats.results import read_pose_lines
+from ..core.results import read_pose_lines
 
 log = logging.getLogger(__name__)
 

@@ -1,6 +1,6 @@
 """Sequence and rig answers for localized queries (``nightloc-run --sequence``, ``--rig``).
 
-The per-image localizations come first (:class:`~nightloc.runtime.localize.run.Localizer`, each
+The per-image localizations come first (:class:`~nightloc.runtime.localize.localizer.Localizer`, each
 keeping its index top-K); this module orders them into sequences (:mod:`.frames`), runs the
 sequence model (:mod:`.sequence`) over each and writes its answer into every localization:
 ``topk_names[0]`` and the pose become the sequence's, and the single-image answer stays in
@@ -29,7 +29,7 @@ from .graph import database_chart
 from .hmm import MODES, Chart, Observation, SequenceFilter, SequenceParams, Step, StepResult, smooth
 from .rig import Hypotheses, Rig, RigParams, camera_answers, hypotheses, vehicle_of
 
-#: a :class:`~nightloc.runtime.localize.run.Localizer` (or anything with its ``index`` and ``k``)
+#: a :class:`~nightloc.runtime.localize.localizer.Localizer` (or anything with its ``index`` and ``k``)
 Localizer = Any
 
 
@@ -45,6 +45,7 @@ class SequenceOptions:
     rig_params: RigParams = field(default_factory=RigParams)
 
     def __post_init__(self) -> None:
+        check_sequence_values(self.max_gap, self.params.max_step, self.params.topk)
         if self.mode is not None and self.mode not in MODES:
             raise ValueError(f"unknown sequence mode {self.mode!r}; expected {' or '.join(MODES)}")
         if self.mode is None and self.rig is None:
@@ -54,6 +55,21 @@ class SequenceOptions:
     def candidates(self) -> int:
         """Database candidates each query must keep for the model."""
         return self.params.topk
+
+
+def check_sequence_values(max_gap: float | None, max_step: float | None, topk: int | None) -> None:
+    """NightlocError for a sequence setting out of range (None: not given), named by its flag:
+    the one check of ``--max-gap`` / ``--max-step`` / ``--seq-topk`` and of :class:`SequenceOptions`."""
+    given = {"--max-gap": max_gap, "--max-step": max_step, "--seq-topk": topk}
+    for flag, value in given.items():
+        if value is not None and not (isinstance(value, int) or math.isfinite(value)):
+            raise NightlocError(f"{flag} must be a finite number, got {value}")
+    if max_gap is not None and max_gap <= 0:
+        raise NightlocError(f"--max-gap must be > 0 seconds, got {max_gap}")
+    if max_step is not None and not 0 < max_step <= 1000:
+        raise NightlocError(f"--max-step must be in (0, 1000] database spacings per frame, got {max_step}")
+    if topk is not None and topk < 1:
+        raise NightlocError(f"--seq-topk must be >= 1, got {topk}")
 
 
 @dataclass

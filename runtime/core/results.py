@@ -15,9 +15,9 @@ import os
 from collections.abc import Iterable, Iterator, Mapping
 from pathlib import Path
 
-from ..core.errors import FormatError
-from ..core.io_utils import atomic_open
-from ..core.pose import Pose, quaternion_problem
+from .errors import FormatError
+from .io_utils import atomic_open
+from .pose import Pose, quaternion_problem
 
 
 def format_line(name: str, pose: Pose) -> str:
