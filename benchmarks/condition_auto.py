@@ -42,7 +42,8 @@ import numpy as np  # noqa: E402
 
 from benchmarks.common import DATA, log, machine_info, machine_line, result_doc, summarize, write_result  # noqa: E402
 from nightloc.runtime.core.conditions import BinTable  # noqa: E402
-from nightloc.runtime.describe.classifier import BinChoice, BuiltinDayNight, load_classifier  # noqa: E402
+from nightloc.runtime.core.localization import BinChoice  # noqa: E402
+from nightloc.runtime.describe.classifier import BuiltinDayNight, load_classifier  # noqa: E402
 from nightloc.runtime.imaging.images import read_image  # noqa: E402
 
 

@@ -1,4 +1,4 @@
-"""runtime/condition.py: the built-in day/night classifier, bin choice, missing classifiers."""
+"""runtime/describe/classifier.py: the built-in day/night classifier, bin choice, missing classifiers."""
 
 from __future__ import annotations
 
@@ -11,9 +11,9 @@ from click.testing import CliRunner
 from conftest import data_dir
 from nightloc.runtime.core.conditions import BinTable
 from nightloc.runtime.core.errors import FormatError, NightlocError
+from nightloc.runtime.core.localization import BinChoice
 from nightloc.runtime.describe.classifier import (
     BUILTIN_FILE,
-    BinChoice,
     BuiltinDayNight,
     check_fallback,
     day_night_bins,

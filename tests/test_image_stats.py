@@ -1,4 +1,4 @@
-"""runtime/image_stats.py: the day/night statistics both condition classifiers read."""
+"""runtime/imaging/image_stats.py: the day/night statistics both condition classifiers read."""
 
 from __future__ import annotations
 

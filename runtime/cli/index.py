@@ -205,7 +205,7 @@ def cli(
 
         _h5py()  # a missing h5py is an error before any work
     db: Path | Dataset = dataset
-    if kapture is not None or kapture_images is not None:  # runtime/kapture_out.py, before any work
+    if kapture is not None or kapture_images is not None:  # runtime/formats/kapture_out.py, before any work
         from ..formats.kapture_out import check_kapture_index
 
         db = check_kapture_index(kapture, kapture_images, dataset, outs, model_dir, overwrite, opts.missing)

@@ -263,7 +263,7 @@ def cli(
     items = resolve_inputs(images, root)
     ins = _cli_inputs(model_dir, index_dir, root, images, items, dataset)
     check_outputs(run_outputs(out, jsonl, h5, pairs, report), ins, overwrite)
-    if kapture is not None or kapture_images is not None:  # runtime/kapture_out.py
+    if kapture is not None or kapture_images is not None:  # runtime/formats/kapture_out.py
         from ..formats.kapture_out import check_kapture_run
 
         check_kapture_run(

@@ -5,15 +5,15 @@ Layout of ``INDEX_DIR`` (written whole, by renaming a finished temporary directo
     index.json      metadata: format, backend, model manifest sha256, descriptor dim, count,
                     the backend's settings, files, sizes and sha256, records.jsonl sha256,
                     dataset, precision, skipped images
-    hnsw.bin        backend ``hnsw`` (default, runtime/index_hnsw.py; ``faiss``: faiss.index
-                    and vectors.f32, runtime/index_faiss.py): hnswlib over
+    hnsw.bin        backend ``hnsw`` (default, runtime/index/hnsw.py; ``faiss``: faiss.index
+                    and vectors.f32, runtime/index/faiss_ivf.py): hnswlib over
                     L2-normalised descriptors (ids = record positions)
     records.jsonl   one database image per line: name, path, condition, camera, pose, place
 
 Backends live in their own modules behind :class:`AnnIndex` (``search``, ``vectors``) and a
 ``build`` / ``load`` pair, chosen by ``--backend`` and recorded as index.json's ``backend``.
 Describing the shards is the engine's job (``--engine local`` here, ``ray`` in
-runtime/extract_ray.py); every engine writes the same shard files.
+runtime/index/ray_extract.py); every engine writes the same shard files.
 
 While it runs, descriptor shards go to ``INDEX_DIR.work/`` (``plan.json`` + one
 ``shard_NNNNN.npz`` per ``shard_size`` images, each written atomically, with the size, mtime

@@ -18,7 +18,7 @@ byte-identical ``faiss.index`` whatever the thread count.
 **Search.** ``nprobe`` (IVF lists searched) comes from index.json (by size, see
 :func:`default_nprobe`) or ``nightloc-run --nprobe``. An IVF search that finds fewer than
 ``k`` vectors in its ``nprobe`` lists pads with id -1; those never reach the caller (nor
-runtime/run.py, which indexes the records with them): the short rows are searched again
+runtime/localize/, which indexes the records with them): the short rows are searched again
 with twice the lists until ``k`` are found (at ``nprobe = nlist`` every vector is scanned,
 and ``k <= count`` is guaranteed by ``ImageIndex.search``), so a search returns ``k`` real
 ids, best first, and run.py needs no change. A faiss HNSW widens ``efSearch`` the same way;

@@ -10,10 +10,10 @@ from pathlib import Path
 import numpy as np
 
 from ..core.errors import ImageError
-from ..core.localization import Localization
+from ..core.localization import BinChoice, Localization
 from ..core.outputs import Input
 from ..core.pose import Pose, average_poses
-from ..describe.classifier import AUTO, BinChoice, ConditionClassifier, check_fallback, load_classifier
+from ..describe.classifier import AUTO, ConditionClassifier, check_fallback, load_classifier
 from ..describe.describer import Describer
 from ..imaging.images import MAX_PIXELS, check_array, read_image
 from ..imaging.prefetch import prefetch_images

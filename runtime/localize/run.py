@@ -122,7 +122,7 @@ def run_queries(
         found_items = [it for it, _ in done]
         write_results(out, poses)
         write_hloc(found, o.h5, o.pairs, o.pairs_k)
-        if o.kapture is not None:  # kapture-localization's inputs (runtime/kapture_out.py)
+        if o.kapture is not None:  # kapture-localization's inputs (runtime/formats/kapture_out.py)
             from ..formats.kapture_out import write_run_kapture
 
             paths = [it.path for it in found_items]

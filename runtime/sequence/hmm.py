@@ -6,7 +6,7 @@ database spacings per frame (forward or backward along the route, from ``max_ste
 while it waits). The motion is estimated from the frames themselves:
 
 * **transitions** move a state ``speed x frames`` spacings along its route direction (the
-  chart, :mod:`.sequence_graph`, knows the database's geometry), with Gaussian position noise
+  chart, :mod:`.graph`, knows the database's geometry), with Gaussian position noise
   ``sigma`` per frame; the speed persists (a neighbouring bin with ``speed_change`` per frame,
   the other direction with ``reverse``), a moving camera stops with ``stop`` and a stopped one
   waits with ``stay``; a step jumps anywhere with ``jump``;
@@ -20,7 +20,7 @@ The belief lives on a small support (at most ``max_states`` tracked and ``newbor
 states) plus one lumped "elsewhere" state, so a step costs the same whatever the database size.
 :class:`SequenceFilter` is the online form (forward filtering), :func:`smooth` the offline one
 (forward-backward posteriors). Which answer to trust (the sequence's or the single image's) is
-decided by :mod:`.sequence_run`.
+decided by :mod:`.runner`.
 """
 
 from __future__ import annotations
@@ -65,7 +65,7 @@ class SequenceParams:
     #: support kept per frame: tracked states and newborn states
     max_states: int = 256
     newborn: int = 64
-    #: fallback (:mod:`.sequence_run`): frames over which the sequence answer must be confirmed
+    #: fallback (:mod:`.runner`): frames over which the sequence answer must be confirmed
     #: by retrieval (within ``agree`` spacings of one of the frame's top-10), and the share of
     #: them needed online and offline; below it the single-image answer stands
     window: int = 10
@@ -176,7 +176,7 @@ class Neighbours:
 
 
 class Chart:
-    """The database's geometry for the motion model (see :mod:`.sequence_graph`)."""
+    """The database's geometry for the motion model (see :mod:`.graph`)."""
 
     #: database states
     n: int

@@ -2,7 +2,7 @@
 
 The per-image localizations come first (:class:`~nightloc.runtime.localize.localizer.Localizer`, each
 keeping its index top-K); this module orders them into sequences (:mod:`.frames`), runs the
-sequence model (:mod:`.sequence`) over each and writes its answer into every localization:
+sequence model (:mod:`.hmm`) over each and writes its answer into every localization:
 ``topk_names[0]`` and the pose become the sequence's, and the single-image answer stays in
 ``single_topk_names`` / ``single_topk_scores``. :class:`StreamLocalizer` is the same model
 for a robot that feeds frames one by one.
