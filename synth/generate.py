@@ -1,6 +1,7 @@
-"""``nightloc-synth OUT_DIR [--seed 0] [--image-size 160] [--quick] [--layout robotcar|aachen|cmu]
-[--overwrite]``: write a synthetic day/night world (:mod:`.world`) in a benchmark's layout
-(:mod:`.robotcar`, :mod:`.aachen`, :mod:`.cmu`), atomically.
+"""``nightloc-synth OUT_DIR [--seed 0] [--image-size 160] [--quick]
+[--layout robotcar|aachen|cmu|rosbag] [--overwrite]``: write a synthetic day/night world
+(:mod:`.world`) in a benchmark's layout (:mod:`.robotcar`, :mod:`.aachen`, :mod:`.cmu`) or as ROS
+bags (:mod:`.rosbag`), atomically.
 """
 
 from __future__ import annotations
@@ -23,10 +24,11 @@ from nightloc.runtime.progress import progress_bar
 from .aachen import write_aachen
 from .cmu import write_cmu
 from .robotcar import write_robotcar
+from .rosbag import write_rosbag
 from .world import CAMERAS, LOOKS, QUERY_CONDITIONS, ROUTES, SynthConfig, build_world, make_frames
 
 #: dataset layouts nightloc-synth writes
-LAYOUTS: tuple[str, ...] = ("robotcar", "aachen", "cmu")
+LAYOUTS: tuple[str, ...] = ("robotcar", "aachen", "cmu", "rosbag")
 
 
 def synthesize(
@@ -44,8 +46,9 @@ def synthesize(
 
     ``config`` overrides everything else; otherwise the default (or ``quick``) config with
     ``seed`` and ``image_size``. ``progress(n)`` is called after every n images written.
-    ``layout``: ``robotcar`` (RobotCar Seasons), ``aachen`` (Aachen Day-Night) or ``cmu``
-    (Extended CMU Seasons). ``route``: how the query traversals drive (:data:`ROUTES`).
+    ``layout``: ``robotcar`` (RobotCar Seasons), ``aachen`` (Aachen Day-Night), ``cmu``
+    (Extended CMU Seasons) or ``rosbag`` (a ROS 2 MCAP bag per drive, the ``[ros]`` extra).
+    ``route``: how the query traversals drive (:data:`ROUTES`).
     """
     if layout not in LAYOUTS:
         raise ValueError(f"unknown layout {layout!r}; expected one of {', '.join(LAYOUTS)}")
@@ -61,6 +64,10 @@ def synthesize(
     for cond in cfg.conditions:
         if cond not in LOOKS or cond == REFERENCE_CONDITION:
             raise ValueError(f"unknown query condition {cond!r}; known: {', '.join(QUERY_CONDITIONS)}")
+    if layout == "rosbag":
+        from nightloc.runtime.readers.rosbag import require_rosbags
+
+        require_rosbags()  # before any rendering
     world = build_world(cfg)
     frames = make_frames(cfg, world)
     out_dir = Path(out_dir)
@@ -70,7 +77,10 @@ def synthesize(
         else:
             src = tmp / ".robotcar"
             write_robotcar(src, cfg, world, frames, progress)
-            counts = (write_aachen if layout == "aachen" else write_cmu)(src, tmp, cfg.image_size)
+            if layout == "rosbag":
+                counts = write_rosbag(src, tmp, frames)
+            else:
+                counts = (write_aachen if layout == "aachen" else write_cmu)(src, tmp, cfg.image_size)
             info = json.loads((src / "synth.json").read_text())
             shutil.rmtree(src)
             write_json_atomic(tmp / "synth.json", {**info, **counts, "layout": layout})
@@ -92,7 +102,8 @@ def synthesize(
     type=click.Choice(LAYOUTS),
     default="robotcar",
     show_default=True,
-    help="dataset layout to write: RobotCar Seasons, Aachen Day-Night or Extended CMU Seasons",
+    help="dataset layout to write: RobotCar Seasons, Aachen Day-Night, Extended CMU Seasons, or ROS 2 "
+    "MCAP bags (one per drive: cameras, /odom, /tf_static; needs nightloc[ros])",
 )
 @click.option(
     "--route",
@@ -108,7 +119,7 @@ def cli(
     out_dir: str, seed: int, image_size: int | None, quick: bool, layout: str, route: str, overwrite: bool
 ) -> None:
     """Write a miniature world (day and night conditions) to OUT_DIR, in the RobotCar Seasons,
-    Aachen Day-Night or Extended CMU Seasons layout."""
+    Aachen Day-Night or Extended CMU Seasons layout, or as ROS bags."""
     check_outputs([Output(Path(out_dir), "OUT_DIR", is_dir=True, marker="synth.json")], [], overwrite)
     cfg = SynthConfig.quick(seed) if quick else SynthConfig(seed=seed)
     if image_size is not None:
@@ -124,6 +135,12 @@ def cli(
             f"{info['day_queries']} day / {info['night_queries']} night query images "
             f"({info['image_size']} px), {info['points']} 3D points, {info['train_queries']} query poses "
             f"given, {info['test_queries']} held out"
+        )
+        return
+    if layout == "rosbag":
+        click.echo(
+            f"wrote {out_dir} (ROS 2 MCAP bags): {info['bags']} drives, {info['bag_images']} images "
+            f"({info['image_size']} px) on /cam/<camera>/image_raw/compressed, /odom, /tf_static"
         )
         return
     if layout == "cmu":
