@@ -1,4 +1,4 @@
-"""ROS bags in and out (issue 40, the library layer): frames, stamps, poses and mounts read from
+"""ROS bags in and out (the library layer): frames, stamps, poses and mounts read from
 bags that rosbags' own writers wrote from the synthetic world, and poses written back as a bag."""
 
 from __future__ import annotations
@@ -192,7 +192,7 @@ def test_a_frame_without_poses_near_it_is_skipped_and_said(tmp_path, frames):
     got = list(pf)
     assert len(got) == len(drive) - 1
     assert [n for n, _ in pf.skipped] == [frame_name(REAR, hole)]
-    assert "no " in pf.skipped[0][1] and "within 0.1 s on both sides" in pf.skipped[0][1]
+    assert pf.skipped[0][1].startswith("no /pose pose within 0.1 s on both sides (nearest: 0.")
     # camera frame = vehicle frame: the identity mount; the pose is the car's
     f0, p0 = got[0]
     np.testing.assert_allclose(p0.cam_to_world(), car_at(drive, f0.stamp_ns), atol=1e-6)
@@ -337,7 +337,7 @@ def test_every_encoding_round_trips(tmp_path, storage):
 
 def test_padded_rows_and_zero_stamps(tmp_path):
     bgr = _scene()
-    bag = tmp_path / "z.mcap.d"
+    bag = tmp_path / "z"
     with BagWriter(bag, "mcap") as w:
         m = w.raw(0, "cam", bgr, "bgr8")  # zero header stamp
         padded = np.zeros((48, 64 * 3 + 8), np.uint8)
@@ -367,6 +367,8 @@ def test_padded_rows_and_zero_stamps(tmp_path):
         assert stream.notes == [
             f"{src}: /cam/image_raw: 2 frames have a zero header stamp; timed and named by their log time"
         ]
+    with pytest.raises(ImageError, match=r":cam/image_raw/0000000001500000000: 64x48 exceeds 3000 pixels$"):
+        list(BagImages(bag, ["/cam/image_raw"], max_pixels=3000))
 
 
 def test_out_of_order_and_repeated_stamps_are_skipped_and_said(tmp_path):
@@ -498,7 +500,7 @@ def test_unsupported_encodings_and_formats_name_the_frame(tmp_path):
         assert "\n" not in str(e.value)
 
 
-def test_truncated_corrupt_and_non_bags_are_one_line_errors(worlds, tmp_path):
+def test_truncated_corrupt_and_non_bags_are_one_line_errors(worlds, frames, tmp_path):
     bags, _ = worlds
     good = bags / "night" / "night.mcap"
     data = good.read_bytes()
@@ -516,18 +518,10 @@ def test_truncated_corrupt_and_non_bags_are_one_line_errors(worlds, tmp_path):
     cut1 = tmp_path / "cut.bag"
     cut1.write_bytes(ros1.read_bytes()[:-200])
     sq = tmp_path / "sq"
-    write_drive(
-        sq,
-        _drive(make_frames(CFG, build_world(CFG)), "night")[:2],
-        {
-            (c, f.ts): cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
-            for f in make_frames(CFG, build_world(CFG))
-            for c in CAMERAS
-        },
-        storage="sqlite3",
-        cameras=["rear"],
-        odom_hz=None,
-    )
+    drive = _drive(frames, "night")[:2]
+    jpeg = cv2.imencode(".jpg", np.zeros((8, 8, 3), np.uint8))[1].tobytes()
+    write_drive(sq, drive, {("rear", f.ts): jpeg for f in drive}, "sqlite3", ["rear"], odom_hz=None)
+    assert [f.stamp_ns for f in BagImages(sq, [REAR])] == [stamp_of(f) for f in drive]
     db3 = next(sq.glob("*.db3"))
     db3.write_bytes(b"garbage" * 100)
     junk = tmp_path / "junk.bag"
@@ -536,13 +530,29 @@ def test_truncated_corrupt_and_non_bags_are_one_line_errors(worlds, tmp_path):
         with pytest.raises(FormatError) as e:
             list(BagImages(bad, [REAR if bad in (cut, sq) else "/c/image_raw"]))
         assert str(e.value).startswith(f"{bad}: ") and "\n" not in str(e.value)
-        assert "corrupt or truncated" in str(e.value)
+        assert "corrupt" in str(e.value) and "truncated" in str(e.value)
     with pytest.raises(FormatError, match="bag not found"):
         bag_topics(tmp_path / "absent.bag")
     with pytest.raises(FormatError, match=r"not a ROS 2 bag folder \(no metadata.yaml\)"):
         bag_topics(tmp_path)
     with pytest.raises(FormatError, match=r"not a bag file"):
         bag_topics(bags / "camera_poses.csv")
+
+
+def test_a_corrupt_message_mid_bag_stops_the_stream_with_one_line(worlds, tmp_path):
+    """The frames before it have been streamed; the bad one is named by topic and log time."""
+    bags, _ = worlds
+    data = bytearray((bags / "night" / "night.mcap").read_bytes())
+    at = data.rfind(b"rear_optical") - 16  # the last rear image's CDR header (frame_id after the stamp)
+    data[at : at + 4] = b"\xff\xff\xff\x7f"
+    bad = tmp_path / "bad.mcap"
+    bad.write_bytes(bytes(data))
+    got = []
+    with pytest.raises(FormatError) as e:
+        for f in BagImages(bad, [REAR]):
+            got.append(f.name)
+    assert len(got) == CFG.n_queries - 1
+    assert str(e.value).startswith(f"{bad}: {REAR} at log time ") and "undecodable message" in str(e.value)
 
 
 def test_missing_rosbags_is_one_line(monkeypatch):

@@ -108,7 +108,7 @@ def open_bag(path: str | os.PathLike) -> Iterator[Any]:
         reader = hl.AnyReader([p], default_typestore=get_typestore(Stores.ROS2_HUMBLE))
         reader.open()
     except Exception as e:  # rosbags, struct, zstd, lz4, sqlite: the bag is bad
-        raise FormatError(p, f"not a readable ROS bag, corrupt or truncated ({_why(e)})") from None
+        raise FormatError(p, f"not a readable ROS bag: corrupt, truncated or not ROS ({_why(e)})") from None
     try:
         yield reader
     finally:
@@ -140,14 +140,21 @@ def _listing(topics: dict[str, tuple[str, int]]) -> str:
 
 
 def check_topics(
-    path: str | os.PathLike, topics: Iterable[str], types: tuple[str, ...] = IMAGE_TYPES, what: str = "image"
+    path: str | os.PathLike,
+    topics: Iterable[str],
+    types: tuple[str, ...] = IMAGE_TYPES,
+    what: str = "image",
+    have: dict[str, tuple[str, int]] | None = None,
 ) -> list[str]:
-    """The topics (leading slash added) when each is in the bag with one of ``types``; else a
-    FormatError naming the bag, the topic and listing the bag's image topics."""
-    have = bag_topics(path)
-    out = []
+    """The topics (leading slash added, each once) when each is in the bag with one of ``types``;
+    else a FormatError naming the bag, the topic and listing the bag's image topics. ``have``:
+    :func:`bag_topics` when already read."""
+    have = bag_topics(path) if have is None else have
+    out: list[str] = []
     for t in topics:
         t = "/" + t.strip("/")
+        if t in out:
+            continue
         if t not in have:
             raise FormatError(path, f"no topic {t} in this bag; {_listing(have)}")
         if have[t][0] not in types:
@@ -248,11 +255,11 @@ class BagImages:
         progress: Callable[[int], None] | None = None,
     ) -> None:
         self.bag = Path(bag)
-        self.topics = check_topics(self.bag, topics)
+        counts = bag_topics(self.bag)
+        self.topics = check_topics(self.bag, topics, have=counts)
         Subsample(every, hz)  # checks the options now
         self.every, self.hz, self.decode, self.max_pixels = every, hz, decode, max_pixels
         self.progress = progress
-        counts = bag_topics(self.bag)
         #: messages on the topics (what a progress bar counts)
         self.total = sum(counts[t][1] for t in self.topics)
         self.skipped: list[tuple[str, str]] = []
