@@ -201,20 +201,22 @@ def test_a_frame_without_poses_near_it_is_skipped_and_said(tmp_path, frames):
         list(PosedFrames(merged, [REAR], "/pose", max_pose_gap=0.01))
 
 
-def test_tf_track_takes_its_frame_pair(tmp_path, frames):
+@pytest.mark.parametrize("tf_type", ["tf2_msgs/msg/TFMessage", "tf/msg/tfMessage"])
+def test_tf_track_takes_its_frame_pair(tmp_path, frames, tf_type):
+    from rosbags.typesys import get_types_from_msg
+
     drive = _drive(frames, "night")
     bag = tmp_path / "tf.bag"
     with BagWriter(bag, "ros1") as w:
+        if tf_type not in w.ts.types:  # ROS 1's tf/tfMessage: tf2's fields
+            w.ts.register(get_types_from_msg("geometry_msgs/TransformStamped[] transforms", tf_type))
         for f in drive:
             st = stamp_of(f)
             odom = np.eye(4)
             odom[0, 3] = 100.0
-            w.write(
-                "/tf",
-                "tf2_msgs/msg/TFMessage",
-                st,
-                w.tf([(st, "map", "base_link", f.car), (st, "odom", "base_link", odom)]),
-            )
+            tfs = w.tf([(st, "map", "base_link", f.car), (st, "/odom", "base_link", odom)]).transforms
+            w.write("/tf", tf_type, st, w.ts.types[tf_type](transforms=tfs))
+    assert bag_topics(bag)["/tf"][0] == tf_type
     tr = read_track(bag, "/tf", ("map", "base_link"))
     assert len(tr) == len(drive) and tr.frames == ("map", "base_link")
     np.testing.assert_allclose(tr.at(stamp_of(drive[1]), 0.1), drive[1].car, atol=1e-9)

@@ -45,7 +45,9 @@ log = logging.getLogger(__name__)
 ODOMETRY = "nav_msgs/msg/Odometry"
 POSE_STAMPED = "geometry_msgs/msg/PoseStamped"
 TF = "tf2_msgs/msg/TFMessage"
-POSE_TYPES = (ODOMETRY, POSE_STAMPED, TF)
+#: tf messages: tf2's, and ROS 1's older ``tf/tfMessage`` (the same fields)
+TF_TYPES = (TF, "tf/msg/tfMessage")
+POSE_TYPES = (ODOMETRY, POSE_STAMPED, *TF_TYPES)
 TF_STATIC = "/tf_static"
 #: seconds: how far the nearest track sample on each side of a frame may be
 DEFAULT_MAX_POSE_GAP = 0.5
@@ -159,7 +161,7 @@ def read_track(bag: str | os.PathLike, topic: str, frames: tuple[str, str] | Non
     names: tuple[str, str] | None = None
     with open_bag(bag) as r:
         cons = [c for c in r.connections if c.topic == topic]
-        if cons[0].msgtype == TF and frames is None:
+        if cons[0].msgtype in TF_TYPES and frames is None:
             raise FormatError(
                 bag, f"{topic} is a tf topic: give its (world, vehicle) frames, e.g. map,base_link"
             )
@@ -167,7 +169,7 @@ def read_track(bag: str | os.PathLike, topic: str, frames: tuple[str, str] | Non
             for st, T, parent, child in _samples(deserialize(r, raw, con, bag, log_ns), con.msgtype, frames):
                 parent, child = parent.strip("/"), child.strip("/")
                 pairs.add((parent, child))
-                if con.msgtype == TF and (parent, child) != frames:
+                if con.msgtype in TF_TYPES and (parent, child) != frames:
                     continue
                 if T is not None:
                     rows.append((st or int(log_ns), T))
@@ -202,7 +204,7 @@ def read_mounts(
     cams = [c.strip("/") for c in camera_frames]
     parent_of: dict[str, tuple[str, np.ndarray]] = {}
     with open_bag(bag) as r:
-        cons = [c for c in r.connections if c.topic == topic and c.msgtype == TF]
+        cons = [c for c in r.connections if c.topic == topic and c.msgtype in TF_TYPES]
         for con, log_ns, raw in read_messages(r, cons, bag):
             for _, T, parent, child in _samples(deserialize(r, raw, con, bag, log_ns), TF, None):
                 if T is not None:
