@@ -25,7 +25,7 @@ from nightloc.runtime.bag_out import (  # noqa: E402
 from nightloc.runtime.errors import FormatError, ImageError, NightlocError, OutputError  # noqa: E402
 from nightloc.runtime.frames import split_sequences, timestamp  # noqa: E402
 from nightloc.runtime.images import read_image  # noqa: E402
-from nightloc.runtime.pose import Pose, pose_errors  # noqa: E402
+from nightloc.runtime.pose import Pose, pose_errors, rot_to_quat  # noqa: E402
 from nightloc.runtime.readers import open_dataset  # noqa: E402
 from nightloc.runtime.readers.rosbag import (  # noqa: E402
     BagImages,
@@ -44,6 +44,7 @@ from nightloc.runtime.readers.rosbag_pose import (  # noqa: E402
     read_mounts,
     read_track,
 )
+from nightloc.runtime.readers.rosbag_rig import read_rig_file, rig_of, topic_mounts  # noqa: E402
 from nightloc.synth import SynthConfig, build_world, cli, make_frames, synthesize  # noqa: E402
 from nightloc.synth.rosbag import BagWriter, car_at, image_topic, stamp_of, write_drive  # noqa: E402
 from nightloc.synth.world import CAMERAS, extrinsics  # noqa: E402
@@ -687,3 +688,68 @@ def test_synth_cli_writes_bags(tmp_path):
     assert r.exit_code == 0, r.output
     assert "(ROS 2 MCAP bags): 10 drives, 156 images (96 px)" in r.output
     assert is_bag(tmp_path / "w" / "night")
+
+
+# -- rigs ----------------------------------------------------------------------------------
+def _rig_toml(path: Path) -> Path:
+    rear, left = extrinsics("rear"), extrinsics("left")
+    q = rot_to_quat(rear[:3, :3])
+    rows = ", ".join("[" + ", ".join(f"{x:.12g}" for x in r) + "]" for r in left)
+    path.write_text(
+        f'["{image_topic("rear")}"]\ntranslation = [{", ".join(f"{x:g}" for x in rear[:3, 3])}]\n'
+        f"rotation_wxyz = [{', '.join(f'{x:.15g}' for x in q)}]\n\n"
+        f'["cam/left/image_raw/compressed"]  # the leading slash may be left out\nmatrix = [{rows}]\n'
+    )
+    return path
+
+
+def test_rig_file_and_tf_static_give_the_same_mounts(worlds, tmp_path):
+    bags, _ = worlds
+    mounts = read_rig_file(_rig_toml(tmp_path / "rig.toml"))
+    assert set(mounts) == {image_topic("rear"), image_topic("left")}
+    for cam in ("rear", "left"):
+        np.testing.assert_allclose(mounts[image_topic(cam)], extrinsics(cam), atol=1e-9)
+    tf = topic_mounts(bags / DAY, [image_topic(c) for c in ("rear", "left")])
+    assert set(tf) == set(mounts)
+    for t in tf:
+        np.testing.assert_allclose(tf[t], mounts[t], atol=1e-9)
+    rig = rig_of(tf, "tf_static")
+    assert sorted(rig.extrinsics) == ["left", "rear"]
+    np.testing.assert_allclose(rig.camera("rear"), extrinsics("rear"), atol=1e-9)
+    with pytest.raises(NightlocError, match=r"topics /a/image_raw and /b/a/image both name camera 'a'"):
+        rig_of({"/a/image_raw": np.eye(4), "/b/a/image": np.eye(4)})
+    # the same poses through either
+    topics = [image_topic("rear"), image_topic("left")]
+    a = [p for _, p in PosedFrames(bags / DAY, topics, "/odom", decode=False)]
+    b = [p for _, p in PosedFrames(bags / DAY, topics, "/odom", mounts=mounts, decode=False)]
+    assert len(a) == len(b) == 2 * CFG.n_reference
+    errs = np.array([pose_errors(x, y) for x, y in zip(a, b, strict=True)])
+    assert errs[:, 0].max() < 1e-9 and errs[:, 1].max() < 1e-4  # m, deg (arccos rounding)
+
+
+@pytest.mark.parametrize(
+    ("text", "problem"),
+    [
+        ("", r"the rig file lists no topic"),
+        ('["/c"]\nmatrix = [[1, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0]]\n', r"/c: matrix must be 4 rows of 4"),
+        (
+            '["/c"]\nmatrix = [[2, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 0], [0, 0, 0, 1]]\n',
+            r"/c: matrix is not a rigid transform",
+        ),
+        (
+            '["/c"]\ntranslation = [0, 0, 0]\nrotation_wxyz = [2, 0, 0, 0]\n',
+            r"/c: rotation_wxyz: .* has norm 2",
+        ),
+        ('["/c"]\ntranslation = [0, 0]\nrotation_wxyz = [1, 0, 0, 0]\n', r"/c: translation must be 3"),
+        ('["/c"]\ntranslation = [0, 0, 0]\n', r"/c: give translation and rotation_wxyz \(or matrix\)"),
+        ('["/c"]\nrotation = [1, 0, 0, 0]\n', r"/c: unknown key\(s\) rotation"),
+        ("c = 1\n", r"c: expected a table"),
+        ("[c\n", r"not valid TOML"),
+    ],
+)
+def test_bad_rig_files_are_one_line_errors(tmp_path, text, problem):
+    p = tmp_path / "rig.toml"
+    p.write_text(text)
+    with pytest.raises(FormatError, match=problem) as e:
+        read_rig_file(p)
+    assert str(e.value).startswith(f"{p}: ") and "\n" not in str(e.value)
