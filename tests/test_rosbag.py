@@ -425,6 +425,8 @@ def test_subsampling(tmp_path):
     counted = []
     list(BagImages(bag, topics[:1], hz=5, decode=False, progress=counted.append))
     assert sum(counted) == 90
+    bare = next(bag.glob("*.db3"))  # a bare sqlite3 file reads as its folder
+    assert [f.name for f in BagImages(bare, topics, every=3, decode=False)] == [f.name for f in every]
     with pytest.raises(ValueError, match="every or hz, not both"):
         BagImages(bag, topics, every=2, hz=5)
 
