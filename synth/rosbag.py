@@ -30,9 +30,9 @@ from typing import Any
 import cv2
 import numpy as np
 
-from nightloc.runtime.errors import NightlocError
-from nightloc.runtime.io_utils import write_text_atomic
-from nightloc.runtime.pose import Pose, rot_to_quat
+from nightloc.runtime.core.errors import NightlocError
+from nightloc.runtime.core.io_utils import write_text_atomic
+from nightloc.runtime.core.pose import Pose, rot_to_quat
 
 from .world import CAMERAS, Frame, extrinsics
 

@@ -15,17 +15,16 @@ from click.testing import CliRunner
 
 pytest.importorskip("rosbags", reason="the [ros] extra (rosbags) is not installed")
 
-from nightloc.runtime.bag_out import (  # noqa: E402
+from nightloc.runtime.core.errors import FormatError, ImageError, NightlocError, OutputError  # noqa: E402
+from nightloc.runtime.core.pose import Pose, pose_errors, rot_to_quat  # noqa: E402
+from nightloc.runtime.formats.bag_out import (  # noqa: E402
     PoseMessage,
     bag_output,
     pose_topic,
     score_topic,
     write_pose_bag,
 )
-from nightloc.runtime.errors import FormatError, ImageError, NightlocError, OutputError  # noqa: E402
-from nightloc.runtime.frames import split_sequences, timestamp  # noqa: E402
-from nightloc.runtime.images import read_image  # noqa: E402
-from nightloc.runtime.pose import Pose, pose_errors, rot_to_quat  # noqa: E402
+from nightloc.runtime.imaging.images import read_image  # noqa: E402
 from nightloc.runtime.readers import open_dataset  # noqa: E402
 from nightloc.runtime.readers.rosbag import (  # noqa: E402
     BagImages,
@@ -44,7 +43,9 @@ from nightloc.runtime.readers.rosbag_pose import (  # noqa: E402
     read_mounts,
     read_track,
 )
-from nightloc.runtime.readers.rosbag_rig import read_rig_file, rig_of, topic_mounts  # noqa: E402
+from nightloc.runtime.readers.rosbag_rig import read_rig_file, topic_mounts  # noqa: E402
+from nightloc.runtime.sequence.frames import split_sequences, timestamp  # noqa: E402
+from nightloc.runtime.sequence.rig import rig_of  # noqa: E402
 from nightloc.synth import SynthConfig, build_world, cli, make_frames, synthesize  # noqa: E402
 from nightloc.synth.rosbag import BagWriter, car_at, image_topic, stamp_of, write_drive  # noqa: E402
 from nightloc.synth.world import CAMERAS, extrinsics  # noqa: E402
@@ -621,7 +622,7 @@ def test_pose_bag_reads_back(tmp_path, frames, name):
 
 
 def _c2w(t: list[float], q: list[float]) -> np.ndarray:
-    from nightloc.runtime.pose import quat_to_rot
+    from nightloc.runtime.core.pose import quat_to_rot
 
     T = np.eye(4)
     T[:3, :3] = quat_to_rot(np.array(q))

@@ -9,7 +9,7 @@ Frames (:class:`BagImages`) come from ``sensor_msgs/Image`` and ``sensor_msgs/Co
 topics (:mod:`.rosbag_image`). A frame's stamp is its ``header.stamp``, or its log time where the
 header stamp is zero. Its name is ``<topic without the leading slash>/<stamp>``, the stamp in
 nanoseconds written with 19 digits (``cam/rear/image_raw/1417176458123456000``): the 19-digit
-nanosecond stamp that :func:`nightloc.runtime.frames.timestamp` reads, so the name alone times the
+nanosecond stamp that :func:`nightloc.runtime.sequence.frames.timestamp` reads, so the name alone times the
 frame for ``--sequence`` and ``--max-gap``, sorts by time, and stays the same in every output.
 Poses from a bag are in :mod:`.rosbag_pose`.
 """
@@ -27,10 +27,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import FormatError, NightlocError
-from ..images import MAX_PIXELS, to_rgb8
-from ..pose import Pose
-from ..records import ImageRecord
+from ..core.errors import FormatError, NightlocError
+from ..core.pose import Pose
+from ..core.records import ImageRecord
+from ..imaging.images import MAX_PIXELS, to_rgb8
 from .rosbag_image import COMPRESSED, IMAGE, decode_image
 
 log = logging.getLogger(__name__)
@@ -191,7 +191,7 @@ class BagFrame:
         return self.stamp_ns * 1e-9
 
     def rgb8(self) -> np.ndarray:
-        """The pixels as RGB uint8 (as :func:`~nightloc.runtime.images.read_image` gives)."""
+        """The pixels as RGB uint8 (as :func:`~nightloc.runtime.imaging.images.read_image` gives)."""
         if self.image is None:
             raise ValueError(f"{self.name}: streamed without pixels (decode=False)")
         return to_rgb8(self.image, f"{self.bag}:{self.name}")

@@ -5,7 +5,7 @@ Raw encodings: ``rgb8 bgr8 rgba8 bgra8 mono8 mono16`` (and ``rgb16 bgr16 rgba16 
 OpenCV aliases ``8UC1 8UC3 8UC4 16UC1``), the Bayer mosaics ``bayer_{rggb,bggr,gbrg,grbg}{8,16}``
 (demosaiced by OpenCV). Compressed formats: JPEG and PNG (``format`` as image_transport writes
 it: ``jpeg``, ``png``, ``rgb8; jpeg compressed bgr8``). Colour comes back as BGR (alpha dropped),
-one channel as a 2-D array; :func:`~nightloc.runtime.images.to_rgb8` turns either into RGB.
+one channel as a 2-D array; :func:`~nightloc.runtime.imaging.images.to_rgb8` turns either into RGB.
 """
 
 from __future__ import annotations
@@ -15,8 +15,8 @@ from typing import Any
 import cv2
 import numpy as np
 
-from ..errors import ImageError
-from ..images import MAX_PIXELS, header_size, max_pixels_limit
+from ..core.errors import ImageError
+from ..imaging.images import MAX_PIXELS, header_size, max_pixels_limit
 
 IMAGE = "sensor_msgs/msg/Image"
 COMPRESSED = "sensor_msgs/msg/CompressedImage"

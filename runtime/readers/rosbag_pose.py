@@ -9,7 +9,7 @@
   rear_optical``; the optical frame is x right, y down, z forward, nightloc's camera).
 * Poses (:class:`PosedFrames`): the vehicle pose at the image stamp, interpolated between the
   track's samples on either side (position linear, rotation slerp), composed with the mount:
-  camera-to-world, returned as nightloc's world-to-camera :class:`~nightloc.runtime.pose.Pose`.
+  camera-to-world, returned as nightloc's world-to-camera :class:`~nightloc.runtime.core.pose.Pose`.
   A frame with no track sample within ``max_pose_gap`` seconds before and after it is skipped
   and reported; when no frame at all has one, the track does not cover the images: an error.
 """
@@ -25,10 +25,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import FormatError, NightlocError
-from ..images import MAX_PIXELS
-from ..pose import Pose, quat_to_rot, rot_to_quat
-from ..records import ImageRecord
+from ..core.errors import FormatError, NightlocError
+from ..core.pose import Pose, quat_to_rot, rot_to_quat
+from ..core.records import ImageRecord
+from ..imaging.images import MAX_PIXELS
 from .rosbag import (
     BagFrame,
     BagImages,

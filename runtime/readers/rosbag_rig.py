@@ -21,11 +21,10 @@ from typing import Any
 
 import numpy as np
 
-from ..errors import FormatError, NightlocError
-from ..io_utils import read_toml
-from ..pose import quat_to_rot, quaternion_problem
-from ..rig import Rig
-from .rosbag import camera_of_topic, check_topics, first_frame_ids
+from ..core.errors import FormatError
+from ..core.io_utils import read_toml
+from ..core.pose import quat_to_rot, quaternion_problem
+from .rosbag import check_topics, first_frame_ids
 from .rosbag_pose import DEFAULT_VEHICLE_FRAME, read_mounts
 
 KEYS = {"matrix", "translation", "rotation_wxyz"}
@@ -94,15 +93,3 @@ def topic_mounts(
     ids = first_frame_ids(bag, ts)
     by_frame = read_mounts(bag, vehicle, set(ids.values()))
     return {t: by_frame[ids[t]] for t in ts if t in ids}
-
-
-def rig_of(mounts: dict[str, np.ndarray], source: str = "") -> Rig:
-    """The :class:`~nightloc.runtime.rig.Rig` of mounts by topic, its cameras named by
-    :func:`.rosbag.camera_of_topic` (two topics naming one camera are an error)."""
-    cams: dict[str, str] = {}
-    for t in mounts:
-        c = camera_of_topic(t)
-        if c in cams:
-            raise NightlocError(f"{source or 'rig'}: topics {cams[c]} and {t} both name camera {c!r}")
-        cams[c] = t
-    return Rig({c: np.asarray(mounts[t], np.float64) for c, t in cams.items()}, source)

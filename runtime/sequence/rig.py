@@ -158,3 +158,17 @@ def camera_answers(
         k = ok[np.argmax(hyp.scores[ok])] if len(ok) else mine[np.argmin(d[mine])]
         out[cam] = (pose, int(hyp.ids[k]), float(hyp.scores[k]))
     return out
+
+
+def rig_of(mounts: dict[str, np.ndarray], source: str = "") -> Rig:
+    """The :class:`Rig` of mounts by topic, its cameras named by
+    :func:`~nightloc.runtime.readers.rosbag.camera_of_topic` (two topics naming one camera are an error)."""
+    from ..readers.rosbag import camera_of_topic
+
+    cams: dict[str, str] = {}
+    for t in mounts:
+        c = camera_of_topic(t)
+        if c in cams:
+            raise NightlocError(f"{source or 'rig'}: topics {cams[c]} and {t} both name camera {c!r}")
+        cams[c] = t
+    return Rig({c: np.asarray(mounts[t], np.float64) for c, t in cams.items()}, source)

@@ -3,7 +3,7 @@
 
 Each result is a ``geometry_msgs/PoseStamped`` on ``/nightloc/<camera>/pose``, stamped with
 the image's stamp, in frame ``map``, holding the **camera-to-world** pose (the camera's position
-and orientation in the map; nightloc's :class:`~nightloc.runtime.pose.Pose` is world-to-camera
+and orientation in the map; nightloc's :class:`~nightloc.runtime.core.pose.Pose` is world-to-camera
 and is inverted on the way out), and its score as a ``std_msgs/Float32`` on
 ``/nightloc/<camera>/score`` at the same log time. A rig's vehicle pose goes on
 ``/nightloc/vehicle/pose`` (and ``.../score``) the same way (:data:`VEHICLE`).
@@ -25,10 +25,10 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from .errors import NightlocError, OutputError
-from .io_utils import atomic_dir, clean_stale_temps
-from .outputs import Input, Output, check_outputs
-from .pose import Pose
+from ..core.errors import NightlocError, OutputError
+from ..core.io_utils import atomic_dir, clean_stale_temps
+from ..core.outputs import Input, Output, check_outputs
+from ..core.pose import Pose
 
 FORMATS = ("mcap", "sqlite3", "ros1")
 #: the name of a rig's vehicle in the topics (``/nightloc/vehicle/pose``)
@@ -89,7 +89,7 @@ def _is_folder(path: Path, fmt: str) -> bool:
 
 
 def bag_output(path: str | os.PathLike, fmt: str | None = None, flag: str = "--bag-out") -> Output:
-    """The bag as an output for :func:`~nightloc.runtime.outputs.check_outputs` (a folder bag
+    """The bag as an output for :func:`~nightloc.runtime.core.outputs.check_outputs` (a folder bag
     is replaced only when it holds ``metadata.yaml``)."""
     p = Path(path)
     folder = _is_folder(p, bag_format(p, fmt))
