@@ -13,7 +13,7 @@ from ..cli.common import friendly_errors
 from ..core.conditions import REFERENCE_CONDITION, ROBOTCAR_CONDITIONS
 from ..core.errors import ImageError
 from ..core.outputs import Output, check_outputs
-from ..core.records import Dataset
+from ..core.records import Dataset, ImageRecord
 from ..index.base import BACKENDS, DEFAULT_BACKEND, ENGINES
 from ..index.build import build_index, build_inputs
 from ..index.database import plain_folder_note
@@ -21,6 +21,7 @@ from ..index.hnsw import default_ef_text as _default_ef_text
 from ..index.options import IndexOptions
 from ..index.shards import index_outputs, work_dir_of
 from ..index.store import load_index
+from .index_bag import bag_records, check_bag_db, parse_frames
 
 
 # -- CLI ---------------------------------------------------------------------------------
@@ -145,6 +146,34 @@ from ..index.store import load_index
 )
 @click.option("--address", default=None, help="ray: cluster address ('auto': a running cluster)")
 @click.option("--actors", type=click.IntRange(1, None), default=None, help="ray: describing actors")
+@click.option(
+    "--topic",
+    "topics",
+    multiple=True,
+    help="a ROS bag --db: an image topic to index (repeat for several cameras); named <topic>/<stamp>",
+)
+@click.option(
+    "--pose-topic",
+    default=None,
+    help="a ROS bag --db: the vehicle poses (nav_msgs/Odometry, geometry_msgs/PoseStamped, or /tf "
+    "with --frames), interpolated at each image stamp and composed with the camera's mount",
+)
+@click.option("--frames", default=None, help="a /tf --pose-topic: WORLD,VEHICLE frames, e.g. map,base_link")
+@click.option(
+    "--max-pose-gap",
+    type=float,
+    default=None,
+    help="a ROS bag --db: seconds to the nearest pose on each side of a frame; a frame without is "
+    "reported and skipped [default: 0.5]",
+)
+@click.option(
+    "--rig-file",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="a ROS bag --db: the camera mounts (TOML: topic -> camera-to-vehicle) [default: /tf_static]",
+)
+@click.option("--every", type=click.IntRange(1, None), default=1, help="a ROS bag --db: every N-th frame")
+@click.option("--hz", type=float, default=None, help="a ROS bag --db: at most F frames per second per topic")
 @click.option("-q", "--quiet", is_flag=True, help="no progress bar")
 @friendly_errors
 def cli(
@@ -172,9 +201,19 @@ def cli(
     engine: str,
     address: str | None,
     actors: int | None,
+    topics: tuple[str, ...],
+    pose_topic: str | None,
+    frames: str | None,
+    max_pose_gap: float | None,
+    rig_file: Path | None,
+    every: int,
+    hz: float | None,
     quiet: bool,
 ) -> None:
     """Describe the database of DATASET with MODEL and write a search index to INDEX_DIR.
+
+    DATASET may be a ROS bag (a .bag, a .mcap or a ROS 2 bag folder) with --topic and
+    --pose-topic: a posed database of its frames.
 
     A plain folder of images (no poses.csv) without --condition is taken as the reference
     condition (overcast-reference), without poses. An interrupted build resumes with the same
@@ -204,12 +243,25 @@ def cli(
         from ..formats.hloc import _h5py
 
         _h5py()  # a missing h5py is an error before any work
-    db: Path | Dataset = dataset
+    db: Path | Dataset | list[ImageRecord] = dataset
+    bag_opts = {"--frames": frames, "--max-pose-gap": max_pose_gap, "--rig-file": rig_file}
+    if check_bag_db(dataset, topics, pose_topic, {**bag_opts, "--every": every != 1, "--hz": hz}):
+        assert pose_topic is not None
+        pose_opts = {"frames": parse_frames(frames), "every": every, "hz": hz}
+        pose_opts |= {"max_pose_gap": max_pose_gap} if max_pose_gap is not None else {}
+        if rig_file is not None:
+            from ..readers.rosbag_rig import read_rig_file
+
+            pose_opts["mounts"] = read_rig_file(rig_file)
+        db = bag_records(dataset, topics, pose_topic, condition, pose_opts, not quiet, _say)
     if kapture is not None or kapture_images is not None:  # runtime/formats/kapture_out.py, before any work
         from ..formats.kapture_out import check_kapture_index
 
-        db = check_kapture_index(kapture, kapture_images, dataset, outs, model_dir, overwrite, opts.missing)
-    note = plain_folder_note(dataset, condition)
+        found = check_kapture_index(
+            kapture, kapture_images, dataset, outs, model_dir, overwrite, opts.missing
+        )
+        db = db if isinstance(db, list) else found
+    note = plain_folder_note(dataset, condition) if not isinstance(db, list) else None
     if note:
         click.echo(note, err=True)
     try:
@@ -236,6 +288,10 @@ def cli(
 
         n = write_index_kapture(load_index(out_dir), kapture, overwrite)
         click.echo(f"wrote the kapture of {n} database images (records, poses, global features) to {kapture}")
+
+
+def _say(line: str) -> None:
+    click.echo(line, err=True)
 
 
 def _given(**options: Any) -> dict[str, Any]:

@@ -11,6 +11,7 @@ from ..core.conditions import BinTable
 from ..core.errors import NightlocError, UnknownConditionError
 from ..core.outputs import Input, check_outputs
 from ..describe.classifier import AUTO
+from ..formats.bag_out import FORMATS, bag_output
 from ..index import check_search_options
 from ..localize.localizer import Localizer
 from ..localize.options import RunOptions
@@ -33,6 +34,7 @@ from ..sequence.hmm import MODES, SequenceParams
 from ..sequence.rig import Rig
 from ..sequence.runner import SequenceOptions, check_sequence_values
 from .common import friendly_errors
+from .run_bag import bag_queries, bag_rig, bags_of, check_bag_options, check_realtime, run_realtime
 
 #: exit status of a run in which no query image could be localized (bad input is 2)
 ALL_FAILED_STATUS = 1
@@ -213,6 +215,40 @@ POSITIVE = click.IntRange(1, None)
     show_default=True,
     help="images decoded ahead",
 )
+@click.option(
+    "--topic",
+    "topics",
+    multiple=True,
+    help="ROS bags: an image topic to localize (sensor_msgs/Image or CompressedImage; repeat for "
+    "several cameras); the results are named <topic>/<19-digit ns stamp>",
+)
+@click.option("--every", type=POSITIVE, metavar="INTEGER", default=1, help="ROS bags: every N-th frame")
+@click.option("--hz", type=float, default=None, help="ROS bags: at most F frames per second per topic")
+@click.option(
+    "--rig-file",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="ROS bags with --rig: the mounts (TOML: topic -> camera-to-vehicle) [default: /tf_static]",
+)
+@click.option(
+    "--bag-out",
+    type=click.Path(path_type=Path),
+    default=None,
+    help="ROS bags: also write the poses as a bag (PoseStamped camera-to-world on "
+    "/nightloc/<camera>/pose, Float32 score; with --rig the vehicle too)",
+)
+@click.option(
+    "--bag-out-format",
+    type=click.Choice(FORMATS),
+    default=None,
+    help="--bag-out's format [default: ros1 for a .bag path, else mcap]",
+)
+@click.option(
+    "--realtime",
+    is_flag=True,
+    help="ROS bags: replay one topic at its recorded rate into the online sequence localizer, "
+    "dropping the frames it cannot keep up with; reports frames used / dropped and latency",
+)
 @click.option("--strict", is_flag=True, help="fail on the first bad image instead of skipping it")
 @click.option("--overwrite", is_flag=True, help="replace existing OUT and JSONL files")
 @click.option("-q", "--quiet", is_flag=True, help="no progress bar")
@@ -244,12 +280,20 @@ def cli(
     threads: int | None,
     ef: int | None,
     nprobe: int | None,
+    topics: tuple[str, ...],
+    every: int,
+    hz: float | None,
+    rig_file: Path | None,
+    bag_out: Path | None,
+    bag_out_format: str | None,
+    realtime: bool,
     queue_size: int,
     strict: bool,
     overwrite: bool,
     quiet: bool,
 ) -> None:
-    """Localize IMAGES (folders, globs, list files or image files) against INDEX with MODEL.
+    """Localize IMAGES (folders, globs, list files or image files; or ROS bags with --topic)
+    against INDEX with MODEL.
 
     Exit status: 0 when at least one query was localized or retrieved, 1 when every query
     image failed, 2 for bad input (nothing is written then).
@@ -260,9 +304,29 @@ def cli(
         raise NightlocError("--auto-fallback goes with --condition auto")
     check_search_options(index_dir, ef=ef, nprobe=nprobe)  # --nprobe on an HNSW index: before any work
     jsonl = jsonl or default_jsonl(out)
-    items = resolve_inputs(images, root)
+    bags = bags_of(images, topics)
+    check_bag_options(bags, every, hz, rig_file, rig, bag_out, bag_out_format, condition_from_path)
+    bag_outs = [bag_output(bag_out, bag_out_format)] if bag_out is not None else []
+    if realtime:
+        others = {"--rig": rig, "--sequence offline": sequence_mode == "offline", "--h5": h5}
+        check_realtime(bags, topics, {**others, "--pairs": pairs, "--report": report, "--kapture": kapture})
+        check_sequence_values(max_gap, max_step, seq_topk)
+        ins = _cli_inputs(model_dir, index_dir, root, images, [], dataset)
+        check_outputs(run_outputs(out, jsonl) + bag_outs, ins, overwrite)
+        loc = Localizer(model_dir, index_dir, precision=precision, threads=threads, k=k, ef=ef, nprobe=nprobe)
+        _conditions([], condition, False, loc.describer.manifest.bin_table)  # an unknown condition: an error
+        params = _sequence_options("online", False, max_gap, max_step, seq_topk, [], None)
+        assert params is not None and bags is not None and condition is not None
+        outs = (out, jsonl, bag_out)
+        rep = run_realtime(loc, bags[0], topics[0], condition, outs, params, ins, bag_out_format, overwrite)
+        click.echo(rep.line())
+        click.echo(f"wrote the {rep.used} used frames' results -> {out}, {jsonl}")
+        if bag_out is not None:
+            click.echo(f"wrote the poses as a bag to {bag_out}")
+        return
+    items = resolve_inputs(images, root) if bags is None else []  # a bag is read after the checks
     ins = _cli_inputs(model_dir, index_dir, root, images, items, dataset)
-    check_outputs(run_outputs(out, jsonl, h5, pairs, report), ins, overwrite)
+    check_outputs(run_outputs(out, jsonl, h5, pairs, report) + bag_outs, ins, overwrite)
     if kapture is not None or kapture_images is not None:  # runtime/formats/kapture_out.py
         from ..formats.kapture_out import check_kapture_run
 
@@ -273,6 +337,8 @@ def cli(
         from ..formats.hloc import _h5py
 
         _h5py()  # a missing h5py is an error before any work
+    if bags is not None:
+        items = bag_queries(bags, topics, every, hz, not quiet, lambda m: click.echo(m, err=True))
     loc = Localizer(
         model_dir,
         index_dir,
@@ -287,11 +353,13 @@ def cli(
     if condition == AUTO:
         click.echo(f"--condition auto: {loc.classifier.name}", err=True)
     items, conds = _conditions(items, condition, condition_from_path, loc.describer.manifest.bin_table)
-    items, notes = name_items(items, dataset, condition_from_path, images=kapture_images)
-    for line in notes:
-        click.echo(line, err=True)
+    if bags is None:  # a bag's frames keep their topic/stamp names
+        items, notes = name_items(items, dataset, condition_from_path, images=kapture_images)
+        for line in notes:
+            click.echo(line, err=True)
     check_unique(items)
-    seq = _sequence_options(sequence_mode, rig, max_gap, max_step, seq_topk, items, dataset)
+    the_rig = bag_rig(bags, topics, rig_file) if bags is not None and rig else None
+    seq = _sequence_options(sequence_mode, rig, max_gap, max_step, seq_topk, items, dataset, the_rig)
     options = RunOptions(
         jsonl=jsonl,
         h5=h5,
@@ -304,6 +372,8 @@ def cli(
         overwrite=overwrite,
         progress=not quiet,
         queue_size=queue_size,
+        bag_out=bag_out,
+        bag_out_format=bag_out_format,
     )
     s = run_queries(loc, items, conds, out, options, log=lambda m: click.echo(m, err=True))
     for path, err in s.failed:
@@ -319,6 +389,7 @@ def cli(
         (pairs, "hloc retrieval pairs"),
         (kapture, "kapture queries, results and pairs"),
         (report, "report"),
+        (bag_out, f"{s.bag_poses} poses as a bag"),
     ):
         if path is not None and not s.all_failed:
             click.echo(f"wrote the {what} to {path}")
@@ -338,10 +409,12 @@ def _sequence_options(
     topk: int | None,
     items: list[QueryItem],
     dataset: Path | None,
+    the_rig: Rig | None = None,
 ) -> SequenceOptions | None:
     """``--sequence``/``--rig`` as options (None: every image alone); the rig's extrinsics
-    from ``--dataset`` or the RobotCar Seasons root above the first query. The sequence
-    options are checked whether or not they are used, and need ``--sequence`` or ``--rig``."""
+    ``the_rig`` (a bag's), else from ``--dataset`` or the RobotCar Seasons root above the first
+    query. The sequence options are checked whether or not they are used, and need
+    ``--sequence`` or ``--rig``."""
     check_sequence_values(max_gap, max_step, topk)  # the check SequenceOptions makes, also unused
     given = {"--max-gap": max_gap, "--max-step": max_step, "--seq-topk": topk}
     if mode is None and not rig:
@@ -354,8 +427,7 @@ def _sequence_options(
         topk=topk if topk is not None else defaults.topk,
         max_step=max_step if max_step is not None else defaults.max_step,
     )
-    the_rig = None
-    if rig:
+    if rig and the_rig is None:
         root = dataset
         if root is None and items:
             layout = find_layout(items[0].path)
@@ -385,7 +457,7 @@ def _cli_inputs(
     if dataset is not None:
         ins.append(("--dataset", dataset))
     ins += [("IMAGES", s) for s in specs if not is_glob(s)]
-    ins += [("query image", it.path) for it in items]
+    ins += [("query image", p) for p in dict.fromkeys(it.path for it in items)]
     return ins
 
 

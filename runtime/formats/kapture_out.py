@@ -41,6 +41,7 @@ from ..core.outputs import Input, Output, check_outputs
 from ..core.pose import Pose
 from ..core.records import Dataset
 from ..imaging.images import header_size
+from ..readers.sources import is_bag_frame, read_many
 
 #: the global-features folder name (kapture's "global features type")
 GFEAT_TYPE = "nightloc"
@@ -139,6 +140,8 @@ class KaptureImage:
     pose: Pose | None
     descriptor: np.ndarray
     camera: CameraModel | None = None
+    #: (width, height) when known (a bag frame, whose path is the bag), else read from the file
+    size: tuple[int, int] | None = None
 
 
 def dataset_cameras(root: str | os.PathLike, kind: str) -> dict[str, CameraModel]:
@@ -174,6 +177,12 @@ def check_name(name: str) -> None:
         )
 
 
+def frame_sizes(sources: Iterable[tuple[Path, str]]) -> dict[tuple[Path, str], tuple[int, int]]:
+    """(width, height) of the bag frames among ``sources`` (path, name), one pass per bag."""
+    frames = [(Path(p), n) for p, n in sources if is_bag_frame(p, n)]
+    return read_many(frames, lambda img: (int(img.shape[1]), int(img.shape[0])))
+
+
 def _size(path: Path) -> tuple[int, int]:
     try:
         return header_size(path.read_bytes(), path)
@@ -205,7 +214,7 @@ def write_kapture(
     dim = dims.pop() if dims else 0
     for ts, im in enumerate(images):
         if im.sensor not in sensors:
-            w, h = _size(im.path)
+            w, h = im.size or _size(im.path)
             model, params = im.camera or ("UNKNOWN_CAMERA", [])
             sensors[im.sensor] = kapture.Camera(getattr(kapture.CameraType, model), [w, h, *params])
         records[ts, im.sensor] = im.name
@@ -257,8 +266,17 @@ def write_index_kapture(index: Any, out: str | os.PathLike, overwrite: bool = Fa
     where its layout has them."""
     vecs = index.vectors()
     cams = _cameras_of(Path(str(index.meta.get("dataset", ""))))
+    sizes = frame_sizes((Path(r.path), r.name) for r in index.records)
     images = [
-        KaptureImage(r.name, Path(r.path), r.camera or "camera", r.pose, v, cams.get(r.camera))
+        KaptureImage(
+            r.name,
+            Path(r.path),
+            r.camera or "camera",
+            r.pose,
+            v,
+            cams.get(r.camera),
+            sizes.get((Path(r.path), r.name)),
+        )  # fmt: skip
         for r, v in zip(index.records, vecs, strict=True)
     ]
     return write_kapture(out, images, type_name_of(str(index.meta["model_manifest_sha256"])), None, overwrite)
@@ -279,15 +297,16 @@ def write_run_kapture(
     ``layouts``: the (root, kind) of each query's dataset, for its camera's intrinsics."""
     images = []
     cams: dict[tuple[Path, str], dict[str, CameraModel]] = {}
+    sizes = frame_sizes((Path(p), loc.name) for loc, p in zip(found, paths, strict=True))
     for i, (loc, p) in enumerate(zip(found, paths, strict=True)):
         layout = layouts[i] if layouts is not None else None
         if layout is not None and layout not in cams:
             cams[layout] = dataset_cameras(*layout)
         cam = _camera_name(Path(p), layout[1]) if layout is not None else ""
         model = cams[layout].get(cam) if layout is not None else None
-        w, h = _size(Path(p))
+        w, h = sizes.get((Path(p), loc.name)) or _size(Path(p))
         sensor = cam if model is not None else f"query_{w}x{h}"
-        images.append(KaptureImage(loc.name, Path(p), sensor, loc.pose, loc.descriptor, model))
+        images.append(KaptureImage(loc.name, Path(p), sensor, loc.pose, loc.descriptor, model, (w, h)))
     pairs = [
         (loc.name, d, s)
         for loc in found

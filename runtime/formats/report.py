@@ -26,6 +26,7 @@ from ..core.pose import THRESHOLDS, Pose, pose_errors
 from ..core.records import ImageRecord
 from ..imaging.images import read_image
 from ..imaging.preprocess import resize_max_side
+from ..readers.sources import is_bag_frame, read_many
 
 THUMB = 160
 JPEG_QUALITY = 80
@@ -46,11 +47,16 @@ class ReportRow:
 
 def thumbnail(path: str | os.PathLike, side: int = THUMB) -> str:
     """A data URI of the image at ``path``, longest side ``side``, as JPEG."""
-    img = resize_max_side(read_image(path), side)
+    return thumbnail_of(read_image(path), str(path), side)
+
+
+def thumbnail_of(rgb: np.ndarray, where: str = "<array>", side: int = THUMB) -> str:
+    """A data URI of RGB pixels, longest side ``side``, as JPEG."""
+    img = resize_max_side(rgb, side)
     bgr = cv2.cvtColor(img, cv2.COLOR_RGB2BGR)
     ok, buf = cv2.imencode(".jpg", bgr, [cv2.IMWRITE_JPEG_QUALITY, JPEG_QUALITY])
     if not ok:  # pragma: no cover - cv2 encodes any decoded image
-        raise OSError(f"{path}: JPEG encoding failed")
+        raise OSError(f"{where}: JPEG encoding failed")
     return "data:image/jpeg;base64," + base64.b64encode(buf.tobytes()).decode("ascii")
 
 
@@ -159,12 +165,16 @@ def write_report(
     pos: dict[str, list[float]] = {}
     rot: dict[str, list[float]] = {}
     with_gt = 0
-    thumbs: dict[Path, str] = {}
+    # bag frames (path the bag, name the frame): read in one pass per bag
+    frames = [(Path(r.path), r.name) for r in rows]
+    frames += [(Path(db.path), db.name) for r in rows for db, _ in r.topk]
+    thumbs = read_many([s for s in frames if is_bag_frame(*s)], thumbnail_of)
 
-    def thumb(p: Path) -> str:
-        if p not in thumbs:
-            thumbs[p] = thumbnail(p)
-        return thumbs[p]
+    def thumb(p: Path, name: str) -> str:
+        key = (Path(p), name) if (Path(p), name) in thumbs else (Path(p), "")
+        if key not in thumbs:
+            thumbs[key] = thumbnail(p)
+        return thumbs[key]
 
     for r in rows:
         gt = r.gt
@@ -179,9 +189,9 @@ def write_report(
         elif gt is not None and states and states[0] is not None:
             with_gt += 1
             q_state = states[0]
-        cells = [_figure(thumb(r.path), f"{r.name} ({r.condition})", q_state)]
+        cells = [_figure(thumb(r.path, r.name), f"{r.name} ({r.condition})", q_state)]
         for (db, score), st in zip(r.topk, states, strict=True):
-            cells.append(_figure(thumb(db.path), db.name, st, score))
+            cells.append(_figure(thumb(db.path, db.name), db.name, st, score))
         n_img += len(cells)
         body.append(f'<tr class="q"><td>{"".join(cells[:1])}</td><td>{"".join(cells[1:])}</td></tr>')
     plots = ""

@@ -40,6 +40,24 @@ def prefetch_images(
     max_pixels: int = MAX_PIXELS,
 ) -> Iterator[Decoded[T]]:
     """Yield each item with its decoded RGB uint8 image, in order, decoding ahead in a thread."""
+
+    def decode() -> Iterator[Decoded[T]]:
+        for it in items:
+            t0 = time.perf_counter()
+            try:
+                img, err = read_image(path_of(it), max_pixels=max_pixels), None
+            except ImageError as e:
+                img, err = None, e
+            except (OSError, ValueError, MemoryError) as e:  # anything else about one file
+                img, err = None, ImageError(f"{path_of(it)}: cannot decode ({e})")
+            yield Decoded(it, img, err, time.perf_counter() - t0)
+
+    return prefetch_stream(decode(), maxsize)
+
+
+def prefetch_stream(decoded: Iterable[Decoded[T]], maxsize: int = 8) -> Iterator[Decoded[T]]:
+    """Yield the items of ``decoded`` in order, running it ahead in a background thread (a
+    bounded queue of ``maxsize``); an error of the iterator itself is raised in the consumer."""
     q: queue.Queue = queue.Queue(maxsize=max(1, maxsize))
     stop = threading.Event()
 
@@ -54,15 +72,8 @@ def prefetch_images(
 
     def work() -> None:
         try:
-            for it in items:
-                t0 = time.perf_counter()
-                try:
-                    img, err = read_image(path_of(it), max_pixels=max_pixels), None
-                except ImageError as e:
-                    img, err = None, e
-                except (OSError, ValueError, MemoryError) as e:  # anything else about one file
-                    img, err = None, ImageError(f"{path_of(it)}: cannot decode ({e})")
-                if not put(Decoded(it, img, err, time.perf_counter() - t0)):
+            for d in decoded:
+                if not put(d):
                     return
         except BaseException as e:  # an error of the item iterator itself: re-raise in the consumer
             put(e)

@@ -19,7 +19,7 @@ from ..core.io_utils import atomic_open, write_json_atomic
 from ..core.outputs import Output
 from ..core.records import ImageRecord
 from ..describe.describer import Describer
-from ..imaging.prefetch import prefetch_images
+from ..readers.sources import decode_sources
 from .base import ENGINES, META_NAME
 from .database import file_stats
 
@@ -126,7 +126,8 @@ def describe_shard(
     A descriptor with a non-finite value (NaN, inf) is a failure of its image, never indexed."""
     stat = file_stats(recs, lo, hi)
     descs, ok, err_idx, err_msg = [], [], [], []
-    for d in prefetch_images(range(lo, hi), lambda i: recs[i].path):
+    for d in decode_sources([(recs[i].path, recs[i].name) for i in range(lo, hi)]):  # files or bag frames
+        d.item += lo
         err = d.error
         if err is None:
             desc = describer.describe_bin(d.image, bins[d.item])

@@ -16,8 +16,8 @@ from ..core.pose import Pose, average_poses
 from ..describe.classifier import AUTO, ConditionClassifier, check_fallback, load_classifier
 from ..describe.describer import Describer
 from ..imaging.images import MAX_PIXELS, check_array, read_image
-from ..imaging.prefetch import prefetch_images
 from ..index import ImageIndex, load_index
+from ..readers.sources import decode_sources
 from .queries import QueryItem
 
 
@@ -176,10 +176,10 @@ class Localizer:
         queue_size: int = 8,
         candidates: int | None = None,
     ) -> Iterator[tuple[QueryItem, Localization | None, ImageError | None]]:
-        """Localize many files, decoding ahead in a background thread (bounded queue);
-        ``candidates``: as in :meth:`localize`."""
+        """Localize many files or bag frames, decoding ahead in a background thread (bounded
+        queue; a bag's frames streamed from it); ``candidates``: as in :meth:`localize`."""
         bins = [self._bin(c) for c in conditions]
-        for d in prefetch_images(range(len(items)), lambda i: items[i].path, maxsize=queue_size):
+        for d in decode_sources([(it.path, it.name) for it in items], maxsize=queue_size):
             it = items[d.item]
             if d.error is not None:
                 yield it, None, d.error
@@ -189,7 +189,7 @@ class Localizer:
                     d.image, it.name, conditions[d.item], bins[d.item], d.seconds, candidates=candidates
                 )
             except ImageError as e:
-                yield it, None, ImageError(f"{it.path}: {e}")
+                yield it, None, ImageError(f"{it.where}: {e}")
                 continue
             loc.submission = it.submission
             yield it, loc, None

@@ -19,7 +19,8 @@ class RunOptions:
     HTML report, with ground truth from ``dataset`` (or the dataset the queries lie in);
     ``kapture``: the queries as a kapture folder; ``sequence``: localize the queries as
     sequences and/or rig observations; ``strict``: the first bad image is an error;
-    ``queue_size``: images decoded ahead.
+    ``queue_size``: images decoded ahead; ``bag_out``: the poses of bag frames as a bag
+    (:mod:`~nightloc.runtime.formats.bag_out`, format ``bag_out_format``, default by its name).
     """
 
     jsonl: Path | None = None
@@ -34,9 +35,11 @@ class RunOptions:
     overwrite: bool = False
     progress: bool = False
     queue_size: int = 8
+    bag_out: Path | None = None
+    bag_out_format: str | None = None
 
     def __post_init__(self) -> None:
-        for name in ("jsonl", "h5", "pairs", "report", "kapture", "dataset"):
+        for name in ("jsonl", "h5", "pairs", "report", "kapture", "dataset", "bag_out"):
             value = getattr(self, name)
             if value is not None and not isinstance(value, Path):
                 if not isinstance(value, (str, os.PathLike)) or not str(value):
@@ -46,5 +49,14 @@ class RunOptions:
             value = getattr(self, name)
             if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
                 raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        if self.bag_out_format is not None:
+            from ..formats.bag_out import FORMATS
+
+            if self.bag_out_format not in FORMATS:
+                raise ValueError(
+                    f"bag_out_format must be one of {', '.join(FORMATS)}, got {self.bag_out_format!r}"
+                )
+            if self.bag_out is None:
+                raise ValueError("bag_out_format goes with bag_out")
         if self.sequence is not None and not isinstance(self.sequence, SequenceOptions):
             raise ValueError(f"sequence must be SequenceOptions or None, got {type(self.sequence).__name__}")

@@ -18,13 +18,23 @@ from ..readers import LAYOUT_LABEL, detect_kind, find_layout, query_name
 @dataclass(frozen=True)
 class QueryItem:
     """A query image: where it is, its name, and the name the result file gives it
-    (decided by the dataset's layout, see :func:`name_items`; default the name)."""
+    (decided by the dataset's layout, see :func:`name_items`; default the name).
+
+    A frame of a ROS bag has the bag as ``path`` and its ``topic/stamp`` as ``name``
+    (:mod:`.bag_queries`; its pixels are streamed from the bag), and its rig camera as ``camera``."""
 
     path: Path
     name: str
     submission: str = ""
     #: ``list.txt:LINE`` when a list file named the image (for the messages)
     source: str = ""
+    #: the camera of a rig, where the folder above the image does not name it (a bag's topic)
+    camera: str = ""
+
+    @property
+    def where(self) -> str:
+        """The image for messages: its path, or ``BAG:topic/stamp`` of a bag frame."""
+        return f"{self.path}:{self.name}" if self.camera else str(self.path)
 
     @property
     def submission_name(self) -> str:
@@ -164,11 +174,11 @@ def name_items(
     for it, layout in zip(items, item_layouts(items, dataset), strict=True):
         if layout is None:
             sub = robotcar_submission(it.name) if from_path else it.name
-            out.append(QueryItem(it.path, it.name, sub, it.source))
+            out.append(QueryItem(it.path, it.name, sub, it.source, it.camera))
             continue
         name, sub = query_name(it.path, *layout, images=images)
         used.setdefault(layout, sub)
-        out.append(QueryItem(it.path, name, sub, it.source))
+        out.append(QueryItem(it.path, name, sub, it.source, it.camera))
     notes = [
         f"result names: the {LAYOUT_LABEL[k]} layout of {root} (e.g. {ex})" for (root, k), ex in used.items()
     ]

@@ -24,7 +24,9 @@ from ..core.outputs import check_outputs
 from ..core.pose import Pose
 from ..core.progress import progress_bar
 from ..core.results import write_results
+from ..formats.bag_out import bag_output, write_pose_bag
 from ..sequence.runner import SequenceRunner
+from .bag_queries import pose_messages
 from .localizer import Localizer
 from .options import RunOptions
 from .queries import (
@@ -73,9 +75,10 @@ def run_queries(
     o = options if options is not None else RunOptions(**keywords)
     out = Path(out)
     jsonl = o.jsonl or default_jsonl(out)
+    bag_outs = [bag_output(o.bag_out, o.bag_out_format)] if o.bag_out is not None else []
     check_outputs(
-        run_outputs(out, jsonl, o.h5, o.pairs, o.report),
-        [*localizer.inputs(), *(("query image", it.path) for it in items)],
+        run_outputs(out, jsonl, o.h5, o.pairs, o.report) + bag_outs,
+        [*localizer.inputs(), *(("query image", p) for p in dict.fromkeys(it.path for it in items))],
         o.overwrite,
     )
     summary = RunSummary(total=len(items))
@@ -84,17 +87,19 @@ def run_queries(
     poses: list[tuple[str, Pose]] = []
     runner = SequenceRunner(localizer, o.sequence) if o.sequence is not None else None  # checks the database
     if runner is not None:  # and the order of the frames, before any work
-        frames = runner.split([it.name for it in keep], listed=any(it.source for it in keep))
+        cams = [it.camera for it in keep]  # bag frames: the topic's camera, one vehicle per bag
+        vehicles = [str(it.path) if it.camera else "" for it in keep]
+        frames = runner.split([it.name for it in keep], any(it.source for it in keep), cams, vehicles)
     # a failure at any step (e.g. writing --pairs), or no image localized, leaves none of the outputs
-    outs = [out, jsonl, o.h5, o.pairs, o.report, o.kapture]
+    outs = [out, jsonl, o.h5, o.pairs, o.report, o.kapture, o.bag_out]
     with suppress(_NothingLocalized), outputs_or_none(outs), atomic_open(jsonl, "w", encoding="utf-8") as fj:
         for it, why in bad:
             if o.strict:
-                raise NightlocError(f"{it.path}: {why} (--strict)")
-            record_failure(summary, fj, it, f"{it.path}: {why}")
-            summary.reported.add(str(it.path))
+                raise NightlocError(f"{it.where}: {why} (--strict)")
+            record_failure(summary, fj, it, f"{it.where}: {why}")
+            summary.reported.add(it.where)
             if log is not None:
-                log(f"skipped {it.path}: {why}")
+                log(f"skipped {it.where}: {why}")
         done: list[tuple[QueryItem, Localization]] = []
         locs: list[Localization | None] = []
         with progress_bar(len(keep), "localizing", o.progress) as bar:
@@ -131,5 +136,10 @@ def run_queries(
             write_run_kapture(o.kapture, found, paths, mhash, o.pairs_k, o.overwrite, layouts)
         if o.report is not None:
             write_report_file(o.report, localizer, found_items, found, o.dataset, o.pairs_k)
+        if o.bag_out is not None:  # the poses of bag frames as a bag (runtime/formats/bag_out.py)
+            rig = o.sequence.rig if o.sequence is not None else None
+            msgs = pose_messages(found_items, found, rig)
+            ins = [*localizer.inputs(), *(("query image", p) for p in dict.fromkeys(it.path for it in items))]
+            summary.bag_poses = write_pose_bag(o.bag_out, msgs, o.bag_out_format, o.overwrite, ins)
     summary.seconds = time.perf_counter() - t0
     return summary

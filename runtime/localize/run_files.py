@@ -35,6 +35,8 @@ class RunSummary:
     auto_two: int = 0
     #: ``--sequence``/``--rig``: what the sequence step did
     sequence: SequenceReport | None = None
+    #: ``bag_out``: pose messages written (cameras and, with a rig, the vehicle)
+    bag_poses: int = 0
 
     @property
     def all_failed(self) -> bool:
@@ -138,7 +140,7 @@ def write_report_file(
 
 
 def record_failure(summary: RunSummary, fj: Any, it: QueryItem, err: str) -> None:
-    summary.failed.append((str(it.path), err))
+    summary.failed.append((it.where, err))
     row = {"name": it.name, "submission_name": it.submission_name, "path": str(it.path), "error": err}
     fj.write(json.dumps(row) + "\n")
 

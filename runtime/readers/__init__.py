@@ -10,6 +10,7 @@
   ``[kapture]`` extra);
 * ``sped``: ``query/`` + ``ref/`` (+ ``ground_truth.csv``) (:mod:`.placeset`);
 * ``folder``: a folder with ``poses.csv`` (:mod:`.folder`);
+* ``bagposes``: a folder with ``camera_poses.csv``, the ground truth of bag frames (:mod:`.bag_poses`);
 * ``nordland``: two or more condition folders sharing file names (:mod:`.placeset`);
 * ``folder`` again: any other folder holding images (a plain folder, no poses).
 
@@ -34,6 +35,7 @@ from ..core.records import Dataset
 from ..imaging.images import IMAGE_SUFFIXES
 from . import aachen, cmu, kapture_dataset, robotcar
 from .aachen import is_aachen_root, load_aachen
+from .bag_poses import CAMERA_POSES, is_bag_poses_root, load_bag_poses
 from .cmu import is_cmu_root, load_cmu
 from .folder import POSES_CSV, load_folder
 from .kapture_dataset import is_kapture_root, load_kapture
@@ -49,6 +51,7 @@ LOADERS: dict[str, Callable[..., Dataset]] = {
     "folder": load_folder,
     "nordland": load_nordland,
     "sped": load_sped,
+    "bagposes": load_bag_poses,
 }
 KINDS = ("auto", *LOADERS)
 #: kind -> (path relative to the root -> dataset name, dataset name -> result-file name);
@@ -61,6 +64,7 @@ NAMES: dict[str, tuple[Callable[[str], str], Callable[[str], str]]] = {
     "folder": (str, str),
     "nordland": (str, str),
     "sped": (str, str),
+    "bagposes": (str, str),
 }
 LAYOUT_LABEL = {
     "robotcar": "RobotCar Seasons",
@@ -70,6 +74,7 @@ LAYOUT_LABEL = {
     "folder": "poses.csv folder",
     "nordland": "Nordland-style place set",
     "sped": "SPED-style place set",
+    "bagposes": "camera_poses.csv of bag frames",
 }
 #: how far above a query image :func:`find_layout` looks for its dataset root
 LAYOUT_LEVELS = 4
@@ -114,6 +119,8 @@ def detect_kind(path: str | os.PathLike) -> str:
         return "sped"
     if (p / POSES_CSV).is_file():
         return "folder"
+    if is_bag_poses_root(p):
+        return "bagposes"
     if is_nordland(p):
         return "nordland"
     if any(f.is_file() and f.suffix.lower() in IMAGE_SUFFIXES for f in p.rglob("*")):
@@ -124,7 +131,7 @@ def detect_kind(path: str | os.PathLike) -> str:
         "3D-models/all-merged/all.nvm), an Aachen Day-Night root (images_upright/, 3D-models/), "
         "an Extended CMU Seasons root (intrinsics.txt, sliceN/database/), "
         "a kapture dataset (sensors/sensors.txt, or mapping/ training/ query/ parts), "
-        "a folder with poses.csv, condition folders with the same "
+        f"a folder with poses.csv (or {CAMERA_POSES} of bag frames), condition folders with the same "
         "file names (Nordland), query/ + ref/ (SPED), or a folder of images",
     )
 
@@ -205,6 +212,8 @@ def find_layout(path: str | os.PathLike, levels: int = LAYOUT_LEVELS) -> tuple[P
     for d in ups[:levels]:
         if (d / POSES_CSV).is_file():
             return d, "folder"
+        if is_bag_poses_root(d):  # a bag beside the ground truth of its frames
+            return d, "bagposes"
     if len(ups) > 1 and is_nordland(ups[1]):
         return ups[1], "nordland"
     return None

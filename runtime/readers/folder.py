@@ -61,7 +61,7 @@ def load_folder(
         raise FormatError(root, "folder not found")
     csv_path = root / POSES_CSV
     if csv_path.is_file():
-        return _from_csv(root, csv_path, db_condition, bins, missing)
+        return read_poses_csv(root, csv_path, db_condition, bins, missing)
     if bins is not None:
         _check(bins, condition, root, None)
     images = list_images(root)
@@ -79,7 +79,16 @@ def _check(bins: BinTable, cond: str, path: object, line: int | None) -> None:
         raise FormatError(path, str(e), line) from None
 
 
-def _from_csv(root: Path, path: Path, db_condition: str, bins: BinTable | None, missing: str) -> Dataset:
+def read_poses_csv(
+    root: Path,
+    path: Path,
+    db_condition: str = REFERENCE_CONDITION,
+    bins: BinTable | None = None,
+    missing: str = "error",
+    need_images: bool = True,
+) -> Dataset:
+    """The records of a ``poses.csv``-style file; ``need_images=False``: the names are not files
+    under ``root`` (bag frames, :mod:`.bag_poses`), their paths are ``root / name``."""
     if missing not in ("error", "skip"):
         raise ValueError(f"missing must be 'error' or 'skip', got {missing!r}")
     db: list[ImageRecord] = []
@@ -142,7 +151,7 @@ def _from_csv(root: Path, path: Path, db_condition: str, bins: BinTable | None, 
             else:
                 role = "db" if cond == db_condition else "query"
             img = root / name
-            if not img.is_file():
+            if need_images and not img.is_file():
                 if missing == "error":
                     raise FormatError(
                         path,
@@ -160,7 +169,8 @@ def _from_csv(root: Path, path: Path, db_condition: str, bins: BinTable | None, 
         raise FormatError(path, "no image rows")
     if skipped:
         log.warning("%s: %d listed images not found; skipped", path, skipped)
-    unlisted = sum(1 for p in list_images(root) if p.relative_to(root).as_posix() not in seen)
+    listed = list_images(root) if need_images else []
+    unlisted = sum(1 for p in listed if p.relative_to(root).as_posix() not in seen)
     if unlisted:
         log.info("%s: %d images in the folder are not listed; ignored", path, unlisted)
     return Dataset(root.name, root, db, queries)

@@ -20,14 +20,14 @@ import contextlib
 import logging
 import os
 import re
-from collections.abc import Callable, Iterable, Iterator
+from collections.abc import Callable, Collection, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 
-from ..core.errors import FormatError, NightlocError
+from ..core.errors import FormatError, ImageError, NightlocError
 from ..core.pose import Pose
 from ..core.records import ImageRecord
 from ..imaging.images import MAX_PIXELS, to_rgb8
@@ -184,6 +184,8 @@ class BagFrame:
     stamp_from: str
     bag: Path
     image: np.ndarray | None = None
+    #: why the pixels could not be decoded (streamed with ``keep_errors``; ``image`` is None)
+    error: str = ""
 
     @property
     def time(self) -> float:
@@ -192,6 +194,8 @@ class BagFrame:
 
     def rgb8(self) -> np.ndarray:
         """The pixels as RGB uint8 (as :func:`~nightloc.runtime.imaging.images.read_image` gives)."""
+        if self.error:
+            raise ImageError(self.error)
         if self.image is None:
             raise ValueError(f"{self.name}: streamed without pixels (decode=False)")
         return to_rgb8(self.image, f"{self.bag}:{self.name}")
@@ -240,8 +244,10 @@ class BagImages:
     of its topic (out of order, or the same stamp twice) is skipped: :attr:`skipped` holds
     ``(name, reason)`` and :attr:`notes` the counts (zero stamps replaced by the log time too),
     both logged at the end. ``progress(n)`` is called after every ``n`` messages read.
-    Raises FormatError (a topic not in the bag, a corrupt bag) or ImageError (an unsupported
-    encoding, a corrupt image) naming the bag and the frame.
+    ``only``: the names of the frames to yield (instead of ``every`` / ``hz``), the others are
+    not decoded. Raises FormatError (a topic not in the bag, a corrupt bag) or ImageError (an
+    unsupported encoding, a corrupt image) naming the bag and the frame; with ``keep_errors``
+    such a frame is yielded with its :attr:`BagFrame.error` instead.
     """
 
     def __init__(
@@ -253,6 +259,8 @@ class BagImages:
         decode: bool = True,
         max_pixels: int = MAX_PIXELS,
         progress: Callable[[int], None] | None = None,
+        only: Collection[str] | None = None,
+        keep_errors: bool = False,
     ) -> None:
         self.bag = Path(bag)
         counts = bag_topics(self.bag)
@@ -260,6 +268,8 @@ class BagImages:
         Subsample(every, hz)  # checks the options now
         self.every, self.hz, self.decode, self.max_pixels = every, hz, decode, max_pixels
         self.progress = progress
+        self.only = None if only is None else frozenset(only)
+        self.keep_errors = keep_errors
         #: messages on the topics (what a progress bar counts)
         self.total = sum(counts[t][1] for t in self.topics)
         self.skipped: list[tuple[str, str]] = []
@@ -288,13 +298,12 @@ class BagImages:
                     self.skipped.append((name, why))
                     continue
                 last[con.topic] = st
-                if not sub.keep(con.topic, st):
+                if (name not in self.only) if self.only is not None else not sub.keep(con.topic, st):
                     continue
-                where = f"{self.bag}:{name}"
-                img = decode_image(msg, con.msgtype, where, self.max_pixels) if self.decode else None
+                img, error = self._pixels(msg, con.msgtype, f"{self.bag}:{name}")
                 yield BagFrame(
                     name, con.topic, camera_of_topic(con.topic), st, int(log_ns),
-                    str(getattr(msg.header, "frame_id", "")).strip("/"), source, self.bag, img,
+                    str(getattr(msg.header, "frame_id", "")).strip("/"), source, self.bag, img, error,
                 )  # fmt: skip
         self.notes = [
             f"{self.bag}: {t}: {n} frames have a zero header stamp; timed and named by their log time"
@@ -305,8 +314,19 @@ class BagImages:
                 f"{self.bag}: {len(self.skipped)} frames skipped for stamps out of order or repeated "
                 f"(first: {self.skipped[0][0]}: {self.skipped[0][1]})"
             )
-        for n in self.notes:
+        for n in self.notes if self.only is None else ():  # a second pass says nothing new
             log.warning("%s", n)
+
+    def _pixels(self, msg: Any, msgtype: str, where: str) -> tuple[np.ndarray | None, str]:
+        """(pixels, "") of a message, (None, why) for a bad image with ``keep_errors``."""
+        if not self.decode:
+            return None, ""
+        try:
+            return decode_image(msg, msgtype, where, self.max_pixels), ""
+        except ImageError as e:
+            if not self.keep_errors:
+                raise
+            return None, str(e)
 
 
 def read_messages(reader: Any, cons: list[Any], bag: Path) -> Iterator[tuple[Any, int, bytes]]:

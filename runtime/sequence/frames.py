@@ -64,25 +64,35 @@ def split_sequences(
     listed: bool = False,
     max_gap: float | None = None,
     rig: bool = False,
+    cameras: Sequence[str] | None = None,
+    vehicles: Sequence[str] | None = None,
 ) -> tuple[list[FrameSequence], list[str]]:
     """Sequences of the query names (see the module docstring) and notes for the log.
 
     ``listed``: the names came from a list file, in its order. ``rig``: the folder above each
     image is its camera, and the frames of one timestamp are one vehicle observation.
-    Duplicated timestamps within one camera are an error naming both images.
+    ``cameras`` / ``vehicles``: each name's camera and the vehicle (one rig sequence) it belongs
+    to, where the folders do not say (a bag's frames: the camera of the topic, the bag); an empty
+    entry falls back to the folders. Duplicated timestamps within one camera are an error naming
+    both images.
     """
     folders: dict[str, list[int]] = {}
+    cams = [
+        (cameras[i] if cameras and cameras[i] else PurePosixPath(n).parent.name) if rig else ""
+        for i, n in enumerate(names)
+    ]
     for i, n in enumerate(names):
         p = PurePosixPath(n)
-        key = str(p.parent.parent if rig else p.parent)
+        own = vehicles[i] if vehicles else ""
+        if rig:
+            key = own or str(p.parent.parent)
+        else:
+            key = f"{own}:{p.parent}" if own else str(p.parent)
         folders.setdefault(key, []).append(i)
     notes: list[str] = []
     out: list[FrameSequence] = []
     for folder, idx in folders.items():
-        frames = [
-            Frame(i, names[i], timestamp(names[i]), PurePosixPath(names[i]).parent.name if rig else "")
-            for i in idx
-        ]
+        frames = [Frame(i, names[i], timestamp(names[i]), cams[i] if rig else "") for i in idx]
         label = folder if folder not in ("", ".") else "(top folder)"
         if all(f.time is not None for f in frames):
             _check_duplicates(frames, label)

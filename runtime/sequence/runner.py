@@ -258,9 +258,17 @@ class SequenceRunner:
         rig = options.rig.extrinsics if options.rig is not None else None
         self.chart, self.geometry = database_chart(self.records, options.params, rig)
 
-    def split(self, names: Sequence[str], listed: bool) -> tuple[list[FrameSequence], list[str]]:
-        """The sequences of ``names``; with a rig, every camera must be one of the rig's."""
-        seqs, notes = split_sequences(names, listed, self.options.max_gap, rig=self.options.rig is not None)
+    def split(
+        self,
+        names: Sequence[str],
+        listed: bool,
+        cameras: Sequence[str] | None = None,
+        vehicles: Sequence[str] | None = None,
+    ) -> tuple[list[FrameSequence], list[str]]:
+        """The sequences of ``names`` (``cameras``, ``vehicles``: as :func:`split_sequences`);
+        with a rig, every camera must be one of the rig's."""
+        rig = self.options.rig is not None
+        seqs, notes = split_sequences(names, listed, self.options.max_gap, rig, cameras, vehicles)
         if self.options.rig is not None:
             for seq in seqs:
                 for f in seq.frames:
