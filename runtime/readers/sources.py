@@ -76,6 +76,8 @@ def _bag_run(sources: Sequence[Source], lo: int, hi: int, max_pixels: int) -> It
                 err = e
         yield Decoded(i, img, err, time.perf_counter() - t0)
         nxt = i + 1
+        if nxt == hi:  # all found: the rest of the bag is not read
+            return
         t0 = time.perf_counter()
     for j in range(nxt, hi):
         yield Decoded(j, None, _missing(bag, sources[j][1]), 0.0)
