@@ -339,9 +339,10 @@ def test_sources_decode_files_and_bag_frames_in_the_order_given(world, tmp_path)
     assert [d.item for d in got] == [0, 1, 2, 3, 4]
     np.testing.assert_array_equal(got[0].image, read_image(jpg))
     np.testing.assert_array_equal(got[1].image, frames[n[0]])
-    np.testing.assert_array_equal(got[3].image, frames[n[2]])
     assert got[2].image is None and f"{bag}:{gone}: no such frame in the bag" in str(got[2].error)
-    assert got[4].image is None and "not in the bag's order" in str(got[4].error)  # n[1] came before n[2]
+    # n[1] comes before n[2] in the bag: streamed in one pass, n[2] is no longer where it was asked
+    np.testing.assert_array_equal(got[4].image, frames[n[1]])
+    assert got[3].image is None and "not in the bag's order" in str(got[3].error)
     sizes = read_many([(bag, n[3]), (bag, n[1]), (jpg, "a.jpg")], lambda im: im.shape)
     assert sizes == {
         (bag, n[3]): frames[n[3]].shape,
