@@ -36,7 +36,7 @@ def main(model_dir: str, index_dir: str, image: str, condition: str, precision: 
     import numpy  # noqa: F401  (baseline: the interpreter plus numpy)
 
     base = rss_bytes()
-    from nightloc.runtime.localize.localizer import Localizer
+    from nightloc.runtime.localize import Localizer
 
     loc = Localizer(model_dir, index_dir, precision=precision, threads=cores())
     loaded_init = rss_bytes()

@@ -44,11 +44,13 @@ import numpy as np  # noqa: E402
 
 from benchmarks import models as bm  # noqa: E402
 from benchmarks.common import DATA, log, machine_info, machine_line, result_doc, write_result  # noqa: E402
-from nightloc.runtime.core.conditions import UnknownConditionError  # noqa: E402
-from nightloc.runtime.core.io_utils import write_json_atomic  # noqa: E402
-from nightloc.runtime.describe.manifest import MANIFEST_NAME, load_manifest  # noqa: E402
-from nightloc.runtime.imaging.images import read_image  # noqa: E402
-from nightloc.runtime.readers.placeset import read_sped_night_pairs, sped_day_night, sped_night_sides  # noqa: E402
+from nightloc.runtime.core import (  # noqa: E402
+    UnknownConditionError,
+    write_json_atomic,
+)
+from nightloc.runtime.describe import MANIFEST_NAME, load_manifest  # noqa: E402
+from nightloc.runtime.imaging import read_image  # noqa: E402
+from nightloc.runtime.readers import read_sped_night_pairs, sped_day_night, sped_night_sides  # noqa: E402
 
 DARK_MEAN = 12.0  # mean grey level (0..255) under which a Nordland frame counts as tunnel / blank
 DB_COND = "overcast-reference"
@@ -248,7 +250,7 @@ def main(
     json_out,
 ) -> None:
     """Recall@1/5/10 of off-the-shelf vs trained models, in torch, ONNX fp32 and ONNX int8."""
-    from nightloc.runtime.describe.describer import Describer
+    from nightloc.runtime.describe import Describer
 
     started = time.time()
     machine = machine_info()

@@ -110,7 +110,7 @@ def cpu_model() -> str:
 
 
 def _cpu_flags() -> list[str]:
-    from nightloc.runtime.describe.session import cpu_flags
+    from nightloc.runtime.describe import cpu_flags
 
     have = cpu_flags()
     return [f for f in ("avx2", "fma", "avx512f", "avx512_vnni", "avx_vnni", "amx_int8") if f in have]
@@ -349,7 +349,7 @@ def result_doc(
 
 def write_result(path: str | os.PathLike, doc: dict[str, Any]) -> Path:
     """Write a benchmark document atomically (NaN becomes null) and return the path."""
-    from nightloc.runtime.core.io_utils import write_json_atomic
+    from nightloc.runtime.core import write_json_atomic
 
     path = Path(path)
     write_json_atomic(path, _clean(doc))

@@ -41,10 +41,12 @@ import click  # noqa: E402
 import numpy as np  # noqa: E402
 
 from benchmarks.common import DATA, log, machine_info, machine_line, result_doc, summarize, write_result  # noqa: E402
-from nightloc.runtime.core.conditions import BinTable  # noqa: E402
-from nightloc.runtime.core.localization import BinChoice  # noqa: E402
-from nightloc.runtime.describe.classifier import BuiltinDayNight, load_classifier  # noqa: E402
-from nightloc.runtime.imaging.images import read_image  # noqa: E402
+from nightloc.runtime.core import (  # noqa: E402
+    BinChoice,
+    BinTable,
+)
+from nightloc.runtime.describe import BuiltinDayNight, load_classifier  # noqa: E402
+from nightloc.runtime.imaging import read_image  # noqa: E402
 
 
 def tally(rows: list[tuple[str, str, str]], classes: Sequence[str]) -> dict[str, dict[str, Any]]:
@@ -73,8 +75,7 @@ def real_day_night() -> dict[str, Any]:
 
 def synthetic_bins(tmp: Path) -> dict[str, Any]:
     """A classifier trained on world seed 0, confusion per bin on world seed 1's test queries."""
-    from nightloc.runtime.readers import open_dataset
-    from nightloc.runtime.readers.robotcar import split_names
+    from nightloc.runtime.readers import open_dataset, split_names
     from nightloc.synth import SynthConfig, synthesize
     from nightloc.train.classifier import classify_image, train_classifier, unpack
 
@@ -137,8 +138,7 @@ def localization(demo_dir: Path) -> dict[str, Any]:
 def cost(tmp: Path, reps: int, demo_dir: Path) -> dict[str, Any]:
     """Describe vs classify one 1024x1024 RobotCar night query, interleaved."""
     from benchmarks.models import export_dir, offtheshelf_checkpoint
-    from nightloc.runtime.describe.describer import Describer
-    from nightloc.runtime.describe.manifest import load_manifest
+    from nightloc.runtime.describe import Describer, load_manifest
 
     img = read_image(DATA / "robotcar-night-demo" / "query" / "query1.jpg")
     model = export_dir(offtheshelf_checkpoint(tmp / "m.pt", "efficientnet_lite0"), tmp / "onnx")

@@ -25,9 +25,8 @@ import torch.nn.functional as F
 from torch import nn
 
 from nightloc.export.onnx_export import DescriptorGraph, cosine, export_graph, session
-from nightloc.runtime.core.conditions import BinTable
-from nightloc.runtime.imaging.images import read_image
-from nightloc.runtime.imaging.preprocess import power_mean, resize_max_side, scale_sides, to_input
+from nightloc.runtime.core import BinTable
+from nightloc.runtime.imaging import power_mean, read_image, resize_max_side, scale_sides, to_input
 from nightloc.train.functional import power_mean as torch_power_mean
 from nightloc.train.model import build_model
 

@@ -128,8 +128,8 @@ def _probe_cmd(model_dir: Path, k: int, share: bool, image: Path, reps: int) -> 
 def probe(model_dir: str, k: int, share: bool, image: str, reps: int) -> dict[str, Any]:
     """In this (fresh) process: describe ``image`` with ``k`` bins, then ``reps`` rounds; memory."""
     from benchmarks.common import peak_rss_bytes, rss_bytes
-    from nightloc.runtime.describe.describer import Describer
-    from nightloc.runtime.imaging.images import read_image
+    from nightloc.runtime.describe import Describer
+    from nightloc.runtime.imaging import read_image
 
     img = read_image(image)
     base = rss_bytes()
@@ -235,9 +235,8 @@ def graph_macs(checkpoint: Path, side: int) -> int:
 
 def run_speed(models: dict[str, Path], checkpoints: dict[str, Path], reps: int, work: Path) -> dict[str, Any]:
     """p50 per arena mode (side by side), nightloc-run peak RSS per mode, GFLOP/s vs the GEMM bound."""
-    from nightloc.runtime.describe.describer import Describer
-    from nightloc.runtime.describe.session import ARENA_ENV
-    from nightloc.runtime.imaging.images import read_image
+    from nightloc.runtime.describe import ARENA_ENV, Describer
+    from nightloc.runtime.imaging import read_image
 
     modes = ("session", "shared", "none")
 
@@ -289,7 +288,7 @@ def _graph_seconds(sess: Any, img: np.ndarray, reps: int) -> float:
     """Best time of one run of ``sess`` on ``img`` resized to 1024 x 1024."""
     import cv2
 
-    from nightloc.runtime.imaging.preprocess import to_input
+    from nightloc.runtime.imaging import to_input
 
     x = to_input(cv2.resize(img, (1024, 1024), interpolation=cv2.INTER_LINEAR))
     sess.run(["descriptor"], {"image": x})

@@ -57,14 +57,29 @@ except ModuleNotFoundError:  # Python 3.10
 import numpy as np  # noqa: E402
 
 from benchmarks.common import DATA, cpu_model, machine_info, portable  # noqa: E402
-from nightloc.runtime.core.io_utils import write_json_atomic  # noqa: E402
-from nightloc.runtime.core.records import Dataset, ImageRecord  # noqa: E402
-from nightloc.runtime.describe.manifest import load_manifest  # noqa: E402
-from nightloc.runtime.describe.session import BranchSessions  # noqa: E402
-from nightloc.runtime.imaging.images import read_image  # noqa: E402
-from nightloc.runtime.imaging.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input  # noqa: E402
-from nightloc.runtime.readers import open_dataset  # noqa: E402
-from nightloc.runtime.readers.placeset import read_sped_night_pairs, sped_day_night, sped_night_sides  # noqa: E402
+from nightloc.runtime.core import (  # noqa: E402
+    Dataset,
+    ImageRecord,
+    write_json_atomic,  # noqa: E402
+)
+from nightloc.runtime.describe import (  # noqa: E402
+    BranchSessions,
+    load_manifest,
+)
+from nightloc.runtime.imaging import (  # noqa: E402
+    l2n,
+    power_mean,
+    read_image,  # noqa: E402
+    resize_max_side,
+    scale_sides,
+    to_input,
+)
+from nightloc.runtime.readers import (  # noqa: E402
+    open_dataset,  # noqa: E402
+    read_sped_night_pairs,
+    sped_day_night,
+    sped_night_sides,
+)
 
 GP = DATA / "gardens-point-100-199"
 SPED = DATA / "sped-thumbs"
@@ -357,7 +372,7 @@ def robotcar_demo(model_dir: Path, side: int) -> dict[str, Any] | None:
 
 # ----------------------------------------------------------------------------- models
 def offtheshelf(out: Path, deploy_side: int) -> Path:
-    from nightloc.runtime.core.conditions import BinTable
+    from nightloc.runtime.core import BinTable
     from nightloc.train.checkpoint import save_checkpoint
     from nightloc.train.model import build_model
 

@@ -47,8 +47,8 @@ from benchmarks.common import log, machine_info, machine_line, result_doc, write
 @click.option("--json", "json_out", type=click.Path(dir_okay=False), default=None)
 def main(quick, archs, model_dirs, n_images, max_side, int8, cores, json_out) -> None:
     """Images per second of build_index, per backbone and precision."""
-    from nightloc.runtime.core.records import ImageRecord
-    from nightloc.runtime.describe.manifest import load_manifest
+    from nightloc.runtime.core import ImageRecord
+    from nightloc.runtime.describe import load_manifest
     from nightloc.runtime.index import build_index
 
     started = time.time()

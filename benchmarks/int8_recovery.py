@@ -50,12 +50,20 @@ from benchmarks.common import (  # noqa: E402  # noqa: E402
     write_result,
 )
 from nightloc.export.quantize import Calibration, QuantRecipe, quantize_branch  # noqa: E402
-from nightloc.runtime.core.io_utils import sha256_file, write_json_atomic  # noqa: E402
-from nightloc.runtime.describe.describer import Describer  # noqa: E402
-from nightloc.runtime.describe.manifest import MANIFEST_NAME, load_manifest  # noqa: E402
-from nightloc.runtime.describe.session import BranchSessions  # noqa: E402
-from nightloc.runtime.imaging.images import read_image  # noqa: E402
-from nightloc.runtime.imaging.preprocess import l2n, resize_max_side, scale_sides, to_input  # noqa: E402
+from nightloc.runtime.core import sha256_file, write_json_atomic  # noqa: E402
+from nightloc.runtime.describe import (  # noqa: E402
+    MANIFEST_NAME,
+    BranchSessions,  # noqa: E402
+    Describer,  # noqa: E402
+    load_manifest,
+)
+from nightloc.runtime.imaging import (  # noqa: E402
+    l2n,
+    read_image,  # noqa: E402
+    resize_max_side,
+    scale_sides,
+    to_input,
+)
 
 GP = DATA / "gardens-point-100-199"
 CONDITIONS = {"day_left": "day", "day_right": "day", "night_right": "night"}
@@ -103,7 +111,7 @@ def calibration(paths: list[Path], sides: list[int]) -> Calibration:
 
 def off_the_shelf(work: Path, side: int) -> Path:
     """EfficientNet-Lite0 (ImageNet) N_S=0 with bins day | night, exported fp32, unwhitened."""
-    from nightloc.runtime.core.conditions import BinTable
+    from nightloc.runtime.core import BinTable
 
     bins = BinTable.from_mapping({"day": ["overcast-reference"], "night": ["night"]})
     ck = bm.offtheshelf_checkpoint(work / "model.pt", "efficientnet_lite0", 0, bins, side)

@@ -67,7 +67,7 @@ class TorchPipeline:
         self.describer, self.index, self.bin = describer, index, bin_name
 
     def __call__(self, path: Path) -> dict[str, float]:
-        from nightloc.runtime.imaging.images import read_image
+        from nightloc.runtime.imaging import read_image
 
         t0 = time.perf_counter()
         img = read_image(path)
@@ -103,7 +103,7 @@ def run_latency(
     int8: bool,
     max_calibration: int,
 ) -> dict[str, Any]:
-    from nightloc.runtime.localize.localizer import Localizer
+    from nightloc.runtime.localize import Localizer
 
     d = bm.demo()
     stream = [d.queries[i % len(d.queries)] for i in range(n_queries)]
@@ -244,7 +244,7 @@ def _probe(model_dir: Path, index_dir: Path, image: Path) -> dict[str, Any]:
 def run_constant_cost(
     ns: list[int], arch: str, n_specific: int, max_side: int, scales: list[float], n_queries: int, work: Path
 ) -> dict[str, Any]:
-    from nightloc.runtime.localize.localizer import Localizer
+    from nightloc.runtime.localize import Localizer
 
     d = bm.demo()
     stream = [d.queries[i % len(d.queries)] for i in range(n_queries)]

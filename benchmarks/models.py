@@ -17,12 +17,9 @@ from typing import Any
 import numpy as np
 
 from benchmarks.common import DATA, cores, torch_threads
-from nightloc.runtime.core.conditions import DAY_CONDITIONS, PAPER_BINS, BinTable
-from nightloc.runtime.core.io_utils import sha256_file, write_json_atomic
-from nightloc.runtime.describe.manifest import MANIFEST_NAME, load_manifest
-from nightloc.runtime.describe.whitening import apply_whitening
-from nightloc.runtime.imaging.images import read_image
-from nightloc.runtime.imaging.preprocess import l2n, power_mean, resize_max_side, scale_sides, to_input
+from nightloc.runtime.core import DAY_CONDITIONS, PAPER_BINS, BinTable, sha256_file, write_json_atomic
+from nightloc.runtime.describe import MANIFEST_NAME, apply_whitening, load_manifest
+from nightloc.runtime.imaging import l2n, power_mean, read_image, resize_max_side, scale_sides, to_input
 
 DEMO = DATA / "robotcar-night-demo"
 MULTI_SCALES = [1.0, 0.7071, 0.5]
@@ -192,7 +189,7 @@ DB_CONDITION = "overcast-reference"
 
 def build_demo_index(model_dir: Path, db: list[Path], out: Path, precision: str = "fp32") -> Path:
     """An index of the demo's database images (``db/<name>``, condition overcast-reference)."""
-    from nightloc.runtime.core.records import ImageRecord
+    from nightloc.runtime.core import ImageRecord
     from nightloc.runtime.index import build_index
 
     recs = [ImageRecord(name=f"db/{p.name}", path=p, condition=DB_CONDITION) for p in db]

@@ -1075,7 +1075,7 @@ def fill_docs(text: str, results_dir: str | Path, where: str = "docs page") -> s
 )
 def main(results_dir: str, out: str, docs_dir: str | None) -> None:
     """Write the markdown report of the JSON files in RESULTS_DIR (or refill the docs' tables)."""
-    from nightloc.runtime.core.io_utils import write_text_atomic
+    from nightloc.runtime.core import write_text_atomic
 
     if not Path(results_dir).is_dir():
         raise click.UsageError(f"{results_dir}: no such results folder")

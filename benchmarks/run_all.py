@@ -156,7 +156,7 @@ def main(
 ) -> None:
     """Run the benchmarks and write OUT/*.json and the report."""
     from benchmarks import report
-    from nightloc.runtime.core.io_utils import write_json_atomic, write_text_atomic
+    from nightloc.runtime.core import write_json_atomic, write_text_atomic
 
     started = time.time()
     out = Path(out_dir).resolve()

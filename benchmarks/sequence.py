@@ -53,15 +53,26 @@ from benchmarks.common import (  # noqa: E402
     summarize,
     write_result,
 )
-from nightloc.runtime.core.localization import Localization  # noqa: E402
-from nightloc.runtime.core.pose import localized, pose_errors  # noqa: E402
-from nightloc.runtime.core.records import ImageRecord  # noqa: E402
-from nightloc.runtime.describe.describer import Describer  # noqa: E402
-from nightloc.runtime.imaging.images import read_image  # noqa: E402
-from nightloc.runtime.sequence.graph import OrderChart, PoseChart  # noqa: E402
-from nightloc.runtime.sequence.hmm import Observation, SequenceFilter, SequenceParams, Step  # noqa: E402
-from nightloc.runtime.sequence.rig import Rig  # noqa: E402
-from nightloc.runtime.sequence.runner import SequenceOptions, SequenceRunner, decide  # noqa: E402
+from nightloc.runtime.core import (  # noqa: E402
+    ImageRecord,  # noqa: E402
+    Localization,  # noqa: E402
+    localized,
+    pose_errors,
+)
+from nightloc.runtime.describe import Describer  # noqa: E402
+from nightloc.runtime.imaging import read_image  # noqa: E402
+from nightloc.runtime.sequence import (  # noqa: E402  # noqa: E402  # noqa: E402
+    Observation,
+    OrderChart,
+    PoseChart,
+    Rig,  # noqa: E402
+    SequenceFilter,
+    SequenceOptions,
+    SequenceParams,
+    SequenceRunner,
+    Step,
+    decide,
+)
 
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 K = 10

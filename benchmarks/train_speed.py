@@ -84,7 +84,7 @@ def main(
     """Time NCHW / NHWC weights x one pass per tuple / per step, interleaved."""
     import torch
 
-    from nightloc.runtime.core.conditions import BinTable
+    from nightloc.runtime.core import BinTable
     from nightloc.train.extract import forward_images
     from nightloc.train.fit import tuple_loss
     from nightloc.train.loss import contrastive_loss

@@ -193,3 +193,42 @@ def test_the_layering_check_sees_a_wrong_import():
         if _room(d) not in (None, "readers") and _room(d) not in ROOMS["readers"]
     ]
     assert wrong == [("nightloc.runtime.readers.folder", "nightloc.runtime.sequence.hmm")]
+
+
+#: what benchmarks/ may import from the runtime besides the rooms' interfaces (their
+#: ``__init__``): the index backends' plug-in modules and the click commands
+BENCHMARK_EXTRAS = (
+    "nightloc.runtime.index.hnsw",
+    "nightloc.runtime.index.faiss_ivf",
+    "nightloc.runtime.index.faiss_plan",
+    "nightloc.runtime.cli.",
+)
+
+
+def _benchmark_runtime_imports() -> list[tuple[str, str]]:
+    """(file, module) of every nightloc.runtime import in benchmarks/."""
+    out = []
+    for f in sorted((ROOT / "benchmarks").glob("*.py")):
+        for node in ast.walk(ast.parse(f.read_text(), str(f))):
+            if isinstance(node, ast.ImportFrom) and not node.level and node.module:
+                mods = [node.module]
+                if node.module in ("nightloc.runtime", *(f"nightloc.runtime.{r}" for r in ROOMS)):
+                    mods = [f"{node.module}.{a.name}" for a in node.names]
+            elif isinstance(node, ast.Import):
+                mods = [a.name for a in node.names]
+            else:
+                continue
+            out += [(f.name, m) for m in mods if m.startswith("nightloc.runtime")]
+    return out
+
+
+def test_benchmarks_import_only_the_api_and_the_rooms_interfaces():
+    modules = _modules()
+    bad = [
+        (f, m)
+        for f, m in _benchmark_runtime_imports()
+        # a name from a room's __init__ is fine; a module below a room is not
+        if m in modules and m.count(".") > 2 and not m.startswith(BENCHMARK_EXTRAS)
+    ]
+    assert bad == []
+    assert any(m.startswith("nightloc.runtime.sequence") for _, m in _benchmark_runtime_imports())

@@ -38,8 +38,16 @@ from .cmu import is_cmu_root, load_cmu
 from .folder import POSES_CSV, load_folder
 from .kapture_dataset import is_kapture_root, load_kapture
 from .nvm import NvmModel, read_nvm
-from .placeset import is_nordland, is_sped, load_nordland, load_sped
-from .robotcar import is_robotcar_root, load_robotcar
+from .placeset import (
+    is_nordland,
+    is_sped,
+    load_nordland,
+    load_sped,
+    read_sped_night_pairs,
+    sped_day_night,
+    sped_night_sides,
+)
+from .robotcar import is_robotcar_root, load_robotcar, split_names
 
 LOADERS: dict[str, Callable[..., Dataset]] = {
     "robotcar": load_robotcar,
@@ -92,6 +100,10 @@ __all__ = [
     "load_sped",
     "open_dataset",
     "read_nvm",
+    "read_sped_night_pairs",
+    "split_names",
+    "sped_day_night",
+    "sped_night_sides",
 ]
 
 

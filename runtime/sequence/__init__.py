@@ -1,1 +1,21 @@
 """Time and rigs: frame sequences, the motion model over database charts, camera rigs, the stream."""
+
+from .graph import OrderChart, PoseChart
+from .hmm import MODES, Observation, SequenceFilter, SequenceParams, Step
+from .rig import Rig
+from .runner import SequenceOptions, SequenceRunner, StreamLocalizer, decide
+
+__all__ = [
+    "MODES",
+    "Observation",
+    "OrderChart",
+    "PoseChart",
+    "Rig",
+    "SequenceFilter",
+    "SequenceOptions",
+    "SequenceParams",
+    "SequenceRunner",
+    "Step",
+    "StreamLocalizer",
+    "decide",
+]
