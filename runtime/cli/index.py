@@ -201,9 +201,9 @@ def cli(
     outs = index_outputs(out_dir) + ([Output(h5, "--h5")] if h5 is not None else [])
     check_outputs(outs, build_inputs(model_dir, dataset), overwrite)
     if h5 is not None:
-        from ..formats.hloc import _h5py
+        from ..formats.hloc import require_h5py
 
-        _h5py()  # a missing h5py is an error before any work
+        require_h5py()  # a missing h5py is an error before any work
     db: Path | Dataset = dataset
     if kapture is not None or kapture_images is not None:  # runtime/formats/kapture_out.py, before any work
         from ..formats.kapture_out import check_kapture_index

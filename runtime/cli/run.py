@@ -270,9 +270,9 @@ def cli(
             kapture, kapture_images, dataset, run_outputs(out, jsonl, h5, pairs, report), ins, overwrite
         )
     if h5 is not None:
-        from ..formats.hloc import _h5py
+        from ..formats.hloc import require_h5py
 
-        _h5py()  # a missing h5py is an error before any work
+        require_h5py()  # a missing h5py is an error before any work
     loc = Localizer(
         model_dir,
         index_dir,

@@ -27,7 +27,7 @@ from ..core.io_utils import atomic_open
 KEY = "global_descriptor"
 
 
-def _h5py() -> Any:
+def require_h5py() -> Any:
     try:
         import h5py
     except ImportError:
@@ -39,7 +39,7 @@ def write_global_descriptors(path: str | os.PathLike, items: Iterable[tuple[str,
     """Write ``(name, descriptor)`` pairs as hloc's global-descriptor file; returns the count.
     A name given twice, an empty name or a non-finite descriptor is a ValueError (nothing is
     written)."""
-    h5py = _h5py()
+    h5py = require_h5py()
     n = 0
     with atomic_open(path, "w+b") as f, h5py.File(f, "w", libver="latest") as fd:
         for name, desc in items:
@@ -56,7 +56,7 @@ def write_global_descriptors(path: str | os.PathLike, items: Iterable[tuple[str,
 def read_global_descriptors(path: str | os.PathLike) -> dict[str, np.ndarray]:
     """{name: descriptor} of an hloc global-descriptor file, found as hloc's ``list_h5_names``
     finds them (the parent group of every dataset)."""
-    h5py = _h5py()
+    h5py = require_h5py()
     out: dict[str, np.ndarray] = {}
     with h5py.File(str(path), "r", libver="latest") as fd:
 
