@@ -70,7 +70,7 @@ def _build_artefacts() -> dict[str, int]:
 
 def test_runtime_install_has_no_torch(tmp_path: Path) -> None:
     src = copy_project(tmp_path / "src")
-    assert (src / "pyproject.toml").is_file() and (src / "runtime" / "run.py").is_file()
+    assert (src / "pyproject.toml").is_file() and (src / "runtime" / "cli" / "run.py").is_file()
     assert not (src / ".venv").exists() and not (src / ".git").exists()
     before = _build_artefacts()
     env_dir = tmp_path / "venv"
@@ -95,6 +95,7 @@ def test_runtime_install_has_no_torch(tmp_path: Path) -> None:
         "import onnxruntime, hnswlib, cv2, click, numpy;"
         "from nightloc.runtime.describe.classifier import BuiltinDayNight;"
         "BuiltinDayNight(nightloc.runtime.core.conditions.BinTable.paper());"
+        "from nightloc import Localizer, StreamLocalizer, build_index, evaluate, open_dataset;"
         "print(nightloc.runtime.describe.manifest.__file__);"
         "print('torch' if importlib.util.find_spec('torch') else 'no-torch')"
     )
