@@ -232,3 +232,30 @@ def test_benchmarks_import_only_the_api_and_the_rooms_interfaces():
     ]
     assert bad == []
     assert any(m.startswith("nightloc.runtime.sequence") for _, m in _benchmark_runtime_imports())
+
+
+def _signatures() -> list[tuple[str, str, int, bool]]:
+    """(file, function, parameter count without self/cls, is a click command) of runtime/."""
+    out = []
+    for f in sorted((ROOT / "runtime").rglob("*.py")):
+        for n in ast.walk(ast.parse(f.read_text(), str(f))):
+            if isinstance(n, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                a = n.args
+                count = len(a.posonlyargs) + len(a.args) + len(a.kwonlyargs)
+                count += (a.vararg is not None) + (a.kwarg is not None)
+                count -= bool(a.args) and a.args[0].arg in ("self", "cls")
+                click = any("click." in ast.unparse(d) for d in n.decorator_list)
+                out.append((str(f.relative_to(ROOT)), n.name, count, click))
+    return out
+
+
+def test_runtime_functions_take_at_most_12_parameters_and_modules_stay_short():
+    long_signatures = [(f, fn, c) for f, fn, c, click in _signatures() if c > 12 and not click]
+    assert long_signatures == []
+    assert any(c > 12 for _, _, c, click in _signatures() if click)  # the check sees the click commands
+    long_modules = [
+        (str(f.relative_to(ROOT)), n)
+        for f in sorted((ROOT / "runtime").rglob("*.py"))
+        if (n := len(f.read_text().splitlines())) > 600
+    ]
+    assert long_modules == []
