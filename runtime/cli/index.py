@@ -240,9 +240,9 @@ def cli(
     outs = index_outputs(out_dir) + ([Output(h5, "--h5")] if h5 is not None else [])
     check_outputs(outs, build_inputs(model_dir, dataset), overwrite)
     if h5 is not None:
-        from ..formats.hloc import _h5py
+        from ..formats.hloc import require_h5py
 
-        _h5py()  # a missing h5py is an error before any work
+        require_h5py()  # a missing h5py is an error before any work
     db: Path | Dataset | list[ImageRecord] = dataset
     bag_opts = {"--frames": frames, "--max-pose-gap": max_pose_gap, "--rig-file": rig_file}
     if check_bag_db(dataset, topics, pose_topic, {**bag_opts, "--every": every != 1, "--hz": hz}):

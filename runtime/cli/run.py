@@ -334,9 +334,9 @@ def cli(
             kapture, kapture_images, dataset, run_outputs(out, jsonl, h5, pairs, report), ins, overwrite
         )
     if h5 is not None:
-        from ..formats.hloc import _h5py
+        from ..formats.hloc import require_h5py
 
-        _h5py()  # a missing h5py is an error before any work
+        require_h5py()  # a missing h5py is an error before any work
     if bags is not None:
         items = bag_queries(bags, topics, every, hz, not quiet, lambda m: click.echo(m, err=True))
     loc = Localizer(
