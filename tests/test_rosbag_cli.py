@@ -22,8 +22,8 @@ from nightloc.runtime.core.results import read_results  # noqa: E402
 from nightloc.runtime.index import load_index  # noqa: E402
 from nightloc.runtime.readers.rosbag import BagFrame, frame_name  # noqa: E402
 from nightloc.runtime.readers.rosbag_rig import topic_mounts  # noqa: E402
-from nightloc.synth import synthesize  # noqa: E402
-from nightloc.synth.rosbag import BagWriter, image_topic  # noqa: E402
+from nightloc.synth import SynthConfig, build_world, make_frames, synthesize  # noqa: E402
+from nightloc.synth.rosbag import BagWriter, image_topic, stamp_of, write_drive  # noqa: E402
 from nightloc.synth.world import CAMERAS  # noqa: E402
 from tiny_model import make_tiny_model  # noqa: E402
 
@@ -54,6 +54,12 @@ def world(tmp_path_factory) -> dict[str, Path]:
     return {"bags": bags, "model": model, "index": index, "tmp": tmp}
 
 
+def _folder(world: dict[str, Path]) -> Path:
+    """The same quick world in the RobotCar layout (made once)."""
+    out = world["tmp"] / "folder"
+    return out if out.is_dir() else synthesize(out, quick=True)
+
+
 def _truth(bags: Path, condition: str, camera: str | None = None) -> dict[str, Pose]:
     lines = (bags / "camera_poses.csv").read_text().splitlines()[1:]
     rows = [ln.split(",") for ln in lines]
@@ -82,7 +88,7 @@ def test_bag_index_is_the_posed_day_drive(world):
 
 def test_bag_frames_describe_as_the_folder_layouts_images(world):
     """The pixels streamed from the bag are the layout's JPEGs: the same descriptors."""
-    folder = synthesize(world["tmp"] / "folder", quick=True)
+    folder = _folder(world)
     fidx = world["tmp"] / "findex"
     _invoke(index_cli, ["--model", world["model"], "--db", folder, "-o", fidx, "-q"])
     a, b = load_index(world["index"]), load_index(fidx)
@@ -219,6 +225,44 @@ def test_rig_of_topics_is_one_vehicle_with_its_pose_in_the_bag(world, tmp_path, 
         np.testing.assert_allclose(centre, (rear @ np.linalg.inv(mount))[:3, 3], atol=1e-6)
 
 
+@pytest.mark.parametrize("storage", ["ros1", "sqlite3", "bare-mcap"])
+def test_every_bag_format_localizes_every_frame(world, tmp_path, storage):
+    """ROS 1 (raw rgb8 Image), ROS 2 sqlite3 and a bare .mcap, written by rosbags' own writers
+    from the night rear camera, run with --sequence online --bag-out."""
+    folder = _folder(world)
+    drive = [
+        f
+        for f in make_frames(SynthConfig.quick(), build_world(SynthConfig.quick()))
+        if f.condition == "night"
+    ]
+    jpegs = {
+        ("rear", f.ts): (folder / "images" / "night" / "rear" / f"{f.ts}.jpg").read_bytes() for f in drive
+    }
+    raw = storage == "ros1"
+    path = tmp_path / ("n.bag" if raw else "n")
+    write_drive(
+        path, drive, jpegs, "mcap" if storage == "bare-mcap" else storage, ["rear"], "rgb8" if raw else None
+    )
+    if storage == "bare-mcap":
+        path = next(path.glob("*.mcap"))
+    topic = image_topic("rear", compressed=not raw)
+    out = tmp_path / "r.txt"
+    args = [
+        path,
+        "--topic",
+        topic,
+        "--condition",
+        "night",
+        "--model",
+        world["model"],
+        "--index",
+        world["index"],
+    ]
+    _invoke(run_cli, [*args, "-o", out, "-q", "--sequence", "online", "--bag-out", tmp_path / "p.mcap"])
+    assert sorted(read_results(out)) == sorted(frame_name(topic, stamp_of(f)) for f in drive)
+    assert len(_mcap_poses(tmp_path / "p.mcap")) == len(drive)
+
+
 # -- realtime ----------------------------------------------------------------------------
 class FakeClock:
     def __init__(self) -> None:
@@ -315,6 +359,17 @@ def test_bad_bag_input_is_one_line(world, tmp_path):
     r = _invoke(run_cli, [bags / "night", "--topic", REAR, *common, "--bag-out", existing], 2)
     assert f"{existing} (--bag-out): already exists (pass --overwrite to replace it)" in r.output
     assert r.output.count("\n") == 1 and existing.read_bytes() == b"x" and not out.exists()
+    # a rig whose camera has no mount: no /tf_static chain to its frame
+    lone = tmp_path / "lone"
+    jpeg = cv2.imencode(".jpg", np.full((32, 32, 3), 90, np.uint8))[1].tobytes()
+    with BagWriter(lone, "mcap") as w:
+        for st in (10**18, 10**18 + 10**8):
+            w.write(REAR, "sensor_msgs/msg/CompressedImage", st, w.compressed(st, "rear_optical", jpeg))
+    r = _invoke(run_cli, [lone, "--topic", REAR, "--rig", *common], 2)
+    assert (
+        r.output.count("\n") == 1
+        and "no camera mount: no /tf_static chain from base_link to camera frame" in r.output
+    )
     r = _invoke(index_cli, ["--model", world["model"], "--db", bags / DAY, "-o", tmp_path / "i"], 2)
     assert "a bag --db needs --topic (its image topics: /cam/left/image_raw/compressed (16" in r.output
     r = _invoke(

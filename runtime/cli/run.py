@@ -337,6 +337,7 @@ def cli(
         from ..formats.hloc import require_h5py
 
         require_h5py()  # a missing h5py is an error before any work
+    the_rig = bag_rig(bags, topics, rig_file) if bags is not None and rig else None  # mounts first
     if bags is not None:
         items = bag_queries(bags, topics, every, hz, not quiet, lambda m: click.echo(m, err=True))
     loc = Localizer(
@@ -358,7 +359,6 @@ def cli(
         for line in notes:
             click.echo(line, err=True)
     check_unique(items)
-    the_rig = bag_rig(bags, topics, rig_file) if bags is not None and rig else None
     seq = _sequence_options(sequence_mode, rig, max_gap, max_step, seq_topk, items, dataset, the_rig)
     options = RunOptions(
         jsonl=jsonl,
