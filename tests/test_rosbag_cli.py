@@ -328,6 +328,9 @@ def test_realtime_cli_writes_the_used_frames(world, tmp_path, monkeypatch):
     assert "realtime: 4/4 frames used, 0 dropped (keeps up); camera 0.5 Hz" in r.output
     assert sorted(read_results(out)) == sorted(_truth(world["bags"], "night", "rear"))
     assert (tmp_path / "rt.mcap").is_file()
+    r = _run(world, tmp_path / "e.txt", "--realtime", "--every", "2")
+    assert "realtime: 2/2 frames used" in r.output
+    assert sorted(read_results(tmp_path / "e.txt")) == sorted(_truth(world["bags"], "night", "rear"))[::2]
     r = _run(world, tmp_path / "x.txt", "--realtime", topics=TOPICS, code=2)
     assert "--realtime replays one bag's one camera topic" in r.output
 

@@ -318,7 +318,9 @@ def cli(
         params = _sequence_options("online", False, max_gap, max_step, seq_topk, [], None)
         assert params is not None and bags is not None and condition is not None
         outs = (out, jsonl, bag_out)
-        rep = run_realtime(loc, bags[0], topics[0], condition, outs, params, ins, bag_out_format, overwrite)
+        rep = run_realtime(
+            loc, bags[0], topics[0], condition, outs, params, ins, bag_out_format, overwrite, (every, hz)
+        )
         click.echo(rep.line())
         click.echo(f"wrote the {rep.used} used frames' results -> {out}, {jsonl}")
         if bag_out is not None:

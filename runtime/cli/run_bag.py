@@ -125,15 +125,17 @@ def run_realtime(
     inputs: list[Input],
     fmt: str | None = None,
     overwrite: bool = False,
+    subsample: tuple[int, float | None] = (1, None),
 ) -> ReplayReport:
     """Replay ``topic`` of ``bag`` at its recorded rate into a :class:`StreamLocalizer` (``seq``:
     its model parameters and max gap); write the used frames' results (``outs``: result file,
-    JSONL, pose bag (format ``fmt``) or None), atomically."""
+    JSONL, pose bag (format ``fmt``) or None), atomically. ``subsample``: (every, hz) of the
+    camera, as :class:`~nightloc.runtime.readers.rosbag.BagImages`."""
     out, jsonl, bag_out = outs
     files = [Output(out, "-o/--out"), Output(jsonl, "--jsonl")]
     check_outputs(files + ([bag_output(bag_out, fmt)] if bag_out else []), inputs, overwrite)
     stream = StreamLocalizer(loc, condition, seq.params, seq.max_gap)
-    frames = BagImages(bag, [topic])
+    frames = BagImages(bag, [topic], *subsample)
     answers, report = replay(stream, frames)
     poses: list[tuple[str, Pose]] = []
     items, locs = [], []
