@@ -50,6 +50,7 @@ from .placeset import (
     sped_night_sides,
 )
 from .robotcar import is_robotcar_root, load_robotcar, split_names
+from .rosbag import BagImages, image_topics, is_bag
 
 LOADERS: dict[str, Callable[..., Dataset]] = {
     "robotcar": load_robotcar,
@@ -90,10 +91,13 @@ LAYOUT_LEVELS = 4
 GENERIC_OPTIONS = frozenset({"test_poses", "missing", "with_points"})
 
 __all__ = [
+    "BagImages",
     "KINDS",
     "NvmModel",
     "detect_kind",
     "find_layout",
+    "image_topics",
+    "is_bag",
     "open_ground_truth",
     "query_name",
     "load_aachen",
