@@ -1,6 +1,6 @@
 """``nightloc-synth OUT_DIR [--seed 0] [--image-size 160] [--quick] [--layout robotcar|aachen|cmu]
-[--overwrite]``: write a synthetic day/night world (:mod:`.world`) in a benchmark's layout
-(:mod:`.robotcar`, :mod:`.aachen`, :mod:`.cmu`), atomically.
+[--extra-night-test N] [--overwrite]``: write a synthetic day/night world (:mod:`.world`) in a
+benchmark's layout (:mod:`.robotcar`, :mod:`.aachen`, :mod:`.cmu`), atomically.
 """
 
 from __future__ import annotations
@@ -15,7 +15,7 @@ from pathlib import Path
 import click
 
 from nightloc.runtime.cli_common import friendly_errors
-from nightloc.runtime.conditions import REFERENCE_CONDITION
+from nightloc.runtime.conditions import NIGHT_CONDITIONS, REFERENCE_CONDITION
 from nightloc.runtime.io_utils import atomic_dir, write_json_atomic
 from nightloc.runtime.outputs import Output, check_outputs
 from nightloc.runtime.progress import progress_bar
@@ -102,10 +102,25 @@ def synthesize(
     help="how each query traversal covers the street: frames at random places, or a drive: forward "
     "at a steady speed, the other way, forward with two stops (for --sequence)",
 )
+@click.option(
+    "--extra-night-test",
+    type=click.IntRange(0, 10_000),
+    default=0,
+    show_default=True,
+    help="N more held-out test frames per night condition, at random places (a denser night score; "
+    "the other images stay as they are)",
+)
 @click.option("--overwrite", is_flag=True, help="replace OUT_DIR if it exists")
 @friendly_errors
 def cli(
-    out_dir: str, seed: int, image_size: int | None, quick: bool, layout: str, route: str, overwrite: bool
+    out_dir: str,
+    seed: int,
+    image_size: int | None,
+    quick: bool,
+    layout: str,
+    route: str,
+    extra_night_test: int,
+    overwrite: bool,
 ) -> None:
     """Write a miniature world (day and night conditions) to OUT_DIR, in the RobotCar Seasons,
     Aachen Day-Night or Extended CMU Seasons layout."""
@@ -114,7 +129,9 @@ def cli(
     if image_size is not None:
         cfg.image_size = image_size
     cfg.route = route
-    n = (cfg.n_reference + cfg.n_queries * len(cfg.conditions)) * len(CAMERAS)
+    cfg.extra_night_test = extra_night_test
+    n_night = sum(c in NIGHT_CONDITIONS for c in cfg.conditions)
+    n = (cfg.n_reference + cfg.n_queries * len(cfg.conditions) + extra_night_test * n_night) * len(CAMERAS)
     with progress_bar(n, "rendering") as bar:
         synthesize(out_dir, config=cfg, overwrite=overwrite, progress=bar.update, layout=layout)
     info = json.loads((Path(out_dir) / "synth.json").read_text())

@@ -131,6 +131,8 @@ def write_robotcar(
         write_text_atomic(loc_dir / f"queries_location_{loc + 1:03d}.txt", "".join(n + "\n" for n in names))
     info = asdict(cfg)
     info["conditions"] = list(cfg.conditions)
+    if not cfg.extra_night_test:  # the default world's synth.json stays as it was
+        del info["extra_night_test"]
     info.update(
         format="nightloc-synth",
         reference_images=sum(1 for f in frames if f.condition == REFERENCE_CONDITION) * len(CAMERAS),

@@ -18,8 +18,10 @@ night-rain adds wet-road lamp reflections, droplets and more blur).
 
 Default world (seed 0, 160 px): 40 reference timestamps x 3 cameras, 12 query timestamps per
 condition x 9 conditions x 3 cameras (6 train + 6 test per condition), about 4,000 3D points;
-written in a few seconds. ``quick=True`` (96 px, 16 reference / 4 query timestamps) is for
-unit tests. Output is deterministic for a seed (bit-identical files).
+written in a few seconds. ``extra_night_test=N`` adds N test frames per night condition (the
+demo's 72 night test queries) and leaves every image of the default world as it was.
+``quick=True`` (96 px, 16 reference / 4 query timestamps) is for unit tests. Output is
+deterministic for a seed (bit-identical files).
 
 The layout writers (:mod:`.robotcar`, :mod:`.aachen`, :mod:`.cmu`) import this module; it
 imports none of them.
@@ -66,6 +68,9 @@ class SynthConfig:
     visibility_range: float = 30.0
     #: how the query traversals drive the street (see :func:`make_frames`)
     route: str = "scattered"
+    #: more held-out (test split) frames per night condition, at random places on the street,
+    #: after the default ones (which stay bit-identical): a denser night score (nightloc-demo)
+    extra_night_test: int = 0
     jpeg_quality: int = 92
     extra: dict = field(default_factory=dict)
 
@@ -598,7 +603,26 @@ def make_frames(cfg: SynthConfig, world: World) -> list[Frame]:
             t += int(gaps[i]) if gaps is not None else int(rng.integers(200_000, 900_000)) * 4
             split = "" if cond == REFERENCE_CONDITION else ("train" if i % 2 == 0 else "test")
             frames.append(Frame(cond, f"{t:016d}", car_to_world(x, y, cfg.cam_height, a), split))
-    return frames
+    return frames + _extra_night_test(cfg, world, frames)
+
+
+def _extra_night_test(cfg: SynthConfig, world: World, frames: list[Frame]) -> list[Frame]:
+    """``cfg.extra_night_test`` more test frames per night condition, at random places with the
+    scattered route's offsets, timed a minute after that condition's last frame (their own
+    random stream: the other frames, and so every image of the default world, are unchanged)."""
+    if cfg.extra_night_test <= 0:
+        return []
+    rng = np.random.default_rng([cfg.seed, 6])
+    extra = []
+    for cond in (c for c in cfg.conditions if c in NIGHT_CONDITIONS):
+        t = max(int(f.ts) for f in frames if f.condition == cond) + 60_000_000
+        xs = np.sort(rng.uniform(0, world.length, cfg.extra_night_test))
+        lat = np.clip(rng.normal(0, cfg.lateral_sigma, len(xs)), -1.5, 1.5)
+        yaw = np.radians(np.clip(rng.normal(0, cfg.heading_sigma_deg, len(xs)), -8, 8))
+        for x, y, a in zip(xs, lat, yaw, strict=True):
+            t += int(rng.integers(200_000, 900_000)) * 4
+            extra.append(Frame(cond, f"{t:016d}", car_to_world(x, y, cfg.cam_height, a), "test"))
+    return extra
 
 
 def _drive(

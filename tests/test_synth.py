@@ -161,6 +161,36 @@ def test_deterministic_by_seed(world, tmp_path):
     assert {q.condition for q in ds.queries} == {"night"}
 
 
+def test_extra_night_test_frames_add_held_out_night_queries_and_keep_every_other_image(world, tmp_path):
+    """nightloc-synth --extra-night-test N (the demo's denser night score): N more test frames per
+    night condition, unposed in the queries, posed in the test ground truth; every image of the
+    world without them is byte-identical, and synth.json of that world does not name the setting."""
+    r = CliRunner().invoke(cli, [str(tmp_path / "x"), "--quick", "--extra-night-test", "3"])
+    assert r.exit_code == 0, r.output
+    x, base = _hashes(tmp_path / "x"), _hashes(world)
+    cfg = SynthConfig.quick()
+    assert "extra_night_test" not in json.loads((world / "synth.json").read_text())
+    assert json.loads((tmp_path / "x" / "synth.json").read_text())["extra_night_test"] == 3
+    images = {n for n in base if n.startswith("images/")}
+    assert {n: x[n] for n in images} == {n: base[n] for n in images}
+    added = {n for n in x if n.startswith("images/")} - images
+    assert Counter(n.split("/")[1] for n in added) == {c: 3 * 3 for c in NIGHT_CONDITIONS}
+    old_test = (world / "robotcar_v2_test.txt").read_text().splitlines()
+    new_test = (tmp_path / "x" / "robotcar_v2_test.txt").read_text().splitlines()
+    assert new_test[: len(old_test)] == old_test and len(new_test) == len(old_test) + 3 * len(
+        NIGHT_CONDITIONS
+    )
+    ds = open_dataset(tmp_path / "x", test_poses=True)
+    rear = {q.name: q for q in ds.queries if q.camera == "rear"}
+    for n in sorted(added):
+        if "/rear/" in n:
+            assert f"rear/{Path(n).stem}.png" in new_test and rear[n[len("images/") :]].pose is not None
+    train = open_dataset(tmp_path / "x")  # not in the training split: no pose without the test truth
+    assert sum(q.pose is not None for q in train.queries) == 3 * 9 * cfg.n_queries // 2
+    r = CliRunner().invoke(cli, [str(tmp_path / "y"), "--quick", "--extra-night-test", "-1"])
+    assert r.exit_code == 2 and "0<=x<=10000" in r.output and not (tmp_path / "y").exists()
+
+
 def test_cli(tmp_path):
     out = tmp_path / "w"
     r = CliRunner().invoke(cli, [str(out), "--quick", "--image-size", "64", "--seed", "3"])

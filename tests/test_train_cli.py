@@ -167,3 +167,44 @@ def test_demo_never_writes_over_a_file_it_did_not_write(tmp_path, monkeypatch):
     assert isinstance(r.exception, AssertionError) and demo._is_demo_config(out / "train.toml")
     r = CliRunner().invoke(demo.main, [str(out)])  # the demo's own folder: no --overwrite needed
     assert isinstance(r.exception, AssertionError), r.output
+
+
+def _night_reports(trained: float, offtheshelf: float) -> dict:
+    """demo.json's eval reports, reduced to the night-all (5 m, 10 deg) cells night_margin reads."""
+    return {
+        label: {"poses": {"summary": {"night-all": {"localized_pct": [0.0, 0.0, pct]}}}}
+        for label, pct in (("trained", trained), ("off-the-shelf", offtheshelf))
+    }
+
+
+def test_demo_scores_72_night_queries_and_says_what_its_margin_guarantees(tmp_path, monkeypatch):
+    from nightloc.train import demo
+
+    steps = []
+
+    def first_step(name, command, args):
+        steps.append((name, args))
+        raise AssertionError("stop after the first step")
+
+    monkeypatch.setattr(demo, "_step", first_step)
+    for out, extra in ((tmp_path / "d", []), (tmp_path / "q", ["--quick"])):
+        r = CliRunner().invoke(demo.main, [str(out), *extra])
+        assert isinstance(r.exception, AssertionError), r.output
+    # the world: the default one plus 30 held-out frames per night condition (2 x 36 night test queries)
+    world = str(tmp_path / "d" / "world")
+    assert steps[0] == ("nightloc-synth", [world, "--seed", "0", "--extra-night-test", "30", "--overwrite"])
+    assert (
+        steps[1][1][1:4] == ["--seed", "0", "--quick"]
+        and "max_side = 96" in (tmp_path / "q" / "train.toml").read_text()
+    )
+    g = demo.DEMO_NIGHT_MARGIN
+    met = demo.night_margin(_night_reports(30.0 + g, 30.0), 72, True)
+    assert met["held"] is True and met["points"] == pytest.approx(g)
+    assert met["line"] == (
+        f"trained - off-the-shelf, night-all at (5m,10deg): +{g:.1f} points (one night query is 1.4); "
+        f"guaranteed on any CPU: at least +{g:.0f}"
+    )
+    short = demo.night_margin(_night_reports(30.0 + g - 1.4, 30.0), 72, True)
+    assert short["held"] is False and "NOT MET: this install does not train as it should" in short["line"]
+    other = demo.night_margin(_night_reports(30.0, 30.0), 64, False)  # --quick or other options
+    assert other["held"] is None and "guarantee is for the default options only" in other["line"]

@@ -19,6 +19,12 @@ from nightloc.runtime.cli_common import friendly_errors
 from nightloc.runtime.errors import OutputError
 from nightloc.runtime.io_utils import write_json_atomic, write_text_atomic
 
+#: held-out test frames added to each night condition of the demo's world (nightloc-synth
+#: --extra-night-test): 6 + 30 per night condition, 72 night test queries, one query 1.4 points
+DEMO_EXTRA_NIGHT_TEST = 30
+#: what the demo guarantees with its default options, on any CPU: trained night-all at
+#: (5 m, 10 deg) at least this many points above off-the-shelf (measured: see the README)
+DEMO_NIGHT_MARGIN = 20.0
 #: the first line of the training config the demo writes: how it knows a folder is its own
 DEMO_HEADER = "# nightloc-demo training config (every other field keeps its default; see train/config.py)"
 #: what the demo writes in OUT_DIR
@@ -126,6 +132,34 @@ def auto_bins(jsonl: Path, model_dir: Path) -> dict:
     return {"n": n, "right": right, "confusion": confusion}
 
 
+def night_margin(reports: dict, n_night: int, defaults: bool) -> dict:
+    """Trained minus off-the-shelf night-all % at (5 m, 10 deg), and the line saying it against
+    :data:`DEMO_NIGHT_MARGIN` (the guarantee holds for the default options only)."""
+    pct = [
+        reports[k]["poses"]["summary"]["night-all"]["localized_pct"][2] for k in ("trained", "off-the-shelf")
+    ]
+    margin = pct[0] - pct[1]
+    line = (
+        f"trained - off-the-shelf, night-all at (5m,10deg): {margin:+.1f} points "
+        f"(one night query is {100 / max(n_night, 1):.1f})"
+    )
+    held = None
+    if defaults:
+        held = margin >= DEMO_NIGHT_MARGIN - 1e-6
+        line += f"; guaranteed on any CPU: at least +{DEMO_NIGHT_MARGIN:.0f}" + (
+            "" if held else " -- NOT MET: this install does not train as it should, please report it"
+        )
+    else:
+        line += f"; the +{DEMO_NIGHT_MARGIN:.0f} guarantee is for the default options only"
+    return {
+        "points": margin,
+        "guaranteed": DEMO_NIGHT_MARGIN,
+        "defaults": defaults,
+        "held": held,
+        "line": line,
+    }
+
+
 @click.command(context_settings={"help_option_names": ["-h", "--help"]})
 @click.argument("out_dir", type=click.Path(file_okay=False, path_type=Path), default="runs/demo")
 @click.option("--epochs", default=4, show_default=True, help="training epochs")
@@ -133,12 +167,20 @@ def auto_bins(jsonl: Path, model_dir: Path) -> dict:
 @click.option("--max-side", default=160, show_default=True, help="image side used for training and runtime")
 @click.option("--seed", default=0, show_default=True, help="synthetic world seed")
 @click.option(
+    "--quick",
+    is_flag=True,
+    help="a smaller world (nightloc-synth --quick: 96 px, 16 reference and 4 query frames per "
+    "condition, the same extra night test frames), trained and run at 96 px; for tests",
+)
+@click.option(
     "--overwrite",
     is_flag=True,
     help="replace files in OUT_DIR that an earlier nightloc-demo did not write (train.toml, world/, ...)",
 )
 @friendly_errors
-def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, overwrite: bool) -> None:
+def main(
+    out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, quick: bool, overwrite: bool
+) -> None:
     """Run the whole pipeline on a synthetic RobotCar-Seasons-style world in OUT_DIR.
 
     OUT_DIR is new, empty or an earlier demo's folder; the demo never writes over a file it did
@@ -153,6 +195,13 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, 
 
     t0 = time.perf_counter()
     check_demo_folder(out_dir, overwrite)  # before any work
+    ctx = click.get_current_context()
+    defaults = all(  # the options that change the result keep their defaults: the guarantee applies
+        ctx.get_parameter_source(n) == click.core.ParameterSource.DEFAULT
+        for n in ("epochs", "n_specific", "max_side", "seed", "quick")
+    )
+    if quick:
+        max_side = min(max_side, 96)
     out_dir.mkdir(parents=True, exist_ok=True)
     world, base, run = out_dir / "world", out_dir / "offtheshelf", out_dir / "train"
     toml = out_dir / "train.toml"  # first: it marks OUT_DIR as the demo's, also if interrupted
@@ -160,7 +209,13 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, 
         toml,
         DEMO_TRAIN_TOML.format(world=world, n_specific=n_specific, max_side=max_side, epochs=epochs, out=run),
     )
-    _step("nightloc-synth", synth_cli, [str(world), "--seed", str(seed), "--overwrite"])
+    world_size = ["--quick"] if quick else []
+    _step(
+        "nightloc-synth",
+        synth_cli,
+        [str(world), "--seed", str(seed), *world_size, "--extra-night-test", str(DEMO_EXTRA_NIGHT_TEST)]
+        + ["--overwrite"],
+    )
     _step("nightloc-train", train_cli, ["fit", "--config", str(toml), "--overwrite", "--quiet"])
     _step(
         "nightloc-train",
@@ -230,7 +285,12 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, 
             ],
         )
         reports[label] = json.loads(results.with_suffix(".eval.json").read_text())
-    click.echo("\nheld-out rear test queries, % localized at (0.25m,2deg) / (0.5m,5deg) / (5m,10deg):")
+    counts = reports["off-the-shelf"]["poses"]["summary"]
+    n_day, n_night = (counts.get(k, {}).get("n", 0) for k in ("day-all", "night-all"))
+    click.echo(
+        f"\nheld-out rear test queries ({n_day} day, {n_night} night), "
+        "% localized at (0.25m,2deg) / (0.5m,5deg) / (5m,10deg):"
+    )
     for label, rep in reports.items():
         summ = rep["poses"]["summary"]
         cells = "   ".join(
@@ -239,6 +299,8 @@ def main(out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, 
             if k in summ
         )
         click.echo(f"  {label:>13}  {cells}")
+    reports["night_margin"] = night_margin(reports, n_night, defaults)
+    click.echo(reports["night_margin"]["line"])
     auto = auto_bins(run / "results_auto.jsonl", run / "onnx")
     reports["auto_bins"] = auto
     click.echo(
