@@ -23,8 +23,9 @@ from nightloc.runtime.io_utils import write_json_atomic, write_text_atomic
 #: --extra-night-test): 6 + 30 per night condition, 72 night test queries, one query 1.4 points
 DEMO_EXTRA_NIGHT_TEST = 30
 #: what the demo guarantees with its default options, on any CPU: trained night-all at
-#: (5 m, 10 deg) at least this many points above off-the-shelf (measured: see the README)
-DEMO_NIGHT_MARGIN = 20.0
+#: (5 m, 10 deg) at least this many points above off-the-shelf (8 of 72 queries); measured
+#: +33.3 under torch's AVX2 kernels and +20.8 under its default ones (README)
+DEMO_NIGHT_MARGIN = 10.0
 #: the first line of the training config the demo writes: how it knows a folder is its own
 DEMO_HEADER = "# nightloc-demo training config (every other field keeps its default; see train/config.py)"
 #: what the demo writes in OUT_DIR
