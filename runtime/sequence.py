@@ -52,6 +52,9 @@ class SequenceParams:
     speeds: int = 9
     #: position noise per frame (spacings)
     sigma: float = 0.5
+    #: posed databases: extra position noise in proportion to the speed (a metric speed lies
+    #: between two bins)
+    speed_noise: float = 0.2
     #: per frame: chance that the speed moves to a neighbouring bin / reverses direction
     speed_change: float = 0.005
     reverse: float = 1e-3
@@ -60,6 +63,9 @@ class SequenceParams:
     stay: float = 0.8
     #: per frame: chance of a jump anywhere in the database
     jump: float = 1e-3
+    #: share of the "elsewhere" mass whose newborn states keep the pace the sequence showed
+    #: when it was last on the database (the rest starts with any motion)
+    pace_memory: float = 0.5
     #: posed databases: largest heading change (degrees) between a state and its successor
     max_turn: float = 45.0
     #: support kept per frame: tracked states and newborn states
@@ -79,6 +85,8 @@ class SequenceParams:
     #: the sequence's answer may score at most this many spreads (of the frame's top-K scores)
     #: below the single-image top-1
     max_deficit: float = 3.0
+    #: the same with a rig (its observation's support is a mean over the cameras)
+    rig_max_deficit: float = 0.75
 
     def __post_init__(self) -> None:
         checks = {
@@ -87,11 +95,13 @@ class SequenceParams:
             "max_step": _finite(self.max_step) and 0 < self.max_step <= 1000,
             "speeds": 1 <= self.speeds <= 32,
             "sigma": _finite(self.sigma) and self.sigma > 0,
+            "speed_noise": _finite(self.speed_noise) and 0 <= self.speed_noise < 1,
             "speed_change": 0 <= self.speed_change < 0.5,
             "reverse": 0 <= self.reverse < 0.5,
             "stop": 0 <= self.stop < 1,
             "stay": 0 <= self.stay < 1,
             "jump": 0 < self.jump < 1,
+            "pace_memory": 0 <= self.pace_memory < 1,
             "max_turn": 0 < self.max_turn <= 180,
             "max_states": self.max_states >= 1,
             "newborn": self.newborn >= 1,
@@ -102,6 +112,7 @@ class SequenceParams:
             "confirm_top": self.confirm_top >= 1,
             "snap": _finite(self.snap) and self.snap >= 0,
             "max_deficit": self.max_deficit > 0,
+            "rig_max_deficit": self.rig_max_deficit > 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -331,6 +342,7 @@ class SequenceFilter:
         self.code = np.zeros(0, np.int64)
         self.belief = np.ones(1)  # all mass elsewhere = the uniform prior
         self.born = self.motion.base_born
+        self.pace: np.ndarray | None = None  # the tracked motion when last on the database
         self._gaps: deque[float] = deque(maxlen=64)  # the latest time gaps (seconds)
 
     def frames_of(self, step: Step) -> float:
@@ -346,11 +358,15 @@ class SequenceFilter:
         """Fold one frame into the belief; returns the frame's support and posterior."""
         res = forward_step(self, obs, self.frames_of(step or Step()))
         self.pos, self.code, self.belief = res.pos, res.code, res.posterior
-        self.born = _born_distribution(self.motion, res)
+        self.born, pace = _born_distribution(self.motion, res, self.pace, self.params.pace_memory)
+        if res.posterior[-1] < 0.5 and pace is not None:
+            self.pace = pace
         return res
 
 
-def _born_distribution(motion: Motion, res: StepResult) -> np.ndarray:
+def _born_distribution(
+    motion: Motion, res: StepResult, pace: np.ndarray | None = None, memory: float = 0.0
+) -> tuple[np.ndarray, np.ndarray | None]:
     """Motion of the next newborn states: a jump keeps the sequence's pace (the tracked speeds,
     a stopped state's too, as moving), mass from elsewhere starts with any motion."""
     tracked = res.code >= 0
@@ -359,10 +375,12 @@ def _born_distribution(motion: Motion, res: StepResult) -> np.ndarray:
     vm[: motion.bins] += vm[motion.bins :]
     vm[motion.bins :] = 0.0
     jumped = res.jump * (1.0 - post[-1])
-    if vm.sum() <= 0 or jumped <= 0:
-        return motion.base_born
-    mix = jumped * vm / vm.sum() + post[-1] * motion.base_born
-    return mix / mix.sum()
+    now = vm / vm.sum() if vm.sum() > 0 else None
+    fresh = motion.base_born if pace is None else memory * pace + (1 - memory) * motion.base_born
+    if now is None or jumped <= 0:
+        return fresh, now
+    mix = jumped * now + post[-1] * fresh
+    return mix / mix.sum(), now
 
 
 def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult:
@@ -444,21 +462,26 @@ def _moves(
     sig = p.sigma * math.sqrt(k)
     upos, src_u = _runs(filt.pos)  # the support is sorted by position
     disp = np.append(motion.v * k, 0.0)  # per column: moving bins, then stopped
-    reach = float(np.abs(disp).max() + 3 * sig)
+    # per column; posed databases: speeds between the bins, in proportion to the speed
+    q = p.speed_noise if filt.chart.metric else 0.0
+    sigc = np.sqrt(sig * sig + (q * disp) ** 2)
+    reach = float(np.max(np.abs(disp) + 3 * sigc))
     nb = filt.chart.neighbours(upos, reach)
     positions = np.unique(np.concatenate([nb.dst, extra]))
     # kernel over (column, pair), normalised per (source, column) over the whole database;
     # column-major nonzeros are sorted by (column, source): pairs come sorted by source
     ncol, nsrc = len(disp), len(upos)
     diff = disp[:, None] - nb.along[None, :]
-    col, pr = np.nonzero(np.abs(diff) <= 3 * sig)
+    col, pr = np.nonzero(np.abs(diff) <= 3 * sigc[:, None])
     kkey = col * nsrc + nb.owner[pr]
-    kern = np.exp((diff[col, pr] ** 2 + nb.lateral2[pr]) * (-0.5 / (sig * sig)))
+    s2 = sigc[col] ** 2
+    kern = np.exp((diff[col, pr] ** 2 + nb.lateral2[pr]) * (-0.5 / s2))
     count = np.bincount(kkey, minlength=ncol * nsrc)
     # normalised over the states reached, but never by less than a route with a state every
     # spacing would give: a move off the database's end (or into a gap) is mostly lost to
     # "elsewhere" instead of piling up on the last state
-    z = np.maximum(np.bincount(kkey, kern, minlength=ncol * nsrc), 0.9 * math.sqrt(2 * math.pi) * sig)
+    floor = np.repeat(0.9 * math.sqrt(2 * math.pi) * sigc, nsrc)
+    z = np.maximum(np.bincount(kkey, kern, minlength=ncol * nsrc), floor)
     kern /= z[kkey]
     start = np.cumsum(count) - count
     # code transitions of each support state (newborn: the born distribution)

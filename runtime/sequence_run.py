@@ -10,6 +10,7 @@ for a robot that feeds frames one by one.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -330,6 +331,8 @@ class SequenceRunner:
             spent.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         mode = self.options.mode
+        if self.options.rig is not None:  # the rig's support is a mean over its cameras
+            params = dataclasses.replace(params, max_deficit=params.rig_max_deficit)
         decisions = decide(self.chart, params, results, observations, mode)
         extra = (time.perf_counter() - t0) / len(results)
         for pos, ((g, _), d, hyp, dt) in enumerate(zip(steps, decisions, hyps, spent, strict=True)):
