@@ -26,6 +26,7 @@ decided by :mod:`.sequence_run`.
 from __future__ import annotations
 
 import math
+import statistics
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
@@ -87,6 +88,9 @@ class SequenceParams:
     max_deficit: float = 3.0
     #: the same with a rig (its observation's support is a mean over the cameras)
     rig_max_deficit: float = 0.75
+    #: posed databases: the least probability with which the sequence's answer may override
+    #: retrieval (its posterior is spread over the many images of a place)
+    min_posterior: float = 0.15
 
     def __post_init__(self) -> None:
         checks = {
@@ -113,6 +117,7 @@ class SequenceParams:
             "snap": _finite(self.snap) and self.snap >= 0,
             "max_deficit": self.max_deficit > 0,
             "rig_max_deficit": self.rig_max_deficit > 0,
+            "min_posterior": 0 <= self.min_posterior < 1,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -351,8 +356,8 @@ class SequenceFilter:
         if step.seconds is None or not math.isfinite(step.seconds) or step.seconds <= 0:
             return float(max(1, step.frames))
         self._gaps.append(float(step.seconds))
-        tau = float(np.median(self._gaps))
-        return float(np.clip(step.seconds / tau, 0.25, 64.0))
+        tau = statistics.median(self._gaps)  # plain Python: a numpy call costs more on 64 values
+        return min(max(step.seconds / tau, 0.25), 64.0)
 
     def step(self, obs: Observation, step: Step | None = None) -> StepResult:
         """Fold one frame into the belief; returns the frame's support and posterior."""
@@ -474,8 +479,7 @@ def _moves(
     diff = disp[:, None] - nb.along[None, :]
     col, pr = np.nonzero(np.abs(diff) <= 3 * sigc[:, None])
     kkey = col * nsrc + nb.owner[pr]
-    s2 = sigc[col] ** 2
-    kern = np.exp((diff[col, pr] ** 2 + nb.lateral2[pr]) * (-0.5 / s2))
+    kern = np.exp((diff[col, pr] ** 2 + nb.lateral2[pr]) * (-0.5 / (sigc * sigc))[col])
     count = np.bincount(kkey, minlength=ncol * nsrc)
     # normalised over the states reached, but never by less than a route with a state every
     # spacing would give: a move off the database's end (or into a gap) is mostly lost to
@@ -490,7 +494,8 @@ def _moves(
     rep, at = expand_ranges(start[want], count[want])
     pair = pr[at]
     c2 = c2[rep]
-    dcode = np.where(nb.flip[pair], motion.mirror(c2), c2)
+    flip = nb.flip[pair]
+    dcode = np.where(flip, motion.mirror(c2), c2) if flip.any() else c2
     local = np.searchsorted(positions, nb.dst)
     return s_idx[rep], local[pair], dcode, prob[rep] * kern[at], positions
 

@@ -118,10 +118,10 @@ class Decider:
     """Which answer to trust, frame by frame: the sequence's most likely position while
     retrieval keeps confirming the sequence's answers (a share ``confirm_online`` of the last
     ``window`` frames online; ``confirm_offline`` of the ``window`` frames on either side
-    offline) and it scores at most ``max_deficit`` spreads below the top-1, else the
-    single-image top-1. Where both agree (within ``agree`` spacings), a posed database answers
-    with the single image's match (the best pose of that place), a place set with the
-    sequence's place."""
+    offline) and it scores at most ``max_deficit`` spreads below the top-1 (``rig_max_deficit``
+    with a rig; a posed database also needs ``min_posterior``), else the single-image top-1.
+    Where both agree (within ``agree`` spacings), a posed database answers with the single
+    image's match (the best pose of that place), a place set with the sequence's place."""
 
     def __init__(self, chart: Chart, params: SequenceParams) -> None:
         self.chart, self.params = chart, params
@@ -182,7 +182,8 @@ class Decider:
         if agrees and self.chart.metric:  # a posed database: the best-matching image of that place
             return Decision(single, m, support, None, speed)
         deficit = (float(obs.scores[0]) - score) / obs.spread  # in spreads below the top-1
-        if agrees or (support >= need and deficit <= p.max_deficit):
+        diffuse = self.chart.metric and m < p.min_posterior  # posed: spread over many images
+        if agrees or (support >= need and deficit <= p.max_deficit and not diffuse):
             # at the sequence's place, the best-scoring retrieved image (within ``snap``)
             near = obs.ids[self.chart.close(np.full(len(obs.ids), j), obs.ids, p.snap)] if p.snap else []
             return Decision(int(near[0]) if len(near) else j, m, support, None, speed)

@@ -19,9 +19,17 @@ from nightloc.runtime.pose import Pose
 from nightloc.runtime.records import ImageRecord
 from nightloc.runtime.rig import Rig, camera_answers, hypotheses, vehicle_of
 from nightloc.runtime.run import cli as run_cli
-from nightloc.runtime.sequence import Motion, Observation, SequenceFilter, SequenceParams, Step, smooth
+from nightloc.runtime.sequence import (
+    Motion,
+    Observation,
+    SequenceFilter,
+    SequenceParams,
+    Step,
+    StepResult,
+    smooth,
+)
 from nightloc.runtime.sequence_graph import OrderChart, PoseChart, database_chart
-from nightloc.runtime.sequence_run import decide
+from nightloc.runtime.sequence_run import Decider, decide
 
 
 # -- the model ---------------------------------------------------------------------------------
@@ -140,6 +148,9 @@ def test_observation_and_params_are_checked():
         SequenceParams(temperature=0)
     with pytest.raises(ValueError, match="max_step"):
         SequenceParams(max_step=float("nan"))
+    for bad in ({"pace_memory": 1.0}, {"speed_noise": -0.1}, {"rig_max_deficit": 0}, {"min_posterior": 1.0}):
+        with pytest.raises(ValueError, match=next(iter(bad))):
+            SequenceParams(**bad)
 
 
 def test_decider_falls_back_to_the_single_image_when_retrieval_stops_confirming():
@@ -163,6 +174,69 @@ def test_decider_falls_back_to_the_single_image_when_retrieval_stops_confirming(
     assert all(abs(x.db_id - t) <= 1 for x, t in zip(d, true, strict=True) if x.fallback == "single")
     assert np.mean([abs(x.db_id - t) <= 1 for x, t in zip(d, true, strict=True)]) >= 0.95
     assert d[20].fallback is None and d[20].support == 1.0 and d[20].speed == pytest.approx(1.0)
+
+
+def test_after_a_stretch_off_the_map_newborn_states_keep_the_walks_pace():
+    """A walk at 2 frames per frame, then 12 frames of places the database lacks (their best
+    matches anywhere): the states born afterwards still carry the walk's pace with
+    ``pace_memory``; without it the pace fades towards any motion."""
+    chart = OrderChart(np.arange(240))
+    rng = np.random.default_rng(0)
+    frames = []
+    for t in [*range(20, 80, 2), *([None] * 12)]:
+        s = rng.normal(0.5, 0.01, 240)
+        s[t if t is not None else rng.integers(0, 240, 3)] += 0.2
+        ids = np.argsort(-s)[:20]
+        frames.append(Observation(ids, s[ids], lambda j, s=s: s[j]))
+    two = int(np.flatnonzero(np.isclose(SequenceParams().velocities, 2.0))[0])
+    born = {}
+    for memory in (0.0, 0.5):
+        f = SequenceFilter(chart, SequenceParams(pace_memory=memory))
+        for o in frames:
+            f.step(o)
+        born[memory] = f.born[two]
+    assert born[0.5] > 0.4 and born[0.0] < 0.2, born
+
+
+def test_speed_noise_widens_moves_on_posed_databases_only():
+    true, obs = _walk(2.0, n_db=120, n_frames=30)
+    x = np.arange(120, dtype=float)
+    charts = {
+        "order": OrderChart(x),
+        "pose": PoseChart(np.stack([x, np.zeros(120), np.zeros(120)], 1), np.tile([1.0, 0, 0], (120, 1))),
+    }
+    for kind, chart in charts.items():
+        runs = []
+        for noise in (0.0, 0.5):
+            f = SequenceFilter(chart, SequenceParams(speed_noise=noise))
+            runs.append([f.step(o).posterior for o in obs])
+        same = all(len(a) == len(b) and np.allclose(a, b) for a, b in zip(*runs, strict=True))
+        assert same == (kind == "order"), kind
+
+
+def test_decider_on_a_posed_database_keeps_retrieval_where_the_posterior_is_diffuse():
+    """The sequence's answer (image 5) is confirmed by retrieval and scores near the top-1
+    (image 12), but holds only 0.1 of the posterior: on a posed database it overrides retrieval
+    only with at least ``min_posterior``."""
+    x = np.arange(20, dtype=float)
+    chart = PoseChart(np.stack([x, np.zeros(20), np.zeros(20)], 1), np.tile([1.0, 0, 0], (20, 1)))
+    res = StepResult(
+        pos=np.array([5, 12]),
+        code=np.array([0, 0]),
+        posterior=np.array([0.1, 0.05, 0.85]),
+        emission=np.ones(3),
+        scores=np.array([0.89, 0.9]),
+        src=np.zeros(0, np.int64),
+        dst=np.zeros(0, np.int64),
+        weight=np.zeros(0),
+        jump=1e-3,
+        n_all=20,
+    )
+    obs = Observation([12, 5, 17, 1], [0.9, 0.89, 0.5, 0.4])
+    strict = Decider(chart, SequenceParams()).online(res, obs)
+    loose = Decider(chart, SequenceParams(min_posterior=0.05)).online(res, obs)
+    assert (strict.db_id, strict.fallback) == (12, "single")
+    assert (loose.db_id, loose.fallback) == (5, None) and loose.support == 1.0
 
 
 def test_a_database_without_poses_or_places_is_in_name_order():
