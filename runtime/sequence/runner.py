@@ -10,6 +10,7 @@ for a robot that feeds frames one by one.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -133,10 +134,10 @@ class Decider:
     """Which answer to trust, frame by frame: the sequence's most likely position while
     retrieval keeps confirming the sequence's answers (a share ``confirm_online`` of the last
     ``window`` frames online; ``confirm_offline`` of the ``window`` frames on either side
-    offline) and it scores at most ``max_deficit`` spreads below the top-1, else the
-    single-image top-1. Where both agree (within ``agree`` spacings), a posed database answers
-    with the single image's match (the best pose of that place), a place set with the
-    sequence's place."""
+    offline) and it scores at most ``max_deficit`` spreads below the top-1 (``rig_max_deficit``
+    with a rig; a posed database also needs ``min_posterior``), else the single-image top-1.
+    Where both agree (within ``agree`` spacings), a posed database answers with the single
+    image's match (the best pose of that place), a place set with the sequence's place."""
 
     def __init__(self, chart: Chart, params: SequenceParams) -> None:
         self.chart, self.params = chart, params
@@ -197,7 +198,8 @@ class Decider:
         if agrees and self.chart.metric:  # a posed database: the best-matching image of that place
             return Decision(single, m, support, None, speed)
         deficit = (float(obs.scores[0]) - score) / obs.spread  # in spreads below the top-1
-        if agrees or (support >= need and deficit <= p.max_deficit):
+        diffuse = self.chart.metric and m < p.min_posterior  # posed: spread over many images
+        if agrees or (support >= need and deficit <= p.max_deficit and not diffuse):
             # at the sequence's place, the best-scoring retrieved image (within ``snap``)
             near = obs.ids[self.chart.close(np.full(len(obs.ids), j), obs.ids, p.snap)] if p.snap else []
             return Decision(int(near[0]) if len(near) else j, m, support, None, speed)
@@ -354,6 +356,8 @@ class SequenceRunner:
             spent.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         mode = self.options.mode
+        if self.options.rig is not None:  # the rig's support is a mean over its cameras
+            params = dataclasses.replace(params, max_deficit=params.rig_max_deficit)
         decisions = decide(self.chart, params, results, observations, mode)
         extra = (time.perf_counter() - t0) / len(results)
         for pos, ((g, _), d, hyp, dt) in enumerate(zip(steps, decisions, hyps, spent, strict=True)):
