@@ -9,7 +9,8 @@ indexes the day folder; the night drive's three cameras are then localized with
 second of the run's own loop (its summary line: decode, describe, search, sequence), the
 JSONL's mean decode time, and for the bag the cost of reading it: one pass over the bag's
 messages without decoding the pixels (what the bag adds over reading files), as a share of
-the run. The night and day R@1 at (5 m, 10 deg) of both runs must be equal (same pixels).
+the run, whole and without opening the bag (paid once per run, whatever the drive's length).
+The night and day R@1 at (5 m, 10 deg) of both runs must be equal (same pixels).
 
     python benchmarks/rosbag.py --json benchmarks/results/rosbag.json
 """
@@ -37,6 +38,7 @@ import click  # noqa: E402
 
 from benchmarks.common import cores, log, machine_info, machine_line, result_doc, write_result  # noqa: E402
 from nightloc.runtime.readers import BagImages  # noqa: E402
+from nightloc.runtime.readers.rosbag import open_bag  # noqa: E402
 
 TOPICS = tuple(f"/cam/{c}/image_raw/compressed" for c in ("left", "rear", "right"))
 BIN = Path(sys.executable).parent
@@ -111,11 +113,15 @@ def main(side: int, repeats: int, json_out: Path | None, n_cores: int) -> None:
                     {"frames": n, "loop_s": secs, "decode_ms": _mean_decode_ms(res.with_suffix(".jsonl"))}
                 )
                 log(f"run {i + 1}/{repeats} {name}: {n} frames in {secs:.2f} s ({n / secs:.1f} frames/s)")
-        reads = []
+        reads, opens = [], []
         for _ in range(repeats):
             t0 = time.perf_counter()
             count = sum(1 for _ in BagImages(bags / "night", list(TOPICS), decode=False))
             reads.append(time.perf_counter() - t0)
+            t0 = time.perf_counter()
+            with open_bag(bags / "night"):
+                pass
+            opens.append(time.perf_counter() - t0)
         rates = {
             "folder": _night_rate(tmp / "folder.txt", world, tmp),
             "bag": _night_rate(tmp / "bag.txt", bags, tmp),
@@ -135,6 +141,10 @@ def main(side: int, repeats: int, json_out: Path | None, n_cores: int) -> None:
     results["bag"]["read_pass_s_median"] = read
     results["bag"]["read_pass_frames"] = count
     results["bag"]["read_share_of_run"] = read / results["bag"]["loop_s_median"]
+    opened = sorted(opens)[len(opens) // 2]
+    results["bag"]["open_s_median"] = opened
+    results["bag"]["read_per_frame_ms_after_open"] = 1000 * (read - opened) / max(1, count)
+    results["bag"]["read_share_after_open"] = (read - opened) / results["bag"]["loop_s_median"]
     for name in sources:
         r = results[name]
         log(
@@ -144,7 +154,9 @@ def main(side: int, repeats: int, json_out: Path | None, n_cores: int) -> None:
         )
     log(
         f"reading the bag (one pass over its messages, pixels not decoded): {read:.3f} s = "
-        f"{100 * results['bag']['read_share_of_run']:.1f} % of the run"
+        f"{100 * results['bag']['read_share_of_run']:.1f} % of the run; opening the bag {opened:.3f} s, "
+        f"the rest {results['bag']['read_per_frame_ms_after_open']:.2f} ms per frame = "
+        f"{100 * results['bag']['read_share_after_open']:.1f} % of the run"
     )
     if json_out is not None:
         params = {"side": side, "repeats": repeats, "topics": list(TOPICS), "cores": CORE_INFO}
