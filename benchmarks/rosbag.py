@@ -37,8 +37,7 @@ from typing import Any  # noqa: E402
 import click  # noqa: E402
 
 from benchmarks.common import cores, log, machine_info, machine_line, result_doc, write_result  # noqa: E402
-from nightloc.runtime.readers import BagImages  # noqa: E402
-from nightloc.runtime.readers.rosbag import open_bag  # noqa: E402
+from nightloc.runtime.readers import BagImages, open_bag  # noqa: E402
 
 TOPICS = tuple(f"/cam/{c}/image_raw/compressed" for c in ("left", "rear", "right"))
 BIN = Path(sys.executable).parent

@@ -50,7 +50,7 @@ from .placeset import (
     sped_night_sides,
 )
 from .robotcar import is_robotcar_root, load_robotcar, split_names
-from .rosbag import BagImages, image_topics, is_bag
+from .rosbag import BagImages, image_topics, is_bag, open_bag
 
 LOADERS: dict[str, Callable[..., Dataset]] = {
     "robotcar": load_robotcar,
@@ -108,6 +108,7 @@ __all__ = [
     "load_nordland",
     "load_robotcar",
     "load_sped",
+    "open_bag",
     "open_dataset",
     "read_nvm",
     "read_sped_night_pairs",
