@@ -9,7 +9,7 @@ from ..core.conditions import REFERENCE_CONDITION
 from ..core.errors import NightlocError
 from ..core.progress import progress_bar
 from ..core.records import ImageRecord
-from ..readers.rosbag import image_topics, is_bag
+from ..readers.rosbag import image_topic_list, image_topics, is_bag
 
 
 def check_bag_db(
@@ -25,8 +25,7 @@ def check_bag_db(
             raise NightlocError(f"{', '.join(used)} go(es) with a ROS bag --db; {dataset} is none")
         return False
     if not topics:
-        have = image_topics(dataset)
-        listed = ", ".join(f"{t} ({n} {m.rsplit('/', 1)[-1]})" for t, (m, n) in sorted(have.items()))
+        listed = image_topic_list(image_topics(dataset))
         raise NightlocError(f"{dataset}: a bag --db needs --topic (its image topics: {listed or 'none'})")
     if not pose_topic:
         raise NightlocError(

@@ -17,7 +17,7 @@ from ..localize.bag_queries import bag_items, pose_messages
 from ..localize.localizer import Localizer
 from ..localize.queries import QueryItem
 from ..localize.realtime import ReplayReport, replay
-from ..readers.rosbag import BagImages, image_topics, is_bag
+from ..readers.rosbag import BagImages, image_topic_list, image_topics, is_bag
 from ..sequence.rig import Rig, rig_of
 from ..sequence.runner import SequenceOptions, StreamLocalizer
 
@@ -36,8 +36,7 @@ def bags_of(images: Sequence[str], topics: Sequence[str]) -> list[Path] | None:
         other = next(s for s in images if not is_bag(s))
         raise NightlocError(f"{other}: give either ROS bags or images, not both ({bags[0]} is a bag)")
     if not topics:
-        have = image_topics(bags[0])
-        listed = ", ".join(f"{t} ({n} {m.rsplit('/', 1)[-1]})" for t, (m, n) in sorted(have.items()))
+        listed = image_topic_list(image_topics(bags[0]))
         raise NightlocError(f"{bags[0]}: a bag needs --topic (its image topics: {listed or 'none'})")
     return bags
 

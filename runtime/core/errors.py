@@ -36,3 +36,12 @@ class MismatchError(NightlocError):
 
 class OutputError(NightlocError):
     """An output path that cannot or must not be written (an input, a folder, an existing file)."""
+
+
+def check_counts(options: object, names: tuple[str, ...]) -> None:
+    """ValueError for an attribute of ``options`` named in ``names`` that is given (not None) but
+    not an integer >= 1 (the options objects' counts: threads, shard size, queue, ...)."""
+    for name in names:
+        value = getattr(options, name)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
+            raise ValueError(f"{name} must be an integer >= 1, got {value!r}")

@@ -6,7 +6,7 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-from ..core.errors import NightlocError
+from ..core.errors import NightlocError, check_counts
 from .base import DEFAULT_BACKEND, ENGINES, check_backend_options
 
 PRECISIONS = ("fp32", "int8")
@@ -43,10 +43,7 @@ class IndexOptions:
     def __post_init__(self) -> None:
         if self.precision not in PRECISIONS:
             raise NightlocError(f"precision must be one of {', '.join(PRECISIONS)}, got {self.precision!r}")
-        for name in ("threads", "shard_size"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ValueError(f"{name} must be >= 1, got {value}")
+        check_counts(self, ("threads", "shard_size"))
         if self.missing not in MISSING:
             raise NightlocError(f"missing must be one of {', '.join(MISSING)}, got {self.missing!r}")
         if self.engine not in ENGINES:

@@ -6,6 +6,7 @@ import os
 from dataclasses import dataclass
 from pathlib import Path
 
+from ..core.errors import check_counts
 from ..sequence.runner import SequenceOptions
 
 
@@ -45,10 +46,7 @@ class RunOptions:
                 if not isinstance(value, (str, os.PathLike)) or not str(value):
                     raise ValueError(f"{name} must be a path, got {value!r}")
                 object.__setattr__(self, name, Path(value))
-        for name in ("pairs_k", "queue_size"):
-            value = getattr(self, name)
-            if value is not None and (isinstance(value, bool) or not isinstance(value, int) or value < 1):
-                raise ValueError(f"{name} must be an integer >= 1, got {value!r}")
+        check_counts(self, ("pairs_k", "queue_size"))
         if self.bag_out_format is not None:
             from ..formats.bag_out import FORMATS
 

@@ -51,8 +51,13 @@ class ReplayReport:
     used: int = 0
     dropped: int = 0
     latencies: list[float] = field(default_factory=list)
-    #: the median spacing of the frames' stamps (s); 0 with fewer than two frames
-    period: float = 0.0
+    #: the stamps (ns) of the frames seen so far, used or dropped
+    stamps: list[int] = field(default_factory=list)
+
+    @property
+    def period(self) -> float:
+        """The median spacing of the frames' stamps (s); 0 with fewer than two frames."""
+        return float(np.median(np.diff(self.stamps))) * 1e-9 if len(self.stamps) > 1 else 0.0
 
     def line(self) -> str:
         """``realtime: 40/120 frames used, 80 dropped; camera 10.0 Hz (period 100 ms); latency ...``."""
@@ -96,7 +101,7 @@ def _run(
     if nxt is None:
         return
     s0, t0 = nxt.item.stamp_ns, clock.now()
-    stamps: list[int] = []
+    stamps = report.stamps
 
     def arrival(f: BagFrame) -> float:
         return t0 + (f.stamp_ns - s0) * 1e-9
@@ -117,6 +122,4 @@ def _run(
         report.used += 1
         report.latencies.append(clock.now() - arrival(latest))
         report.total = report.used + report.dropped
-        if len(stamps) > 1:
-            report.period = float(np.median(np.diff(stamps))) * 1e-9
         yield latest, loc

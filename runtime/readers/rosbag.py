@@ -132,11 +132,16 @@ def image_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
     return {t: v for t, v in bag_topics(path).items() if v[0] in IMAGE_TYPES}
 
 
-def _listing(topics: dict[str, tuple[str, int]]) -> str:
-    imgs = [
+def image_topic_list(topics: dict[str, tuple[str, int]]) -> str:
+    """``/cam/image_raw (120 Image), ...``: the image topics of a :func:`bag_topics`, "" if none."""
+    return ", ".join(
         f"{t} ({v[1]} {v[0].rsplit('/', 1)[-1]})" for t, v in sorted(topics.items()) if v[0] in IMAGE_TYPES
-    ]
-    return "its image topics: " + ", ".join(imgs) if imgs else "it has no Image or CompressedImage topic"
+    )
+
+
+def _listing(topics: dict[str, tuple[str, int]]) -> str:
+    imgs = image_topic_list(topics)
+    return "its image topics: " + imgs if imgs else "it has no Image or CompressedImage topic"
 
 
 def check_topics(

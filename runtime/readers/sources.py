@@ -29,9 +29,10 @@ T = TypeVar("T")
 def is_bag_frame(path: str | os.PathLike, name: str) -> bool:
     """Whether (``path``, ``name``) is a frame of a bag: a bag path (by its shape: a
     ``.bag``/``.mcap``/``.db3`` file or a folder with ``metadata.yaml``) and a ``topic/stamp`` name."""
+    if parse_frame_name(name) is None:  # a string test first: most sources are files
+        return False
     p = Path(path)
-    bag = (p / "metadata.yaml").is_file() if p.is_dir() else p.suffix.lower() in BAG_SUFFIXES
-    return bag and parse_frame_name(name) is not None
+    return (p / "metadata.yaml").is_file() if p.is_dir() else p.suffix.lower() in BAG_SUFFIXES
 
 
 def decode_sources(
@@ -40,11 +41,12 @@ def decode_sources(
     """Each source's RGB uint8 pixels (``Decoded.item`` its index), in the order given, decoded
     ahead in a background thread. A bag frame that is not in its bag (or not where the order of
     the others puts it) is an :class:`ImageError` of that frame alone."""
+    bags = [s[0] if is_bag_frame(*s) else None for s in sources]  # each source's bag, once
     lo = 0
     while lo < len(sources):
-        bag = sources[lo][0] if is_bag_frame(*sources[lo]) else None
+        bag = bags[lo]
         hi = lo + 1
-        while hi < len(sources) and (sources[hi][0] if is_bag_frame(*sources[hi]) else None) == bag:
+        while hi < len(sources) and bags[hi] == bag:
             hi += 1
         if bag is None:
             yield from prefetch_images(range(lo, hi), lambda i: sources[i][0], maxsize, max_pixels)
