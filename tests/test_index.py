@@ -652,3 +652,24 @@ def test_non_positive_counts_are_refused_before_any_work(world, tmp_path, flag, 
     assert r.exit_code == 2, r.output
     assert f"Error: Invalid value for '{flag}'" in r.output and bound in r.output, r.output
     assert not out.exists() and not work_dir_of(out).exists()
+
+
+def test_hnsw_vectors_are_the_stored_rows_in_any_insertion_order(tmp_path, monkeypatch):
+    """vectors() reads hnsw.bin's rows in place: equal to hnswlib's get_items for every id,
+    whatever order two threads inserted them in; a file it cannot lay out falls back."""
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(700, 48)).astype(np.float32)
+    x /= np.linalg.norm(x, axis=1, keepdims=True)
+    meta = index_hnsw.build(tmp_path, [x[:300], x[300:]], len(x), 48, threads=2)
+    meta.update(count=len(x), descriptor_dim=48)
+    ix = index_hnsw.load(tmp_path, meta, verify=True, threads=2)
+    ids = rng.permutation(len(x))[:250]
+    got = ix.vectors(ids)
+    assert got.dtype == np.float32 and got.shape == (250, 48)
+    np.testing.assert_array_equal(got, x[ids])
+    np.testing.assert_array_equal(got, np.asarray(ix.hnsw.get_items(ids.tolist()), np.float32))
+    assert ix._rows is not None and len(ix._rows[1]) == len(x)  # read in place, not by get_items
+    np.testing.assert_array_equal(ix.vectors([5]), x[[5]])
+    monkeypatch.setattr(index_hnsw, "stored_vectors", lambda path, index: None)  # an unknown layout
+    other = index_hnsw.load(tmp_path, meta, verify=False, threads=1)
+    np.testing.assert_array_equal(other.vectors(ids), x[ids])

@@ -449,6 +449,32 @@ def test_a_topic_not_in_the_bag_lists_its_image_topics(worlds):
         read_track(bags / "night", REAR)
 
 
+def test_topic_listing_is_read_once_and_again_when_the_bag_changes(tmp_path, monkeypatch):
+    from nightloc.runtime.readers import rosbag
+
+    opened: list[Path] = []
+    real = rosbag.open_bag
+    monkeypatch.setattr(rosbag, "open_bag", lambda p: opened.append(Path(p)) or real(p))
+    bag = tmp_path / "b.bag"
+
+    def write(topics: list[str]) -> None:
+        with BagWriter(bag, "ros1") as w:
+            for t in topics:
+                w.write(
+                    t, "sensor_msgs/msg/Image", 10**9, w.raw(10**9, "c", np.zeros((8, 8), np.uint8), "mono8")
+                )
+
+    write(["/a/image_raw"])
+    assert list(bag_topics(bag)) == ["/a/image_raw"] and list(image_topics(bag)) == ["/a/image_raw"]
+    assert len(opened) == 1  # the second listing came from the first
+    bag.unlink()
+    write(["/a/image_raw", "/b/image_raw"])  # rewritten in place: another size
+    assert sorted(bag_topics(bag)) == ["/a/image_raw", "/b/image_raw"] and len(opened) == 2
+    listing = bag_topics(bag)
+    listing.clear()  # a caller's copy: the next listing is whole
+    assert len(bag_topics(bag)) == 2
+
+
 def test_unsupported_encodings_and_formats_name_the_frame(tmp_path):
     bag = tmp_path / "u.bag"
     with BagWriter(bag, "ros1") as w:

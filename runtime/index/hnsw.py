@@ -137,9 +137,11 @@ def check(path: Path, meta: dict[str, Any], verify: bool) -> None:
 class HnswSearcher:
     """Search side of the HNSW backend (the ``AnnIndex`` interface of runtime/index.py)."""
 
-    def __init__(self, index: hnswlib.Index, ef: int) -> None:
+    def __init__(self, index: hnswlib.Index, ef: int, path: Path | None = None) -> None:
         self.hnsw, self.ef = index, int(ef)
         index.set_ef(self.ef)
+        self.path = path  # hnsw.bin until vectors() first maps it
+        self._rows: tuple[np.ndarray, np.ndarray] | None = None  # (vectors view, row of each id)
 
     @property
     def search_param(self) -> str:
@@ -151,7 +153,40 @@ class HnswSearcher:
         return ids.astype(np.int64), (1.0 - dist).astype(np.float32)
 
     def vectors(self, ids: Sequence[int]) -> np.ndarray:
-        return np.asarray(self.hnsw.get_items(list(ids)), dtype=np.float32)
+        """Stored descriptors of ``ids``: rows of hnsw.bin read in place (hnswlib's get_items
+        copies about 50 us per 1280-D item: 15 ms for the 300 a sequence step asks for)."""
+        idx = np.asarray(ids, dtype=np.int64).reshape(-1)
+        if self.path is not None:  # the first call maps hnsw.bin's rows, once
+            self._rows, self.path = stored_vectors(self.path, self.hnsw), None
+        if self._rows is not None:
+            vecs, row = self._rows
+            return np.array(vecs[row[idx]], dtype=np.float32)
+        return np.asarray(self.hnsw.get_items(idx.tolist()), dtype=np.float32).reshape(len(idx), -1)
+
+
+def stored_vectors(path: Path, index: hnswlib.Index) -> tuple[np.ndarray, np.ndarray] | None:
+    """(read-only view of the descriptors in hnsw.bin by internal row, the row of each id), or
+    None when the file is not laid out as hnswlib's saveIndex of :func:`build` (then get_items).
+
+    The level-0 block after the header holds one element per row: its links, its descriptor
+    (``offsetData``), its id (``label_offset``); the ids must be 0..count-1 and two rows must
+    equal what hnswlib returns for them."""
+    h = read_header(path)
+    count, per_elem, label_off, data_off = h[2], h[3], h[4], h[5]
+    dim = index.dim
+    if count == 0 or data_off + 4 * dim > label_off or label_off + 8 > per_elem:
+        return None
+    block = np.memmap(path, dtype=np.uint8, mode="r", offset=_HNSW_HEADER.size, shape=(count, per_elem))
+    vecs = block[:, data_off : data_off + 4 * dim].view("<f4")
+    ids = block[:, label_off : label_off + 8].view("<u8").reshape(-1)
+    if ids.max() >= count or len(np.unique(ids)) != count:
+        return None
+    row = np.empty(count, np.int64)
+    row[ids.astype(np.int64)] = np.arange(count)
+    probe = [0, count - 1]
+    if not np.array_equal(vecs[row[probe]], np.asarray(index.get_items(probe), np.float32)):
+        return None
+    return vecs, row
 
 
 def load(
@@ -166,4 +201,4 @@ def load(
     except RuntimeError as e:
         raise FormatError(hpath, f"hnswlib cannot load the index ({e})") from None
     hnsw.set_num_threads(threads)
-    return HnswSearcher(hnsw, ef or int(meta["ef"]))
+    return HnswSearcher(hnsw, ef or int(meta["ef"]), hpath)

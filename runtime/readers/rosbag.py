@@ -17,6 +17,7 @@ Poses from a bag are in :mod:`.rosbag_pose`.
 from __future__ import annotations
 
 import contextlib
+import functools
 import logging
 import os
 import re
@@ -122,7 +123,22 @@ def _why(e: BaseException) -> str:
 
 
 def bag_topics(path: str | os.PathLike) -> dict[str, tuple[str, int]]:
-    """Topic -> (message type, message count) of a bag."""
+    """Topic -> (message type, message count) of a bag (kept per process while its files are
+    unchanged: a run reads them several times and each open parses the bag's metadata)."""
+    return dict(_topics(Path(path).resolve(), _signature(Path(path))))
+
+
+def _signature(p: Path) -> tuple[tuple[str, int, int], ...]:
+    """(name, size, mtime) of the bag's files: what a changed bag changes."""
+    try:
+        files = sorted(p.iterdir()) if p.is_dir() else [p]
+        return tuple((f.name, (st := f.stat()).st_size, st.st_mtime_ns) for f in files)
+    except OSError:
+        return ()  # open_bag says what is wrong
+
+
+@functools.lru_cache(maxsize=32)
+def _topics(path: Path, signature: tuple[tuple[str, int, int], ...]) -> dict[str, tuple[str, int]]:
     with open_bag(path) as r:
         return {t: (str(i.msgtype), int(i.msgcount)) for t, i in r.topics.items()}
 
