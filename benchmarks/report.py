@@ -730,14 +730,19 @@ def section_sequence(doc: dict[str, Any]) -> str:
     def runs(part: str) -> list[dict[str, Any]]:
         return (res.get(part) or {}).get("runs", [])
 
-    start, end = (doc.get("machine") or {}).get("loadavg"), doc.get("loadavg_end")
-    load = (
-        f" The machine's 1-minute load average was {start[0]:.1f} at the start of the run and "
-        f"{end[0]:.1f} at its end, on {(doc.get('machine') or {}).get('logical_cpus', 2)} CPUs"
-        + ("; other work was running, so these times are high." if max(start[0], end[0]) > 3 else ".")
-        if start and end
-        else ""
-    )
+    def load_of(run: dict[str, Any]) -> str:
+        """The load sentence of a run: its own (stored with it), else the file's when the file's
+        command made it, else none (an earlier run merged in, its load not kept)."""
+        start, end = run.get("loadavg_start"), run.get("loadavg_end")
+        if start is None and run.get("command") == doc.get("command"):
+            start, end = (doc.get("machine") or {}).get("loadavg"), doc.get("loadavg_end")
+        if not (start and end):
+            return ""
+        return (
+            f" The machine's 1-minute load average was {start[0]:.1f} at the start of the run and "
+            f"{end[0]:.1f} at its end, on {(doc.get('machine') or {}).get('logical_cpus', 2)} CPUs"
+            + ("; other work was running, so these times are high." if max(start[0], end[0]) > 3 else ".")
+        )
 
     def matrix(rows: list[dict[str, Any]], tol: int) -> str:
         strides = list(dict.fromkeys(r["db_stride"] for r in rows))
@@ -807,7 +812,7 @@ def section_sequence(doc: dict[str, Any]) -> str:
         ]
         out.append(
             f"Cost of the sequence model per query (ms; top-50 candidates; online: the filter and the "
-            f"fallback; offline: smoothing and the fallback, per frame).{load} "
+            f"fallback; offline: smoothing and the fallback, per frame).{load_of(run)} "
             f"Command: `{run['command']}`\n\n"
             + table(
                 ["database", "chart", "evidence", "online p50", "online p95", "offline extra per frame"], rows
@@ -827,7 +832,7 @@ def section_sequence(doc: dict[str, Any]) -> str:
         out.append(
             f"Deployment sizes for a stream, {run['model']}: describe time per frame (ms, 2 cores, three "
             f"scales) and Gardens Point R@1 (%) within ±2 frames on the forward walk, database every frame."
-            f"{load} Command: `{run['command']}`\n\n"
+            f"{load_of(run)} Command: `{run['command']}`\n\n"
             + table(
                 [
                     "side",

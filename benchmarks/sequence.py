@@ -35,6 +35,7 @@ _CORES = limit_cores_from_argv()
 import argparse  # noqa: E402
 import copy  # noqa: E402
 import json  # noqa: E402
+import os  # noqa: E402
 import subprocess  # noqa: E402
 import tempfile  # noqa: E402
 import time  # noqa: E402
@@ -299,8 +300,10 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
     """Filter + fallback cost per frame on a walk 1 m apart through a database of ``n``, two
     kinds of evidence: ``tracking`` (the walk's place scores above a clutter of candidates
     anywhere, as in a night walk the sequence follows) and ``lost`` (random scores: the
-    newborn states never settle, the most states a frame can hold)."""
+    newborn states never settle, the most states a frame can hold). Posed steps carry a 10 Hz
+    camera's timestamps with 2 % jitter, as real ones do."""
     rng = np.random.default_rng(0)
+    jitter = np.random.default_rng(1)
     rows = []
     for n in sizes:
         x = np.arange(n, dtype=np.float64)
@@ -324,7 +327,9 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
                     order = np.argsort(-scores[ids], kind="stable")
                     obs = Observation(ids[order], scores[ids][order], lambda j, s=scores: s[j])
                     t0 = time.perf_counter()
-                    results.append(filt.step(obs, Step(1, 1.0 if kind == "pose" else None)))
+                    # posed: a 10 Hz camera's timestamps, 2 % jitter (every step's reach differs)
+                    secs = 0.1 * (1 + 0.02 * jitter.normal()) if kind == "pose" else None
+                    results.append(filt.step(obs, Step(1, secs)))
                     online.append(time.perf_counter() - t0)
                     observations.append(obs)
                 t0 = time.perf_counter()
@@ -416,7 +421,9 @@ def main(argv: list[str] | None = None) -> int:
     cmd = command_line()
 
     def store(part: str, rows: Any, model: str) -> None:
-        results[part] = {"runs": [{"model": model, "command": cmd, "rows": rows}]}
+        # the load over the run so far with it: a merged file keeps each part's own
+        load = {"loadavg_start": machine.get("loadavg"), "loadavg_end": list(os.getloadavg())}
+        results[part] = {"runs": [{"model": model, "command": cmd, "rows": rows, **load}]}
 
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = a.model

@@ -214,6 +214,27 @@ def test_speed_noise_widens_moves_on_posed_databases_only():
         assert same == (kind == "order"), kind
 
 
+def test_posed_neighbour_tables_are_shared_by_steps_with_jittered_timestamps():
+    """Timestamps make every step's reach a little different: the chart keeps its tables at a
+    ladder of reaches (not one per reach, each a pass over the whole database) and gives each
+    step exactly the neighbours within its own reach."""
+    rng = np.random.default_rng(4)
+    n = 3000
+    x = np.arange(n, dtype=float)
+    chart = PoseChart(np.stack([x, rng.normal(0, 0.3, n), np.zeros(n)], 1), np.tile([1.0, 0, 0], (n, 1)))
+    f = SequenceFilter(chart, SequenceParams())
+    for t in range(40):
+        ids = np.unique(np.clip(100 + t + rng.integers(-3, 4, 10), 0, n - 1))
+        f.step(Observation(ids, np.linspace(0.9, 0.5, len(ids))), Step(1, 0.1 * (1 + 0.02 * rng.normal())))
+    assert len(chart._tables) <= 2  # was one table per step (4 kept, each rebuilt)
+    src = rng.choice(n, 50, replace=False)
+    for reach in (3.3, 6.83, 7.1):
+        got, want = chart.neighbours(src, reach), chart._near(src, reach)
+        pairs = [sorted(zip(nb.owner.tolist(), nb.dst.tolist(), strict=True)) for nb in (got, want)]
+        assert pairs[0] == pairs[1]
+        assert len(got.dst) == len(want.dst) > 0
+
+
 def test_decider_on_a_posed_database_keeps_retrieval_where_the_posterior_is_diffuse():
     """The sequence's answer (image 5) is confirmed by retrieval and scores near the top-1
     (image 12), but holds only 0.1 of the posterior: on a posed database it overrides retrieval

@@ -148,15 +148,22 @@ class PoseChart(Chart):
     def neighbours(self, src: np.ndarray, reach: float) -> Neighbours:
         if self.n > PRECOMPUTE_MAX:
             return self._near(src, reach)
-        table = self._tables.get(reach)
-        if table is None:  # every state's neighbours at this reach, once (a run's steps share it)
+        # every state's neighbours at a reach of the ladder at or above this one, once: a run's
+        # steps share it, also when timestamps make every step's reach a little different
+        key = table_reach(reach)
+        table = self._tables.get(key)
+        if table is None:
             starts = list(range(0, self.n, 8192))
-            parts = [self._near(np.arange(lo, min(lo + 8192, self.n)), reach) for lo in starts]
+            parts = [self._near(np.arange(lo, min(lo + 8192, self.n)), key) for lo in starts]
             table = _Table(parts, starts, self.n)
             if len(self._tables) >= 4:
                 self._tables.pop(next(iter(self._tables)))
-            self._tables[reach] = table
-        return table.gather(src)
+            self._tables[key] = table
+        nb = table.gather(src)
+        if key == reach:
+            return nb
+        keep = np.flatnonzero(nb.along * nb.along + nb.lateral2 <= reach * reach)
+        return Neighbours(nb.owner[keep], nb.dst[keep], nb.along[keep], nb.lateral2[keep], nb.flip[keep])
 
     def _near(self, src: np.ndarray, reach: float) -> Neighbours:
         """Neighbours of ``src`` computed from the grid."""
@@ -185,6 +192,16 @@ class PoseChart(Chart):
 
 #: posed databases up to this size keep every state's neighbours (about 40 bytes per pair)
 PRECOMPUTE_MAX = 200_000
+#: the reaches those tables are kept at: steps of 2^(1/8) (9 %), in spacings
+REACH_STEPS_PER_DOUBLING = 8
+
+
+def table_reach(reach: float) -> float:
+    """The smallest reach of the ladder (powers of 2^(1/8) spacings) at or above ``reach``."""
+    if reach <= 0:
+        return reach
+    step = math.ceil(math.log2(reach) * REACH_STEPS_PER_DOUBLING - 1e-9)
+    return 2.0 ** (step / REACH_STEPS_PER_DOUBLING)
 
 
 class _Table:
