@@ -154,7 +154,7 @@ class HnswSearcher:
 
     def vectors(self, ids: Sequence[int]) -> np.ndarray:
         """Stored descriptors of ``ids``: rows of hnsw.bin read in place (hnswlib's get_items
-        copies about 50 us per 1280-D item: 15 ms for the 300 a sequence step asks for)."""
+        takes about 50-90 us per 1280-D item, 2.6 ms per frame of a sequence run)."""
         idx = np.asarray(ids, dtype=np.int64).reshape(-1)
         if self.path is not None:  # the first call maps hnsw.bin's rows, once
             self._rows, self.path = stored_vectors(self.path, self.hnsw), None
