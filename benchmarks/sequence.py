@@ -62,11 +62,12 @@ from nightloc.runtime.core import (  # noqa: E402
 )
 from nightloc.runtime.describe import Describer  # noqa: E402
 from nightloc.runtime.imaging import read_image  # noqa: E402
-from nightloc.runtime.sequence import (  # noqa: E402  # noqa: E402  # noqa: E402
+from nightloc.runtime.sequence import (  # noqa: E402
+    Decider,
     Observation,
     OrderChart,
     PoseChart,
-    Rig,  # noqa: E402
+    Rig,
     SequenceFilter,
     SequenceOptions,
     SequenceParams,
@@ -314,7 +315,7 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
         built = time.perf_counter() - t0
         for kind, chart in charts:
             for evidence in ("tracking", "lost"):
-                filt = SequenceFilter(chart, params)
+                filt, decider = SequenceFilter(chart, params), Decider(chart, params)
                 true = 100
                 online, results, observations = [], [], []
                 for _ in range(steps):
@@ -330,6 +331,7 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
                     # posed: a 10 Hz camera's timestamps, 2 % jitter (every step's reach differs)
                     secs = 0.1 * (1 + 0.02 * jitter.normal()) if kind == "pose" else None
                     results.append(filt.step(obs, Step(1, secs)))
+                    decider.online(results[-1], obs)
                     online.append(time.perf_counter() - t0)
                     observations.append(obs)
                 t0 = time.perf_counter()

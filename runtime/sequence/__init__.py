@@ -3,10 +3,11 @@
 from .graph import OrderChart, PoseChart
 from .hmm import MODES, Observation, SequenceFilter, SequenceParams, Step
 from .rig import Rig
-from .runner import SequenceOptions, SequenceRunner, StreamLocalizer, decide
+from .runner import Decider, SequenceOptions, SequenceRunner, StreamLocalizer, decide
 
 __all__ = [
     "MODES",
+    "Decider",
     "Observation",
     "OrderChart",
     "PoseChart",

@@ -159,11 +159,7 @@ class PoseChart(Chart):
             if len(self._tables) >= 4:
                 self._tables.pop(next(iter(self._tables)))
             self._tables[key] = table
-        nb = table.gather(src)
-        if key == reach:
-            return nb
-        keep = np.flatnonzero(nb.along * nb.along + nb.lateral2 <= reach * reach)
-        return Neighbours(nb.owner[keep], nb.dst[keep], nb.along[keep], nb.lateral2[keep], nb.flip[keep])
+        return table.gather(src, None if key == reach else reach)
 
     def _near(self, src: np.ndarray, reach: float) -> Neighbours:
         """Neighbours of ``src`` computed from the grid."""
@@ -214,11 +210,16 @@ class _Table:
         self.along = np.concatenate([part.along for part in parts])
         self.lateral2 = np.concatenate([part.lateral2 for part in parts])
         self.flip = np.concatenate([part.flip for part in parts])
+        self.d2 = self.along * self.along + self.lateral2
         self.count = np.bincount(owner, minlength=n)
         self.start = np.cumsum(self.count) - self.count
 
-    def gather(self, src: np.ndarray) -> Neighbours:
+    def gather(self, src: np.ndarray, reach: float | None = None) -> Neighbours:
+        """The neighbours of ``src``; with ``reach``, those within it (spacings)."""
         owner, at = expand_ranges(self.start[src], self.count[src])
+        if reach is not None:
+            keep = np.flatnonzero(self.d2[at] <= reach * reach)
+            owner, at = owner[keep], at[keep]
         return Neighbours(owner, self.dst[at], self.along[at], self.lateral2[at], self.flip[at])
 
 

@@ -221,7 +221,7 @@ class Chart:
 class StepResult:
     """The support of one frame and what the model made of it."""
 
-    pos: np.ndarray  # (n,) database ids of the support states
+    pos: np.ndarray  # (n,) database ids of the support states, ascending
     code: np.ndarray  # (n,) motion code: speed bin (+ bins when stopped), -1 = newborn
     posterior: np.ndarray  # (n + 1,) filtered posterior, last = elsewhere
     emission: np.ndarray  # (n + 1,) relative emission, last = elsewhere
@@ -236,7 +236,7 @@ class StepResult:
     def marginal(self, posterior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(database ids, probability) of each position in the support, summed over motion."""
         post = self.posterior if posterior is None else posterior
-        ids, inv = np.unique(self.pos, return_inverse=True)
+        ids, inv = _runs(self.pos)  # the support is sorted by position
         return ids, np.bincount(inv, post[:-1], minlength=len(ids))
 
     def best(self, posterior: np.ndarray | None = None) -> tuple[int, float, float]:
@@ -403,7 +403,8 @@ def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult
     flat = dst_local * nc1 + dst_code
     weights = (1 - eps) * w * filt.belief[:-1][src_row]
     mass = np.bincount(flat, weights, minlength=len(positions) * nc1).astype(np.float64, copy=False)
-    reached = np.bincount(flat, minlength=len(positions) * nc1) > 0
+    reached = np.zeros(len(positions) * nc1, bool)
+    reached[flat] = True
     born_flat = np.arange(len(positions)) * nc1 + motion.codes
     reached[born_flat] = True
     mass[born_flat] += (eps * (1 - elsewhere) + elsewhere) / n_all
@@ -472,14 +473,22 @@ def _moves(
     sigc = np.sqrt(sig * sig + (q * disp) ** 2)
     reach = float(np.max(np.abs(disp) + 3 * sigc))
     nb = filt.chart.neighbours(upos, reach)
-    positions = np.unique(np.concatenate([nb.dst, extra]))
+    positions, inverse = _distinct(nb.dst, extra)
+    local = inverse[: len(nb.dst)]
     # kernel over (column, pair), normalised per (source, column) over the whole database;
     # column-major nonzeros are sorted by (column, source): pairs come sorted by source
     ncol, nsrc = len(disp), len(upos)
     diff = disp[:, None] - nb.along[None, :]
-    col, pr = np.nonzero(np.abs(diff) <= 3 * sigc[:, None])
+    hit = np.flatnonzero(np.abs(diff) <= 3 * sigc[:, None])  # 1-D: half the cost of a 2-D nonzero
+    col = hit // len(nb.along)
+    pr = hit - col * len(nb.along)
     kkey = col * nsrc + nb.owner[pr]
-    kern = np.exp((diff[col, pr] ** 2 + nb.lateral2[pr]) * (-0.5 / (sigc * sigc))[col])
+    kern = diff.ravel()[hit]
+    kern *= kern
+    if filt.chart.metric:  # a place order has no offset across the route
+        kern += nb.lateral2[pr]
+    kern *= (-0.5 / (sigc * sigc))[col]
+    np.exp(kern, out=kern)
     count = np.bincount(kkey, minlength=ncol * nsrc)
     # normalised over the states reached, but never by less than a route with a state every
     # spacing would give: a move off the database's end (or into a gap) is mostly lost to
@@ -496,8 +505,19 @@ def _moves(
     c2 = c2[rep]
     flip = nb.flip[pair]
     dcode = np.where(flip, motion.mirror(c2), c2) if flip.any() else c2
-    local = np.searchsorted(positions, nb.dst)
     return s_idx[rep], local[pair], dcode, prob[rep] * kern[at], positions
+
+
+def _distinct(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(the sorted distinct values of ``a`` and ``b``, the index of each of ``a`` then ``b``
+    in them). A stable argsort: the chart's neighbours come in sorted runs, where it costs a
+    tenth of ``np.unique``'s hashing."""
+    values = np.concatenate([a, b])
+    order = np.argsort(values, kind="stable")
+    distinct, at = _runs(values[order])
+    inverse = np.empty(len(values), np.int64)
+    inverse[order] = at
+    return distinct, inverse
 
 
 def _emission(
