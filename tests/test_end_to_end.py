@@ -15,7 +15,7 @@ import pytest
 from click.testing import CliRunner
 
 from nightloc.runtime.core.results import read_results
-from nightloc.train.demo import DEMO_NIGHT_MARGIN
+from nightloc.train.demo import DEMO_NIGHT_MARGIN, training_pins
 from nightloc.train.demo import main as demo_main
 
 pytestmark = pytest.mark.slow
@@ -29,6 +29,12 @@ def test_demo_trained_model_beats_offtheshelf_at_night(tmp_path):
     n_test = len((out / "test_queries.txt").read_text().split())
     auto = reports.pop("auto_bins")
     margin = reports.pop("night_margin")
+    # trained with the AVX2 kernels whatever this machine's own (the same model on any AVX2 CPU)
+    pins = training_pins()
+    assert reports.pop("training_kernels") == (pins or "native")
+    if pins:
+        kernels = json.loads((out / "train" / "train_log.json").read_text())["kernels"]
+        assert (kernels["torch_cpu_capability"], kernels["DNNL_MAX_CPU_ISA"]) == ("AVX2", "AVX2"), kernels
     n_night = reports["off-the-shelf"]["poses"]["summary"]["night-all"]["n"]
     assert n_night == 4 + 60  # 2 x 2 test frames of the quick world + the demo's 2 x 30 extra ones
     assert f"({n_test - n_night} day, {n_night} night)" in r.output

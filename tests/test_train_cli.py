@@ -208,3 +208,44 @@ def test_demo_scores_72_night_queries_and_says_what_its_margin_guarantees(tmp_pa
     assert short["held"] is False and "NOT MET: this install does not train as it should" in short["line"]
     other = demo.night_margin(_night_reports(30.0, 30.0), 64, False)  # --quick or other options
     assert other["held"] is None and "guarantee is for the default options only" in other["line"]
+
+
+def test_demo_trains_with_the_avx2_kernels_of_torch_onednn_and_numpy(tmp_path, monkeypatch):
+    """The demo's training step runs in a process of its own with torch's, oneDNN's and numpy's
+    kernels held at AVX2, whatever ATEN_CPU_CAPABILITY says (the same trained model on any
+    AVX2 CPU); --native-kernels trains in-process with the CPU's own."""
+    import os
+    import subprocess
+    import sys
+
+    from nightloc.train import demo
+
+    pins = demo.training_pins()
+    if not pins:
+        pytest.skip("this CPU has no AVX2: the demo trains with its own kernels")
+    assert {k: pins[k] for k in demo.DEMO_KERNELS} == demo.DEMO_KERNELS
+    probe = (
+        "import torch; from numpy._core._multiarray_umath import __cpu_features__ as f; "
+        "print(torch.backends.cpu.get_cpu_capability(), f.get('AVX2'), f.get('X86_V4'))"
+    )
+    env = {**os.environ, "ATEN_CPU_CAPABILITY": "default", **pins}
+    got = subprocess.run([sys.executable, "-c", probe], env=env, capture_output=True, text=True, check=True)
+    assert got.stdout.split() == ["AVX2", "True", "False"], got.stdout + got.stderr
+
+    calls = []
+
+    def step(name, command, args):
+        calls.append(("in-process", args[0]))
+        if args[0] == "fit":
+            raise AssertionError("stop at fit")
+
+    def pinned(name, module, args, env_pins):
+        calls.append(("pinned", args[0], env_pins))
+        raise AssertionError("stop at fit")
+
+    monkeypatch.setattr(demo, "_step", step)
+    monkeypatch.setattr(demo, "_pinned_step", pinned)
+    r = CliRunner().invoke(demo.main, [str(tmp_path / "a")])
+    assert isinstance(r.exception, AssertionError) and calls[-1] == ("pinned", "fit", pins), calls
+    r = CliRunner().invoke(demo.main, [str(tmp_path / "b"), "--native-kernels"])
+    assert isinstance(r.exception, AssertionError) and calls[-1] == ("in-process", "fit"), calls

@@ -9,7 +9,11 @@ second time with ``--condition auto`` (its own condition classifier picks each q
 from __future__ import annotations
 
 import json
+import os
+import platform
 import shlex
+import subprocess
+import sys
 import time
 from pathlib import Path
 
@@ -24,8 +28,32 @@ from nightloc.runtime.core.io_utils import write_json_atomic, write_text_atomic
 DEMO_EXTRA_NIGHT_TEST = 30
 #: what the demo guarantees with its default options, on any CPU: trained night-all at
 #: (5 m, 10 deg) at least this many points above off-the-shelf (8 of 72 queries); measured
-#: +33.3 under torch's AVX2 kernels and +20.8 under its default ones (README)
+#: +33.3 with the demo's AVX2 training kernels, and with a CPU's own (--native-kernels) +33.3
+#: (AVX2), +27.8 (AVX-512), +20.8 (torch's default kernels)
 DEMO_NIGHT_MARGIN = 10.0
+#: the numeric kernels the demo trains with (``--native-kernels``: this CPU's own): torch's and
+#: oneDNN's AVX2 ones, and numpy's up to AVX2 (:func:`training_pins`), so that the trained
+#: weights are the same on any x86-64 CPU with AVX2 (an AVX-512 one too) and whatever
+#: ``ATEN_CPU_CAPABILITY`` says: two CPUs' own kernels train networks that end up to 9 of 72
+#: night queries apart (docs/findings.md)
+DEMO_KERNELS = {"ATEN_CPU_CAPABILITY": "avx2", "DNNL_MAX_CPU_ISA": "AVX2"}
+
+
+def training_pins() -> dict[str, str]:
+    """The environment of the demo's training step: :data:`DEMO_KERNELS` and numpy's SIMD
+    targets beyond AVX2 switched off (``NPY_DISABLE_CPU_FEATURES``; the hard negatives are
+    mined with numpy); nothing on a CPU without AVX2, which trains with its own kernels."""
+    try:
+        from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
+    except ImportError:  # another numpy layout: torch's and oneDNN's pins only
+        return dict(DEMO_KERNELS)
+    if platform.machine().lower() not in ("x86_64", "amd64") or not __cpu_features__.get("AVX2"):
+        return {}
+    beyond = (f for f in __cpu_dispatch__ if f == "X86_V4" or f.startswith("AVX512"))
+    above = [f for f in beyond if __cpu_features__.get(f)]
+    return {**DEMO_KERNELS, **({"NPY_DISABLE_CPU_FEATURES": " ".join(above)} if above else {})}
+
+
 #: the first line of the training config the demo writes: how it knows a folder is its own
 DEMO_HEADER = "# nightloc-demo training config (every other field keeps its default; see train/config.py)"
 #: what the demo writes in OUT_DIR
@@ -104,6 +132,16 @@ def _step(name: str, command: click.Command, args: list[str]) -> None:
     command.main(args=args, prog_name=name, standalone_mode=False)
 
 
+def _pinned_step(name: str, module: str, args: list[str], pins: dict[str, str]) -> None:
+    """Run ``python -m module args`` with the environment ``pins`` (the libraries read them when
+    they start, so in a process of its own), printing it as a shell line first."""
+    shown = " ".join(f"{k}={shlex.quote(v)}" for k, v in pins.items())
+    click.secho(f"$ {shown} {name} {shlex.join(args)}", fg="cyan", err=True)
+    rc = subprocess.run([sys.executable, "-m", module, *args], env={**os.environ, **pins}).returncode
+    if rc != 0:  # the command printed its own error line
+        raise SystemExit(rc)
+
+
 def _test_queries(world: Path, out: Path) -> Path:
     """A list file of the held-out rear test queries (robotcar_v2_test.txt)."""
     from nightloc.runtime.readers.robotcar import split_names
@@ -178,9 +216,23 @@ def night_margin(reports: dict, n_night: int, defaults: bool) -> dict:
     is_flag=True,
     help="replace files in OUT_DIR that an earlier nightloc-demo did not write (train.toml, world/, ...)",
 )
+@click.option(
+    "--native-kernels",
+    is_flag=True,
+    help="train with this CPU's own torch and oneDNN kernels instead of the AVX2 ones "
+    f"({', '.join(f'{k}={v}' for k, v in DEMO_KERNELS.items())}) that train the same model on "
+    "every x86-64 CPU with AVX2; the trained rows then differ between CPUs by several queries",
+)
 @friendly_errors
 def main(
-    out_dir: Path, epochs: int, n_specific: int, max_side: int, seed: int, quick: bool, overwrite: bool
+    out_dir: Path,
+    epochs: int,
+    n_specific: int,
+    max_side: int,
+    seed: int,
+    quick: bool,
+    overwrite: bool,
+    native_kernels: bool,
 ) -> None:
     """Run the whole pipeline on a synthetic RobotCar-Seasons-style world in OUT_DIR.
 
@@ -217,7 +269,12 @@ def main(
         [str(world), "--seed", str(seed), *world_size, "--extra-night-test", str(DEMO_EXTRA_NIGHT_TEST)]
         + ["--overwrite"],
     )
-    _step("nightloc-train", train_cli, ["fit", "--config", str(toml), "--overwrite", "--quiet"])
+    fit_args = ["fit", "--config", str(toml), "--overwrite", "--quiet"]
+    pins = {} if native_kernels else training_pins()
+    if pins:
+        _pinned_step("nightloc-train", "nightloc.train.cli", fit_args, pins)
+    else:
+        _step("nightloc-train", train_cli, fit_args)
     _step(
         "nightloc-train",
         train_cli,
@@ -300,6 +357,7 @@ def main(
             if k in summ
         )
         click.echo(f"  {label:>13}  {cells}")
+    reports["training_kernels"] = pins or "native"
     reports["night_margin"] = night_margin(reports, n_night, defaults)
     click.echo(reports["night_margin"]["line"])
     auto = auto_bins(run / "results_auto.jsonl", run / "onnx")

@@ -536,7 +536,9 @@ class Trainer:
             "scheduler": self.sched.state_dict(),
         }
         _torch_save_atomic(state, self.out_dir / STATE_NAME)
-        write_json_atomic(self.out_dir / LOG_NAME, {"config": cfg.to_dict(), "history": self.history})
+        write_json_atomic(
+            self.out_dir / LOG_NAME, {"config": cfg.to_dict(), "kernels": kernels(), "history": self.history}
+        )
 
     def restore(self) -> None:
         """Continue from ``train_state.pt`` (read by rank 0, sent to the other ranks)."""
@@ -642,6 +644,16 @@ class Trainer:
                 f"shrinkage {white['shrinkage']:.3f}" + (" (Ledoit-Wolf)" if wc.shrinkage == "auto" else "")
             )
         return white
+
+
+def kernels() -> dict[str, Any]:
+    """The numeric kernels this process trains with (the same settings train the same weights:
+    torch's CPU capability, oneDNN's ISA cap, threads)."""
+    return {
+        "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
+        "DNNL_MAX_CPU_ISA": os.environ.get("DNNL_MAX_CPU_ISA"),
+        "threads": torch.get_num_threads(),
+    }
 
 
 def best_epoch(history: Sequence[dict[str, Any]]) -> tuple[int, dict[str, float]] | None:
@@ -824,7 +836,8 @@ def train_run(
     classifier = tr.fit_classifier() if dist.is_main else None
     if dist.is_main:
         save_checkpoint(final, tr.model, ck, white, classifier)
-        log_doc = {"config": config.to_dict(), "history": tr.history, "kept_epoch": kept}
+        log_doc = {"config": config.to_dict(), "kernels": kernels(), "history": tr.history}
+        log_doc["kept_epoch"] = kept
         write_json_atomic(out_dir / LOG_NAME, {**log_doc, "kept_untrained": untrained})
     dist.barrier()  # every rank returns once the checkpoint exists
     log(f"wrote {final} (epoch {kept} of {tr.epoch}" + (f": {KEPT_UNTRAINED})" if untrained else ")"))
