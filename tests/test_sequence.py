@@ -694,3 +694,41 @@ def test_rig_messages_say_what_is_wrong():
     with pytest.raises(NightlocError) as e:
         SequenceRunner(loc, SequenceOptions(None, rig=Rig({"rear": np.eye(4)})))  # type: ignore[arg-type]
     assert str(e.value) == "IDX: --rig needs database poses, and 3 of the index's 3 images have none"
+
+
+def test_online_a_moving_answer_that_stays_on_one_image_is_a_hub_and_the_single_answer_stands():
+    """The sequence's answer (place 10, moving at 0.5 spacings per frame, confirmed by
+    retrieval) stays on one image frame after frame: after 2 / 0.5 = 4 frames a hub holds the
+    track and the single top-1 (place 30) stands; a stopped track may stay, and the rule can be
+    switched off."""
+    chart = OrderChart(np.arange(50))
+    params = SequenceParams()
+    v = params.velocities
+    moving, stopped = int(np.argmin(np.abs(v - 0.5))), len(v) + int(np.argmin(np.abs(v - 0.5)))
+
+    def res(code: int) -> StepResult:
+        return StepResult(
+            pos=np.array([10, 30]),
+            code=np.array([code, code]),
+            posterior=np.array([0.8, 0.1, 0.1]),
+            emission=np.ones(3),
+            scores=np.array([0.89, 0.9]),
+            src=np.zeros(0, np.int64),
+            dst=np.zeros(0, np.int64),
+            weight=np.zeros(0),
+            jump=1e-3,
+            n_all=50,
+        )
+
+    obs = Observation([30, 10, 40, 1], [0.9, 0.89, 0.5, 0.4])
+    for code, p, want in (
+        (moving, params, [10] * 4 + [30] * 4),
+        (stopped, params, [10] * 8),
+        (moving, SequenceParams(held_frames=0), [10] * 8),
+    ):
+        d = Decider(chart, p)
+        got = [d.online(res(code), obs) for _ in range(8)]
+        assert [x.db_id for x in got] == want
+        assert [x.fallback for x in got] == ["single" if w == 30 else None for w in want]
+    with pytest.raises(ValueError, match="held_frames"):
+        SequenceParams(held_frames=float("nan"))

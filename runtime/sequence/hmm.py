@@ -91,6 +91,10 @@ class SequenceParams:
     #: posed databases: the least probability with which the sequence's answer may override
     #: retrieval (its posterior is spread over the many images of a place)
     min_posterior: float = 0.15
+    #: online: a moving track's answer may stay on one image for at most this many times the
+    #: frames its speed needs to cross one spacing (3 frames at least); longer, a hub holds it
+    #: and the single-image answer stands (0: off)
+    held_frames: float = 2.0
 
     def __post_init__(self) -> None:
         checks = {
@@ -118,6 +122,7 @@ class SequenceParams:
             "max_deficit": self.max_deficit > 0,
             "rig_max_deficit": self.rig_max_deficit > 0,
             "min_posterior": 0 <= self.min_posterior < 1,
+            "held_frames": _finite(self.held_frames) and self.held_frames >= 0,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

@@ -137,14 +137,18 @@ class Decider:
     offline) and it scores at most ``max_deficit`` spreads below the top-1 (``rig_max_deficit``
     with a rig; a posed database also needs ``min_posterior``), else the single-image top-1.
     Where both agree (within ``agree`` spacings), a posed database answers with the single
-    image's match (the best pose of that place), a place set with the sequence's place."""
+    image's match (the best pose of that place), a place set with the sequence's place. Online,
+    an answer that stays on one image for over ``held_frames`` times the frames the track's
+    speed needs per spacing is a hub holding the track: the single-image top-1 stands."""
 
     def __init__(self, chart: Chart, params: SequenceParams) -> None:
         self.chart, self.params = chart, params
         self.recent: deque[bool] = deque(maxlen=params.window)
+        self.last, self.run = -1, 0  # the latest sequence answer and for how many frames
 
     def reset(self) -> None:
         self.recent.clear()
+        self.last, self.run = -1, 0
 
     def best(
         self, res: StepResult, obs: Observation, post: np.ndarray | None = None
@@ -163,7 +167,10 @@ class Decider:
         """The answer of the newest frame, from the frames so far."""
         j, m, score, ok = self.best(res, obs)
         self.recent.append(ok)
-        return self._choose(res, obs, j, m, score, float(np.mean(self.recent)), self.params.confirm_online)
+        self.run = self.run + 1 if j == self.last else 1
+        self.last = j
+        support = float(np.mean(self.recent))
+        return self._choose(res, obs, j, m, score, support, self.params.confirm_online, run=self.run)
 
     def offline(self, results: Sequence[StepResult], observations: Sequence[Observation]) -> list[Decision]:
         """Every frame's answer given the whole sequence (forward-backward posteriors)."""
@@ -190,7 +197,9 @@ class Decider:
         support: float,
         need: float,
         post: np.ndarray | None = None,
+        run: int = 1,
     ) -> Decision:
+        """The decision (``run``: online, the frames the sequence's answer has stayed on ``j``)."""
         single = int(obs.ids[0])
         p = self.params
         speed = res.speed(j, p.velocities, post)
@@ -199,7 +208,10 @@ class Decider:
             return Decision(single, m, support, None, speed)
         deficit = (float(obs.scores[0]) - score) / obs.spread  # in spreads below the top-1
         diffuse = self.chart.metric and m < p.min_posterior  # posed: spread over many images
-        if agrees or (support >= need and deficit <= p.max_deficit and not diffuse):
+        # online: a moving track whose answer stays on one image far longer than its speed allows
+        # is held by a hub (an image that matches many frames a little), not following the route
+        held = bool(speed) and p.held_frames > 0 and run > max(3.0, p.held_frames / abs(speed or 1.0))
+        if not held and (agrees or (support >= need and deficit <= p.max_deficit and not diffuse)):
             # at the sequence's place, the best-scoring retrieved image (within ``snap``)
             near = obs.ids[self.chart.close(np.full(len(obs.ids), j), obs.ids, p.snap)] if p.snap else []
             return Decision(int(near[0]) if len(near) else j, m, support, None, speed)
