@@ -235,24 +235,29 @@ def test_posed_neighbour_tables_are_shared_by_steps_with_jittered_timestamps():
         assert len(got.dst) == len(want.dst) > 0
 
 
-def test_decider_on_a_posed_database_keeps_retrieval_where_the_posterior_is_diffuse():
-    """The sequence's answer (image 5) is confirmed by retrieval and scores near the top-1
-    (image 12), but holds only 0.1 of the posterior: on a posed database it overrides retrieval
-    only with at least ``min_posterior``."""
-    x = np.arange(20, dtype=float)
-    chart = PoseChart(np.stack([x, np.zeros(20), np.zeros(20)], 1), np.tile([1.0, 0, 0], (20, 1)))
-    res = StepResult(
-        pos=np.array([5, 12]),
-        code=np.array([0, 0]),
-        posterior=np.array([0.1, 0.05, 0.85]),
+def _two_states(pos: tuple[int, int], code: int, posterior: tuple[float, ...], n_all: int) -> StepResult:
+    """A frame's support of two states (scores 0.89 and 0.9), with no transitions."""
+    return StepResult(
+        pos=np.array(pos),
+        code=np.array([code, code]),
+        posterior=np.array(posterior),
         emission=np.ones(3),
         scores=np.array([0.89, 0.9]),
         src=np.zeros(0, np.int64),
         dst=np.zeros(0, np.int64),
         weight=np.zeros(0),
         jump=1e-3,
-        n_all=20,
+        n_all=n_all,
     )
+
+
+def test_decider_on_a_posed_database_keeps_retrieval_where_the_posterior_is_diffuse():
+    """The sequence's answer (image 5) is confirmed by retrieval and scores near the top-1
+    (image 12), but holds only 0.1 of the posterior: on a posed database it overrides retrieval
+    only with at least ``min_posterior``."""
+    x = np.arange(20, dtype=float)
+    chart = PoseChart(np.stack([x, np.zeros(20), np.zeros(20)], 1), np.tile([1.0, 0, 0], (20, 1)))
+    res = _two_states((5, 12), 0, (0.1, 0.05, 0.85), 20)
     obs = Observation([12, 5, 17, 1], [0.9, 0.89, 0.5, 0.4])
     strict = Decider(chart, SequenceParams()).online(res, obs)
     loose = Decider(chart, SequenceParams(min_posterior=0.05)).online(res, obs)
@@ -706,20 +711,6 @@ def test_online_a_moving_answer_that_stays_on_one_image_is_a_hub_and_the_single_
     v = params.velocities
     moving, stopped = int(np.argmin(np.abs(v - 0.5))), len(v) + int(np.argmin(np.abs(v - 0.5)))
 
-    def res(code: int) -> StepResult:
-        return StepResult(
-            pos=np.array([10, 30]),
-            code=np.array([code, code]),
-            posterior=np.array([0.8, 0.1, 0.1]),
-            emission=np.ones(3),
-            scores=np.array([0.89, 0.9]),
-            src=np.zeros(0, np.int64),
-            dst=np.zeros(0, np.int64),
-            weight=np.zeros(0),
-            jump=1e-3,
-            n_all=50,
-        )
-
     obs = Observation([30, 10, 40, 1], [0.9, 0.89, 0.5, 0.4])
     for code, p, want in (
         (moving, params, [10] * 4 + [30] * 4),
@@ -727,7 +718,7 @@ def test_online_a_moving_answer_that_stays_on_one_image_is_a_hub_and_the_single_
         (moving, SequenceParams(held_frames=0), [10] * 8),
     ):
         d = Decider(chart, p)
-        got = [d.online(res(code), obs) for _ in range(8)]
+        got = [d.online(_two_states((10, 30), code, (0.8, 0.1, 0.1), 50), obs) for _ in range(8)]
         assert [x.db_id for x in got] == want
         assert [x.fallback for x in got] == ["single" if w == 30 else None for w in want]
     with pytest.raises(ValueError, match="held_frames"):
