@@ -327,10 +327,10 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
                         scores[true] += 0.1
                     order = np.argsort(-scores[ids], kind="stable")
                     obs = Observation(ids[order], scores[ids][order], lambda j, s=scores: s[j])
-                    t0 = time.perf_counter()
                     # posed: a 10 Hz camera's timestamps, 2 % jitter (every step's reach differs)
-                    secs = 0.1 * (1 + 0.02 * jitter.normal()) if kind == "pose" else None
-                    results.append(filt.step(obs, Step(1, secs)))
+                    step = Step(1, 0.1 * (1 + 0.02 * jitter.normal()) if kind == "pose" else None)
+                    t0 = time.perf_counter()
+                    results.append(filt.step(obs, step))
                     decider.online(results[-1], obs)
                     online.append(time.perf_counter() - t0)
                     observations.append(obs)

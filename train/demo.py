@@ -43,11 +43,13 @@ def training_pins() -> dict[str, str]:
     """The environment of the demo's training step: :data:`DEMO_KERNELS` and numpy's SIMD
     targets beyond AVX2 switched off (``NPY_DISABLE_CPU_FEATURES``; the hard negatives are
     mined with numpy); nothing on a CPU without AVX2, which trains with its own kernels."""
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        return {}
     try:
         from numpy._core._multiarray_umath import __cpu_dispatch__, __cpu_features__
     except ImportError:  # another numpy layout: torch's and oneDNN's pins only
         return dict(DEMO_KERNELS)
-    if platform.machine().lower() not in ("x86_64", "amd64") or not __cpu_features__.get("AVX2"):
+    if not __cpu_features__.get("AVX2"):
         return {}
     beyond = (f for f in __cpu_dispatch__ if f == "X86_V4" or f.startswith("AVX512"))
     above = [f for f in beyond if __cpu_features__.get(f)]
@@ -219,9 +221,10 @@ def night_margin(reports: dict, n_night: int, defaults: bool) -> dict:
 @click.option(
     "--native-kernels",
     is_flag=True,
-    help="train with this CPU's own torch and oneDNN kernels instead of the AVX2 ones "
-    f"({', '.join(f'{k}={v}' for k, v in DEMO_KERNELS.items())}) that train the same model on "
-    "every x86-64 CPU with AVX2; the trained rows then differ between CPUs by several queries",
+    help="train with this CPU's own torch, oneDNN and numpy kernels instead of the AVX2 ones "
+    f"({', '.join(f'{k}={v}' for k, v in DEMO_KERNELS.items())}, numpy's AVX-512 off) that train "
+    "the same model on every x86-64 CPU with AVX2; the trained rows then differ between CPUs by "
+    "several queries",
 )
 @friendly_errors
 def main(

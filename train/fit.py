@@ -646,13 +646,17 @@ class Trainer:
         return white
 
 
+#: the environment that picks the numeric kernels of training (nightloc-demo pins them)
+KERNEL_ENV = ("ATEN_CPU_CAPABILITY", "DNNL_MAX_CPU_ISA", "NPY_DISABLE_CPU_FEATURES")
+
+
 def kernels() -> dict[str, Any]:
-    """The numeric kernels this process trains with (the same settings train the same weights:
-    torch's CPU capability, oneDNN's ISA cap, threads)."""
+    """The numeric kernels this process trains with (the same settings train the same weights):
+    torch's CPU capability, threads, and the variables of :data:`KERNEL_ENV` as set."""
     return {
         "torch_cpu_capability": torch.backends.cpu.get_cpu_capability(),
-        "DNNL_MAX_CPU_ISA": os.environ.get("DNNL_MAX_CPU_ISA"),
         "threads": torch.get_num_threads(),
+        **{k: os.environ.get(k) for k in KERNEL_ENV},
     }
 
 
@@ -836,9 +840,14 @@ def train_run(
     classifier = tr.fit_classifier() if dist.is_main else None
     if dist.is_main:
         save_checkpoint(final, tr.model, ck, white, classifier)
-        log_doc = {"config": config.to_dict(), "kernels": kernels(), "history": tr.history}
-        log_doc["kept_epoch"] = kept
-        write_json_atomic(out_dir / LOG_NAME, {**log_doc, "kept_untrained": untrained})
+        log_doc = {
+            "config": config.to_dict(),
+            "kernels": kernels(),
+            "history": tr.history,
+            "kept_epoch": kept,
+            "kept_untrained": untrained,
+        }
+        write_json_atomic(out_dir / LOG_NAME, log_doc)
     dist.barrier()  # every rank returns once the checkpoint exists
     log(f"wrote {final} (epoch {kept} of {tr.epoch}" + (f": {KEPT_UNTRAINED})" if untrained else ")"))
     return tr

@@ -7,6 +7,7 @@ here: ``M``, ``ef_construction``, ``ef``, ``hnsw_file``, ``hnsw_size``, ``hnsw_s
 
 from __future__ import annotations
 
+import functools
 import struct
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
@@ -140,8 +141,7 @@ class HnswSearcher:
     def __init__(self, index: hnswlib.Index, ef: int, path: Path | None = None) -> None:
         self.hnsw, self.ef = index, int(ef)
         index.set_ef(self.ef)
-        self.path = path  # hnsw.bin until vectors() first maps it
-        self._rows: tuple[np.ndarray, np.ndarray] | None = None  # (vectors view, row of each id)
+        self.path = path  # hnsw.bin, whose rows vectors() reads in place
 
     @property
     def search_param(self) -> str:
@@ -156,12 +156,15 @@ class HnswSearcher:
         """Stored descriptors of ``ids``: rows of hnsw.bin read in place (hnswlib's get_items
         takes about 50-90 us per 1280-D item, 2.6 ms per frame of a sequence run)."""
         idx = np.asarray(ids, dtype=np.int64).reshape(-1)
-        if self.path is not None:  # the first call maps hnsw.bin's rows, once
-            self._rows, self.path = stored_vectors(self.path, self.hnsw), None
         if self._rows is not None:
             vecs, row = self._rows
             return np.array(vecs[row[idx]], dtype=np.float32)
         return np.asarray(self.hnsw.get_items(idx.tolist()), dtype=np.float32).reshape(len(idx), -1)
+
+    @functools.cached_property
+    def _rows(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """hnsw.bin's rows, mapped on the first lookup (:func:`stored_vectors`)."""
+        return stored_vectors(self.path, self.hnsw) if self.path is not None else None
 
 
 def stored_vectors(path: Path, index: hnswlib.Index) -> tuple[np.ndarray, np.ndarray] | None:

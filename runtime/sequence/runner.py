@@ -210,7 +210,8 @@ class Decider:
         diffuse = self.chart.metric and m < p.min_posterior  # posed: spread over many images
         # online: a moving track whose answer stays on one image far longer than its speed allows
         # is held by a hub (an image that matches many frames a little), not following the route
-        held = bool(speed) and p.held_frames > 0 and run > max(3.0, p.held_frames / abs(speed or 1.0))
+        moving = speed is not None and speed != 0.0
+        held = moving and p.held_frames > 0 and run > max(3.0, p.held_frames / abs(speed))  # type: ignore[arg-type]
         if not held and (agrees or (support >= need and deficit <= p.max_deficit and not diffuse)):
             # at the sequence's place, the best-scoring retrieved image (within ``snap``)
             near = obs.ids[self.chart.close(np.full(len(obs.ids), j), obs.ids, p.snap)] if p.snap else []
