@@ -106,6 +106,54 @@ def test_filter_and_smoother_follow_walks_either_way_at_any_speed(speed):
     assert steps[-1].speed(j, p.velocities) == pytest.approx(speed, rel=0.3)
 
 
+def test_a_repeated_frame_is_a_wait_that_keeps_the_belief_and_the_walks_pace():
+    """Every frame of a walk shown twice, the copies flagged as repeats: the filter's and the
+    smoother's answers are the walk's own, each twice, and the speed stays one spacing per
+    frame of motion. Unflagged, the same frames are a walk at half the pace."""
+    true, obs = _walk(1.0, seed=5)
+    chart = OrderChart(np.arange(240))
+    p = SequenceParams()
+    ref = SequenceFilter(chart, p)
+    steps = [ref.step(o) for o in obs]
+    twice = [x for o in obs for x in (o, Observation(o.ids, o.scores, o.score_of, repeat=True))]
+    f = SequenceFilter(chart, p)
+    waits = [f.step(o) for o in twice]
+    assert [s.repeat for s in waits] == [False, True] * len(obs)
+    assert [s.best() for s in waits] == [s.best() for s in steps for _ in range(2)]
+    ref_post, wait_post = smooth(steps), smooth(waits)
+    for t, s in enumerate(steps):
+        for u in (2 * t, 2 * t + 1):
+            assert waits[u].best(wait_post[u]) == s.best(ref_post[t])
+    j = waits[-1].best()[0]
+    assert waits[-1].speed(j, p.velocities) == pytest.approx(1.0)
+    plain = SequenceFilter(chart, p)
+    halves = [plain.step(Observation(o.ids, o.scores, o.score_of)) for o in twice]
+    assert halves[-1].speed(halves[-1].best()[0], p.velocities) == pytest.approx(0.5, rel=0.3)
+    # the decisions: a wait keeps the frame's answer and says so
+    online = decide(chart, p, waits, twice, "online")
+    offline = decide(chart, p, waits, twice, "offline")
+    for got in (online, offline):
+        assert [d.wait for d in got] == [False, True] * len(obs)
+        assert all(got[u].db_id == got[u - 1].db_id for u in range(1, len(got), 2))
+    assert [d.db_id for d in offline[::2]] == [d.db_id for d in decide(chart, p, steps, obs, "offline")]
+
+
+def test_a_repeat_is_a_descriptor_within_repeat_cos_of_the_previous_frames():
+    from nightloc.runtime.core.localization import Localization
+    from nightloc.runtime.sequence.runner import repeats
+
+    rng = np.random.default_rng(0)
+    a = rng.normal(size=64)
+    loc = lambda d: Localization(name="q", pose=None, topk_names=[], topk_scores=[], timings={}, descriptor=d)  # noqa: E731
+    near = a + 0.02 * np.linalg.norm(a) / 8 * rng.normal(size=64)  # cosine about 0.9998
+    far = a + 0.3 * np.linalg.norm(a) / 8 * rng.normal(size=64)  # about 0.95
+    assert repeats(loc(near), loc(a), 0.998) and not repeats(loc(far), loc(a), 0.998)
+    assert not repeats(loc(a), None, 0.998) and not repeats(loc(a), loc(None), 0.998)
+    assert not repeats(loc(a), loc(a), 1.0)  # 1: off
+    with pytest.raises(ValueError, match="repeat_cos"):
+        SequenceParams(repeat_cos=0.0)
+
+
 def test_online_answer_of_a_frame_ignores_later_frames():
     true, obs = _walk(1.0, seed=3)
     p = SequenceParams()
@@ -421,6 +469,33 @@ def test_sequences_beat_single_images_on_gardens_point_night_either_way(gp_layou
     ]
     sign = -1 if reverse else 1
     assert np.median([v for v in speeds if v is not None]) == pytest.approx(sign / stride, rel=0.3)
+
+
+def test_a_camera_that_waits_keeps_its_answers_on_real_night_frames(gp_layout, tmp_path):
+    """The night walk with every frame taken twice (a camera that waits after each move): both
+    modes answer each frame as on the walk itself and mark the second take a wait."""
+    src = gp_layout["root"] / "every1" / "night_right"
+    for name, takes in (("walk", 1), ("waits", 2)):
+        q = tmp_path / name / "night_right"
+        q.mkdir(parents=True)
+        for k, p in enumerate(range(100, 160)):
+            for t in range(takes):
+                (q / f"f{takes * k + t:03d}.jpg").symlink_to(src / f"Image{p}.jpg")
+    for mode in ("online", "offline"):
+        rows = {}
+        for name in ("walk", "waits"):
+            out = tmp_path / f"{name}_{mode}.txt"
+            assert (
+                _run(gp_layout, 1, out, "--sequence", mode, queries=tmp_path / name / "night_right").exit_code
+                == 0
+            )
+            rows[name] = [json.loads(x) for x in out.with_suffix(".jsonl").read_text().splitlines()]
+        assert len(rows["waits"]) == 2 * len(rows["walk"]) == 120
+        assert [r["topk_names"][0] for r in rows["waits"]] == [
+            r["topk_names"][0] for r in rows["walk"] for _ in (0, 1)
+        ]
+        assert [r["sequence"]["wait"] for r in rows["waits"]] == [False, True] * 60
+        assert not any(r["sequence"]["wait"] for r in rows["walk"])
 
 
 def test_online_run_never_reads_later_frames(gp_layout, tmp_path):

@@ -25,6 +25,7 @@ decided by :mod:`.runner`.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import statistics
 from collections import deque
@@ -95,6 +96,9 @@ class SequenceParams:
     #: frames its speed needs to cross one spacing (3 frames at least); longer, a hub holds it
     #: and the single-image answer stands (0: off)
     held_frames: float = 2.0
+    #: a frame whose descriptor has at least this cosine with the previous frame's is a wait
+    #: (the camera did not move): the belief carries over (1: off)
+    repeat_cos: float = 0.998
 
     def __post_init__(self) -> None:
         checks = {
@@ -123,6 +127,7 @@ class SequenceParams:
             "rig_max_deficit": self.rig_max_deficit > 0,
             "min_posterior": 0 <= self.min_posterior < 1,
             "held_frames": _finite(self.held_frames) and self.held_frames >= 0,
+            "repeat_cos": _finite(self.repeat_cos) and 0 < self.repeat_cos <= 1,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
@@ -162,6 +167,9 @@ class Observation:
     #: the scale of a meaningful score difference (None: the candidates' standard deviation;
     #: a rig gives its cameras' own, since its supports mix agreeing and missing cameras)
     scale: float | None = None
+    #: the frame shows what the one before showed (a camera that waits): no motion and no new
+    #: evidence, the belief stays as it was
+    repeat: bool = False
 
     def __post_init__(self) -> None:
         self.ids = np.asarray(self.ids, np.int64).reshape(-1)
@@ -237,6 +245,8 @@ class StepResult:
     weight: np.ndarray
     jump: float  # the step's jump probability
     n_all: int  # database size
+    #: a wait (a repeated frame): the belief carried over unchanged
+    repeat: bool = False
 
     def marginal(self, posterior: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
         """(database ids, probability) of each position in the support, summed over motion."""
@@ -354,6 +364,7 @@ class SequenceFilter:
         self.born = self.motion.base_born
         self.pace: np.ndarray | None = None  # the tracked motion when last on the database
         self._gaps: deque[float] = deque(maxlen=64)  # the latest time gaps (seconds)
+        self.last: StepResult | None = None
 
     def frames_of(self, step: Step) -> float:
         """The step in frames: its positions, or with timestamps its gap over the sequence's
@@ -366,12 +377,27 @@ class SequenceFilter:
 
     def step(self, obs: Observation, step: Step | None = None) -> StepResult:
         """Fold one frame into the belief; returns the frame's support and posterior."""
-        res = forward_step(self, obs, self.frames_of(step or Step()))
+        k = self.frames_of(step or Step())
+        if obs.repeat and self.last is not None:
+            self.last = _wait(self.last)
+            return self.last
+        res = forward_step(self, obs, k)
+        self.last = res
         self.pos, self.code, self.belief = res.pos, res.code, res.posterior
         self.born, pace = _born_distribution(self.motion, res, self.pace, self.params.pace_memory)
         if res.posterior[-1] < 0.5 and pace is not None:
             self.pace = pace
         return res
+
+
+def _wait(res: StepResult) -> StepResult:
+    """A repeated frame's step: every state stays where it is, with its motion (identity
+    transitions, no jump, a flat emission), so the belief and the answer carry over."""
+    n = len(res.pos)
+    same = np.arange(n)
+    return dataclasses.replace(
+        res, emission=np.ones(n + 1), src=same, dst=same, weight=np.ones(n), jump=0.0, repeat=True
+    )
 
 
 def _born_distribution(
@@ -571,6 +597,8 @@ def smooth(steps: list[StepResult]) -> list[np.ndarray]:
         out[t] = g / g.sum() if g.sum() > 0 else s.posterior
         if t == 0:
             break
+        if s.repeat:  # a wait: the same states, the same message
+            continue
         eb = s.emission * beta
         newborn = s.code < 0
         # a jump (or elsewhere) lands on any of the N positions: newborn here, else elsewhere

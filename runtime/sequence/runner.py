@@ -99,12 +99,30 @@ class SequenceReport:
         )
 
 
-def observation(loc: Localization, localizer: Localizer) -> Observation:
+def observation(
+    loc: Localization, localizer: Localizer, previous: Localization | None = None, repeat_cos: float = 1.0
+) -> Observation:
     """The sequence model's evidence of one localized query: its top-K and, for predicted
-    states outside it, their similarity to the query's descriptor."""
+    states outside it, their similarity to the query's descriptor; a repeat (a wait) when its
+    descriptor has at least ``repeat_cos`` cosine with the ``previous`` frame's."""
     if loc.descriptor is None:
         return Observation(loc.cand_ids, loc.cand_scores)
-    return Observation(loc.cand_ids, loc.cand_scores, lambda ids: similarity(loc, ids, localizer))
+    return Observation(
+        loc.cand_ids,
+        loc.cand_scores,
+        lambda ids: similarity(loc, ids, localizer),
+        repeat=repeats(loc, previous, repeat_cos),
+    )
+
+
+def repeats(loc: Localization, previous: Localization | None, repeat_cos: float) -> bool:
+    """Whether ``loc``'s descriptor is within ``repeat_cos`` cosine of ``previous``'s (1: never)."""
+    if repeat_cos >= 1.0 or previous is None or previous.descriptor is None or loc.descriptor is None:
+        return False
+    a = np.asarray(loc.descriptor, np.float64).ravel()
+    b = np.asarray(previous.descriptor, np.float64).ravel()
+    den = float(np.linalg.norm(a) * np.linalg.norm(b))
+    return den > 0 and float(a @ b) / den >= repeat_cos
 
 
 def similarity(loc: Localization, ids: Sequence[int] | np.ndarray, localizer: Localizer) -> np.ndarray:
@@ -123,6 +141,8 @@ class Decision:
     #: None: the sequence's answer; "single": the single-image top-1 (the sequence was weak)
     fallback: str | None
     speed: float | None
+    #: the frame repeated the one before (the camera waited): the answer carried over
+    wait: bool = False
 
 
 def confirmed(chart: Chart, db_id: int, candidates: np.ndarray, spacings: float) -> bool:
@@ -145,10 +165,12 @@ class Decider:
         self.chart, self.params = chart, params
         self.recent: deque[bool] = deque(maxlen=params.window)
         self.last, self.run = -1, 0  # the latest sequence answer and for how many frames
+        self.previous: Decision | None = None
 
     def reset(self) -> None:
         self.recent.clear()
         self.last, self.run = -1, 0
+        self.previous = None
 
     def best(
         self, res: StepResult, obs: Observation, post: np.ndarray | None = None
@@ -164,28 +186,43 @@ class Decider:
         return max(1, min(p.confirm_top, int(0.5 * self.chart.same_way(j) / (2 * p.agree + 1))))
 
     def online(self, res: StepResult, obs: Observation) -> Decision:
-        """The answer of the newest frame, from the frames so far."""
+        """The answer of the newest frame, from the frames so far (a wait keeps the last one)."""
+        if res.repeat and self.previous is not None:
+            return dataclasses.replace(self.previous, wait=True)
         j, m, score, ok = self.best(res, obs)
         self.recent.append(ok)
         self.run = self.run + 1 if j == self.last else 1
         self.last = j
         support = float(np.mean(self.recent))
-        return self._choose(res, obs, j, m, score, support, self.params.confirm_online, run=self.run)
+        self.previous = self._choose(res, obs, j, m, score, support, self.params.confirm_online, run=self.run)
+        return self.previous
 
     def offline(self, results: Sequence[StepResult], observations: Sequence[Observation]) -> list[Decision]:
-        """Every frame's answer given the whole sequence (forward-backward posteriors)."""
+        """Every frame's answer given the whole sequence (forward-backward posteriors); a wait
+        takes the answer of the frame it repeats, and the windows count the other frames."""
         posts = smooth(list(results))
-        best = [self.best(r, o, q) for r, o, q in zip(results, observations, posts, strict=True)]
+        moved = [t for t, r in enumerate(results) if not r.repeat or t == 0]
+        best = [self.best(results[t], observations[t], posts[t]) for t in moved]
         ok = np.array([b[3] for b in best], float)
         w = self.params.window
-        return [
+        own = [
             self._choose(
-                r, o, j, m, score, float(ok[max(0, t - w + 1) : t + w].mean()), self.params.confirm_offline, q
+                results[t],
+                observations[t],
+                j,
+                m,
+                score,
+                float(ok[max(0, i - w + 1) : i + w].mean()),
+                self.params.confirm_offline,
+                posts[t],
             )
-            for t, (r, o, q, (j, m, score, _)) in enumerate(
-                zip(results, observations, posts, best, strict=True)
-            )
+            for i, (t, (j, m, score, _)) in enumerate(zip(moved, best, strict=True))
         ]
+        mine = dict(zip(moved, own, strict=True))
+        out: list[Decision] = []
+        for t in range(len(results)):
+            out.append(mine[t] if t in mine else dataclasses.replace(out[-1], wait=True))
+        return out
 
     def _choose(
         self,
@@ -356,13 +393,20 @@ class SequenceRunner:
         observations: list[Observation] = []
         hyps: list[Any] = []
         spent: list[float] = []
+        before: Localization | None = None
         for g, step in steps:
             t0 = time.perf_counter()
             hyp, obs = (
                 self._rig_obs(g)
                 if self.options.rig is not None
-                else (None, observation(g[0][1], self.localizer))
+                else (
+                    None,
+                    observation(
+                        g[0][1], self.localizer, before if step.frames == 1 else None, params.repeat_cos
+                    ),
+                )
             )
+            before = g[0][1]
             results.append(filt.step(obs, step))
             observations.append(obs)
             hyps.append(hyp)
@@ -419,7 +463,13 @@ class SequenceRunner:
 
 def decision_json(d: Decision) -> dict[str, Any]:
     """A decision's facts for the JSONL's ``sequence`` object."""
-    return {"posterior": d.posterior, "support": d.support, "fallback": d.fallback, "speed": d.speed}
+    return {
+        "posterior": d.posterior,
+        "support": d.support,
+        "fallback": d.fallback,
+        "speed": d.speed,
+        "wait": d.wait,
+    }
 
 
 def _rig_support(hyp: Hypotheses, db_id: int) -> float:
@@ -462,12 +512,14 @@ class StreamLocalizer:
         self._last: float | None = None
         self._frames = 0
         self._index = 0
+        self._before: Localization | None = None
 
     def reset(self) -> None:
         """Start a new sequence."""
         self.filter.reset()
         self.decider.reset()
         self._last, self._frames, self._index = None, 0, 0
+        self._before = None
 
     def skip(self) -> None:
         """Count a frame that could not be used (the next step is one frame longer)."""
@@ -484,8 +536,10 @@ class StreamLocalizer:
             self.reset()
             gap = None
         t0 = time.perf_counter()
-        obs = observation(loc, self.localizer)
+        before = self._before if self._frames == 0 else None
+        obs = observation(loc, self.localizer, before, self.options.params.repeat_cos)
         res = self.filter.step(obs, Step(self._frames + 1, gap))
+        self._before = loc
         d = self.decider.online(res, obs)
         info = {"id": "stream", "index": self._index, "mode": "online", "order": "pushed", **decision_json(d)}
         recs = self.localizer.index.records
