@@ -138,6 +138,44 @@ def test_a_repeated_frame_is_a_wait_that_keeps_the_belief_and_the_walks_pace():
     assert [d.db_id for d in offline[::2]] == [d.db_id for d in decide(chart, p, steps, obs, "offline")]
 
 
+def test_online_an_image_retrieved_wherever_the_walk_is_is_a_hub_and_discounted():
+    """A hub (one image that scores as well as the true place in every frame of a walk) holds
+    the online filter's answer; discounted by its count among the frames' top-10, the walk
+    wins back half of the frames where the hub held it. Without hub counts (offline's forward
+    pass) it is the plain model."""
+    gains = []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        true = 40 + np.arange(60)
+        obs = []
+        for t in true:
+            s = rng.normal(0.5, 0.03, 240)
+            s[t] += 0.08
+            s[150] += 0.08  # the hub
+            ids = np.argsort(-s)[:30]
+            obs.append(Observation(ids, s[ids], lambda j, s=s: s[j]))
+        share = {}
+        for w in (0.0, SequenceParams().hub_weight):
+            f = SequenceFilter(OrderChart(np.arange(240)), SequenceParams(hub_weight=w))
+            share[w] = np.mean([abs(f.step(o).best()[0] - t) <= 1 for o, t in zip(obs, true, strict=True)])
+        plain = SequenceFilter(OrderChart(np.arange(240)), SequenceParams(), online=False)
+        off = np.mean([abs(plain.step(o).best()[0] - t) <= 1 for o, t in zip(obs, true, strict=True)])
+        assert share[w] >= share[0.0] and off == share[0.0], (seed, share, off)
+        gains.append(share[w] - share[0.0])
+    assert np.mean(gains) >= 0.2, gains  # measured: +0.50, +0.50, 0 (no hold), 0
+
+
+def test_hub_counts_decay_per_frame():
+    from nightloc.runtime.sequence.hmm import Hubs
+
+    h = Hubs(0.5)
+    for _ in range(3):
+        h.add(np.array([7, 3, 7]))  # counted once per frame
+    h.add(np.array([9]))
+    assert h.ids.tolist() == [3, 7, 9]
+    assert h.excess(np.array([1, 3, 9]), 0.5).tolist() == [0.0, pytest.approx(0.875 - 0.5), 0.5]
+
+
 def test_a_repeat_is_a_descriptor_within_repeat_cos_of_the_previous_frames():
     from nightloc.runtime.core.localization import Localization
     from nightloc.runtime.sequence.runner import repeats

@@ -96,6 +96,12 @@ class SequenceParams:
     #: frames its speed needs to cross one spacing (3 frames at least); longer, a hub holds it
     #: and the single-image answer stands (0: off)
     held_frames: float = 2.0
+    #: online: retrieval's hubs (images among many frames' top ``confirm_top``, wherever the
+    #: walk is) are discounted: each appearance beyond ``hub_free`` (counted with ``hub_decay``
+    #: per frame) lowers an image's score by ``hub_weight`` spreads (0: off)
+    hub_weight: float = 0.15
+    hub_free: float = 6.0
+    hub_decay: float = 0.95
     #: a frame whose descriptor has at least this cosine with the previous frame's is a wait
     #: (the camera did not move): the belief carries over (1: off)
     repeat_cos: float = 0.998
@@ -127,6 +133,9 @@ class SequenceParams:
             "rig_max_deficit": self.rig_max_deficit > 0,
             "min_posterior": 0 <= self.min_posterior < 1,
             "held_frames": _finite(self.held_frames) and self.held_frames >= 0,
+            "hub_weight": _finite(self.hub_weight) and self.hub_weight >= 0,
+            "hub_free": _finite(self.hub_free) and self.hub_free >= 0,
+            "hub_decay": _finite(self.hub_decay) and 0 < self.hub_decay < 1,
             "repeat_cos": _finite(self.repeat_cos) and 0 < self.repeat_cos <= 1,
         }
         bad = [k for k, ok in checks.items() if not ok]
@@ -351,6 +360,9 @@ class SequenceFilter:
 
     chart: Chart
     params: SequenceParams = field(default_factory=SequenceParams)
+    #: the answers are read as the frames come (retrieval's hubs are discounted); False for
+    #: the forward pass of smoothing, which sees the later frames instead
+    online: bool = True
 
     def __post_init__(self) -> None:
         self.motion = Motion(self.params)
@@ -365,6 +377,7 @@ class SequenceFilter:
         self.pace: np.ndarray | None = None  # the tracked motion when last on the database
         self._gaps: deque[float] = deque(maxlen=64)  # the latest time gaps (seconds)
         self.last: StepResult | None = None
+        self.hubs = Hubs(self.params.hub_decay)
 
     def frames_of(self, step: Step) -> float:
         """The step in frames: its positions, or with timestamps its gap over the sequence's
@@ -382,12 +395,44 @@ class SequenceFilter:
             self.last = _wait(self.last)
             return self.last
         res = forward_step(self, obs, k)
+        if self.online and self.params.hub_weight > 0:
+            self.hubs.add(obs.ids[: self.params.confirm_top])
         self.last = res
         self.pos, self.code, self.belief = res.pos, res.code, res.posterior
         self.born, pace = _born_distribution(self.motion, res, self.pace, self.params.pace_memory)
         if res.posterior[-1] < 0.5 and pace is not None:
             self.pace = pace
         return res
+
+
+class Hubs:
+    """How often each image was among the frames' top candidates so far, decayed per frame: an
+    image retrieved over many more frames than one place spans is a hub (it matches many frames
+    a little, wherever the walk is)."""
+
+    def __init__(self, decay: float) -> None:
+        self.decay = decay
+        self.ids = np.zeros(0, np.int64)  # sorted
+        self.count = np.zeros(0)
+
+    def add(self, ids: np.ndarray) -> None:
+        """Count one frame's top candidates."""
+        new = np.unique(ids)
+        ids = np.union1d(self.ids, new)
+        count = np.zeros(len(ids))
+        count[np.searchsorted(ids, self.ids)] = self.count * self.decay
+        count[np.searchsorted(ids, new)] += 1.0
+        keep = count >= 0.01  # 90 frames on from one appearance
+        self.ids, self.count = ids[keep], count[keep]
+
+    def excess(self, positions: np.ndarray, free: float) -> np.ndarray:
+        """Each position's count beyond ``free`` (0 where it is no hub)."""
+        out = np.zeros(len(positions))
+        if len(self.ids):
+            at = np.minimum(np.searchsorted(self.ids, positions), len(self.ids) - 1)
+            hit = self.ids[at] == positions
+            out[hit] = np.maximum(self.count[at[hit]] - free, 0.0)
+        return out
 
 
 def _wait(res: StepResult) -> StepResult:
@@ -447,6 +492,9 @@ def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult
     prior = mass[states]
     prior_else = max(1.0 - float(prior.sum()), 0.0)
     sc_pos, e_pos, e_else = _emission(p, obs, positions)
+    if filt.online and p.hub_weight > 0 and len(filt.hubs.ids):
+        # a hub's score lowered by ``hub_weight`` spreads per count beyond ``hub_free``
+        e_pos = e_pos * np.exp(-p.hub_weight / p.temperature * filt.hubs.excess(positions, p.hub_free))
     e_state = e_pos[pos_local]
     post = np.append(prior * e_state, prior_else * e_else)
     total = float(post.sum())

@@ -388,7 +388,7 @@ class SequenceRunner:
                 self._write(g, int(obs.ids[0]), float(obs.scores[0]), hyp, base, time.perf_counter() - t0)
             return frames
         params = self.options.params
-        filt = SequenceFilter(self.chart, params)
+        filt = SequenceFilter(self.chart, params, online=self.options.mode == "online")
         results: list[StepResult] = []
         observations: list[Observation] = []
         hyps: list[Any] = []
