@@ -168,11 +168,12 @@ def test_online_an_image_retrieved_wherever_the_walk_is_is_a_hub_and_discounted(
 def test_hub_counts_decay_per_frame():
     from nightloc.runtime.sequence.hmm import Hubs
 
-    h = Hubs(0.5)
+    h = Hubs(0.5, 12)
+    assert h.excess(np.array([1, 3]), 0.0).tolist() == [0.0, 0.0]
     for _ in range(3):
         h.add(np.array([7, 3, 7]))  # counted once per frame
     h.add(np.array([9]))
-    assert h.ids.tolist() == [3, 7, 9]
+    assert h.now(np.array([3, 7, 9, 11])).tolist() == [0.875, 0.875, 1.0, 0.0]
     assert h.excess(np.array([1, 3, 9]), 0.5).tolist() == [0.0, pytest.approx(0.875 - 0.5), 0.5]
 
 

@@ -377,7 +377,7 @@ class SequenceFilter:
         self.pace: np.ndarray | None = None  # the tracked motion when last on the database
         self._gaps: deque[float] = deque(maxlen=64)  # the latest time gaps (seconds)
         self.last: StepResult | None = None
-        self.hubs = Hubs(self.params.hub_decay)
+        self.hubs = Hubs(self.params.hub_decay, self.chart.n)
 
     def frames_of(self, step: Step) -> float:
         """The step in frames: its positions, or with timestamps its gap over the sequence's
@@ -408,31 +408,33 @@ class SequenceFilter:
 class Hubs:
     """How often each image was among the frames' top candidates so far, decayed per frame: an
     image retrieved over many more frames than one place spans is a hub (it matches many frames
-    a little, wherever the walk is)."""
+    a little, wherever the walk is). Counts are decayed lazily, when an image is read or
+    counted, so a frame costs the same whatever the database size."""
 
-    def __init__(self, decay: float) -> None:
-        self.decay = decay
-        self.ids = np.zeros(0, np.int64)  # sorted
-        self.count = np.zeros(0)
+    def __init__(self, decay: float, n: int) -> None:
+        self.decay, self.n = decay, n
+        self.frame = 0
+        self.count: np.ndarray | None = None  # per database image, as of ``seen``
+        self.seen = np.zeros(0, np.int64)
 
     def add(self, ids: np.ndarray) -> None:
-        """Count one frame's top candidates."""
-        new = np.unique(ids)
-        ids = np.union1d(self.ids, new)
-        count = np.zeros(len(ids))
-        count[np.searchsorted(ids, self.ids)] = self.count * self.decay
-        count[np.searchsorted(ids, new)] += 1.0
-        keep = count >= 0.01  # 90 frames on from one appearance
-        self.ids, self.count = ids[keep], count[keep]
+        """Count one frame's top candidates (each once)."""
+        if self.count is None:
+            self.count, self.seen = np.zeros(self.n), np.zeros(self.n, np.int64)
+        self.frame += 1
+        ids = np.unique(ids)
+        self.count[ids] = self.now(ids) + 1.0
+        self.seen[ids] = self.frame
+
+    def now(self, ids: np.ndarray) -> np.ndarray:
+        """The counts of ``ids`` at the latest frame."""
+        if self.count is None:
+            return np.zeros(len(ids))
+        return self.count[ids] * self.decay ** (self.frame - self.seen[ids])
 
     def excess(self, positions: np.ndarray, free: float) -> np.ndarray:
         """Each position's count beyond ``free`` (0 where it is no hub)."""
-        out = np.zeros(len(positions))
-        if len(self.ids):
-            at = np.minimum(np.searchsorted(self.ids, positions), len(self.ids) - 1)
-            hit = self.ids[at] == positions
-            out[hit] = np.maximum(self.count[at[hit]] - free, 0.0)
-        return out
+        return np.maximum(self.now(positions) - free, 0.0)
 
 
 def _wait(res: StepResult) -> StepResult:
@@ -492,7 +494,7 @@ def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult
     prior = mass[states]
     prior_else = max(1.0 - float(prior.sum()), 0.0)
     sc_pos, e_pos, e_else = _emission(p, obs, positions)
-    if filt.online and p.hub_weight > 0 and len(filt.hubs.ids):
+    if filt.online and p.hub_weight > 0 and filt.hubs.frame:
         # a hub's score lowered by ``hub_weight`` spreads per count beyond ``hub_free``
         e_pos = e_pos * np.exp(-p.hub_weight / p.temperature * filt.hubs.excess(positions, p.hub_free))
     e_state = e_pos[pos_local]
