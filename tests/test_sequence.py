@@ -177,18 +177,24 @@ def test_hub_counts_decay_per_frame():
     assert h.excess(np.array([1, 3, 9]), 0.5).tolist() == [0.0, pytest.approx(0.875 - 0.5), 0.5]
 
 
-def test_a_repeat_is_a_descriptor_within_repeat_cos_of_the_previous_frames():
+def test_a_wait_is_a_descriptor_within_repeat_cos_of_the_frame_before():
     from nightloc.runtime.core.localization import Localization
-    from nightloc.runtime.sequence.runner import repeats
+    from nightloc.runtime.sequence.runner import Waits
 
     rng = np.random.default_rng(0)
     a = rng.normal(size=64)
     loc = lambda d: Localization(name="q", pose=None, topk_names=[], topk_scores=[], timings={}, descriptor=d)  # noqa: E731
     near = a + 0.02 * np.linalg.norm(a) / 8 * rng.normal(size=64)  # cosine about 0.9998
     far = a + 0.3 * np.linalg.norm(a) / 8 * rng.normal(size=64)  # about 0.95
-    assert repeats(loc(near), loc(a), 0.998) and not repeats(loc(far), loc(a), 0.998)
-    assert not repeats(loc(a), None, 0.998) and not repeats(loc(a), loc(None), 0.998)
-    assert not repeats(loc(a), loc(a), 1.0)  # 1: off
+    w = Waits(SequenceParams())
+    got = [w(loc(d)) for d in (a, near, far, far)]
+    assert got == [False, True, False, True]  # the first frame has none before it
+    assert not w(loc(far), follows=False)  # a frame failed in between
+    assert not w(loc(None)) and not w(loc(a))  # no descriptor: no wait, and none to compare with
+    w.reset()
+    assert not w(loc(a))
+    off = Waits(SequenceParams(repeat_cos=1.0))  # 1: off
+    assert [off(loc(a)), off(loc(a))] == [False, False]
     with pytest.raises(ValueError, match="repeat_cos"):
         SequenceParams(repeat_cos=0.0)
 

@@ -99,30 +99,44 @@ class SequenceReport:
         )
 
 
-def observation(
-    loc: Localization, localizer: Localizer, previous: Localization | None = None, repeat_cos: float = 1.0
-) -> Observation:
+def observation(loc: Localization, localizer: Localizer, repeat: bool = False) -> Observation:
     """The sequence model's evidence of one localized query: its top-K and, for predicted
-    states outside it, their similarity to the query's descriptor; a repeat (a wait) when its
-    descriptor has at least ``repeat_cos`` cosine with the ``previous`` frame's."""
+    states outside it, their similarity to the query's descriptor; ``repeat``: a wait."""
     if loc.descriptor is None:
-        return Observation(loc.cand_ids, loc.cand_scores)
+        return Observation(loc.cand_ids, loc.cand_scores, repeat=repeat)
     return Observation(
-        loc.cand_ids,
-        loc.cand_scores,
-        lambda ids: similarity(loc, ids, localizer),
-        repeat=repeats(loc, previous, repeat_cos),
+        loc.cand_ids, loc.cand_scores, lambda ids: similarity(loc, ids, localizer), repeat=repeat
     )
 
 
-def repeats(loc: Localization, previous: Localization | None, repeat_cos: float) -> bool:
-    """Whether ``loc``'s descriptor is within ``repeat_cos`` cosine of ``previous``'s (1: never)."""
-    if repeat_cos >= 1.0 or previous is None or previous.descriptor is None or loc.descriptor is None:
-        return False
-    a = np.asarray(loc.descriptor, np.float64).ravel()
-    b = np.asarray(previous.descriptor, np.float64).ravel()
-    den = float(np.linalg.norm(a) * np.linalg.norm(b))
-    return den > 0 and float(a @ b) / den >= repeat_cos
+class Waits:
+    """Which frames of a sequence repeat the one before (the camera waited): a descriptor
+    cosine of at least ``repeat_cos`` with the previous frame's."""
+
+    def __init__(self, params: SequenceParams) -> None:
+        self.params = params
+        self.before: Localization | None = None
+
+    def reset(self) -> None:
+        self.before = None
+
+    def __call__(self, loc: Localization, follows: bool = True) -> bool:
+        """Whether ``loc`` repeats the frame before it (``follows``: no frame failed between)."""
+        prev, self.before = self.before, loc
+        if not follows or prev is None or self.params.repeat_cos >= 1.0:
+            return False
+        cos = cosine(loc, prev)
+        return cos is not None and cos >= self.params.repeat_cos
+
+
+def cosine(a: Localization, b: Localization) -> float | None:
+    """The cosine between two frames' descriptors (None without both)."""
+    if a.descriptor is None or b.descriptor is None:
+        return None
+    x = np.asarray(a.descriptor, np.float64).ravel()
+    y = np.asarray(b.descriptor, np.float64).ravel()
+    den = float(np.linalg.norm(x) * np.linalg.norm(y))
+    return float(x @ y) / den if den > 0 else None
 
 
 def similarity(loc: Localization, ids: Sequence[int] | np.ndarray, localizer: Localizer) -> np.ndarray:
@@ -393,20 +407,14 @@ class SequenceRunner:
         observations: list[Observation] = []
         hyps: list[Any] = []
         spent: list[float] = []
-        before: Localization | None = None
+        waits = Waits(params)
         for g, step in steps:
             t0 = time.perf_counter()
             hyp, obs = (
                 self._rig_obs(g)
                 if self.options.rig is not None
-                else (
-                    None,
-                    observation(
-                        g[0][1], self.localizer, before if step.frames == 1 else None, params.repeat_cos
-                    ),
-                )
+                else (None, observation(g[0][1], self.localizer, waits(g[0][1], step.frames == 1)))
             )
-            before = g[0][1]
             results.append(filt.step(obs, step))
             observations.append(obs)
             hyps.append(hyp)
@@ -512,14 +520,14 @@ class StreamLocalizer:
         self._last: float | None = None
         self._frames = 0
         self._index = 0
-        self._before: Localization | None = None
+        self.waits = Waits(self.options.params)
 
     def reset(self) -> None:
         """Start a new sequence."""
         self.filter.reset()
         self.decider.reset()
         self._last, self._frames, self._index = None, 0, 0
-        self._before = None
+        self.waits.reset()
 
     def skip(self) -> None:
         """Count a frame that could not be used (the next step is one frame longer)."""
@@ -536,10 +544,8 @@ class StreamLocalizer:
             self.reset()
             gap = None
         t0 = time.perf_counter()
-        before = self._before if self._frames == 0 else None
-        obs = observation(loc, self.localizer, before, self.options.params.repeat_cos)
+        obs = observation(loc, self.localizer, self.waits(loc, self._frames == 0))
         res = self.filter.step(obs, Step(self._frames + 1, gap))
-        self._before = loc
         d = self.decider.online(res, obs)
         info = {"id": "stream", "index": self._index, "mode": "online", "order": "pushed", **decision_json(d)}
         recs = self.localizer.index.records
