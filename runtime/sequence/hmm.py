@@ -14,7 +14,10 @@ while it waits). The motion is estimated from the frames themselves:
   predicted positions, from the jump and "elsewhere" mass; a jump keeps the pace the sequence
   has shown (a robot that skipped frames still drives at its speed);
 * **emission** ``exp((score - top) / (temperature x spread))`` over the index's top-K and the
-  predicted states (their true similarity), a floor for every other state.
+  predicted states (their true similarity), a floor for every other state; online, an image
+  among many frames' top candidates (a hub, :class:`Hubs`) scores lower;
+* a **wait** (an observation that repeats the frame before) moves nothing and adds no
+  evidence: the belief carries over.
 
 The belief lives on a small support (at most ``max_states`` tracked and ``newborn`` newborn
 states) plus one lumped "elsewhere" state, so a step costs the same whatever the database size.

@@ -173,7 +173,8 @@ class Decider:
     Where both agree (within ``agree`` spacings), a posed database answers with the single
     image's match (the best pose of that place), a place set with the sequence's place. Online,
     an answer that stays on one image for over ``held_frames`` times the frames the track's
-    speed needs per spacing is a hub holding the track: the single-image top-1 stands."""
+    speed needs per spacing is a hub holding the track: the single-image top-1 stands. A wait
+    (a repeated frame) keeps the answer of the frame before it."""
 
     def __init__(self, chart: Chart, params: SequenceParams) -> None:
         self.chart, self.params = chart, params
@@ -215,7 +216,7 @@ class Decider:
         """Every frame's answer given the whole sequence (forward-backward posteriors); a wait
         takes the answer of the frame it repeats, and the windows count the other frames."""
         posts = smooth(list(results))
-        moved = [t for t, r in enumerate(results) if not r.repeat or t == 0]
+        moved = [t for t, r in enumerate(results) if not r.repeat]  # the first frame never is
         best = [self.best(results[t], observations[t], posts[t]) for t in moved]
         ok = np.array([b[3] for b in best], float)
         w = self.params.window
