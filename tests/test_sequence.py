@@ -19,15 +19,8 @@ from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.core.records import ImageRecord
 from nightloc.runtime.sequence.frames import natural_key, split_sequences, timestamp
 from nightloc.runtime.sequence.graph import OrderChart, PoseChart, database_chart
-from nightloc.runtime.sequence.hmm import (
-    Motion,
-    Observation,
-    SequenceFilter,
-    SequenceParams,
-    Step,
-    StepResult,
-    smooth,
-)
+from nightloc.runtime.sequence.hmm import Motion, Observation, SequenceFilter, Step, StepResult, smooth
+from nightloc.runtime.sequence.params import SequenceParams
 from nightloc.runtime.sequence.rig import Rig, camera_answers, hypotheses, vehicle_of
 from nightloc.runtime.sequence.runner import Decider, decide
 

@@ -30,7 +30,7 @@ from ..localize.run_files import (
     run_outputs,
 )
 from ..readers import find_layout
-from ..sequence.hmm import MODES, SequenceParams
+from ..sequence.params import MODES, SequenceParams
 from ..sequence.rig import Rig
 from ..sequence.runner import SequenceOptions, check_sequence_values
 from .common import friendly_errors

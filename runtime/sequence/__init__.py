@@ -1,7 +1,8 @@
 """Time and rigs: frame sequences, the motion model over database charts, camera rigs, the stream."""
 
 from .graph import OrderChart, PoseChart
-from .hmm import MODES, Observation, SequenceFilter, SequenceParams, Step
+from .hmm import Observation, SequenceFilter, Step
+from .params import MODES, SequenceParams
 from .rig import Rig
 from .runner import Decider, SequenceOptions, SequenceRunner, StreamLocalizer, decide
 

@@ -23,7 +23,8 @@ import numpy as np
 
 from ..core.records import ImageRecord
 from .frames import natural_key
-from .hmm import Chart, Neighbours, SequenceParams, expand_ranges
+from .hmm import Chart, Neighbours, expand_ranges
+from .params import SequenceParams
 
 
 class OrderChart(Chart):

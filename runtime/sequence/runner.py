@@ -27,7 +27,8 @@ from ..core.pose import Pose
 from ..core.records import ImageRecord
 from .frames import Frame, FrameSequence, split_sequences
 from .graph import database_chart
-from .hmm import MODES, Chart, Observation, SequenceFilter, SequenceParams, Step, StepResult, smooth
+from .hmm import Chart, Observation, SequenceFilter, Step, StepResult, smooth
+from .params import MODES, SequenceParams
 from .rig import Hypotheses, Rig, RigParams, camera_answers, hypotheses, vehicle_of
 
 #: a :class:`~nightloc.runtime.localize.localizer.Localizer` (or anything with its ``index`` and ``k``)
