@@ -655,6 +655,34 @@ def test_stream_localizer_gives_the_online_runs_answers(gp_layout, tmp_path):
     assert first.sequence["index"] == 0 and first.single_topk_names[0] == first.topk_names[0]
 
 
+def test_stream_localizer_takes_the_robots_word_that_it_stopped(gp_layout):
+    """A frame pushed with ``stopped=True`` (the odometry's word; here a new place's image) is
+    a wait: it keeps the answer before it and leaves the belief as it was, so the frames after
+    it are answered as if it had not come. ``stopped=False`` makes a repeated image a step."""
+    from nightloc.runtime.localize.localizer import Localizer
+    from nightloc.runtime.sequence.runner import StreamLocalizer
+
+    q = gp_layout["root"] / "every1" / "night_right"
+    loc = Localizer(gp_layout["model"], gp_layout["root"] / "idx1", threads=2)
+    plain, told = StreamLocalizer(loc, "night"), StreamLocalizer(loc, "night")
+    for p in range(100, 112):
+        assert plain.push(q / f"Image{p}.jpg").topk_names == told.push(q / f"Image{p}.jpg").topk_names
+    last = told.push(q / "Image111.jpg", stopped=False)  # the same image, said to have moved
+    assert last.sequence["wait"] is False
+    told.reset()
+    plain.reset()
+    before = None
+    for p in range(100, 112):
+        before = told.push(q / f"Image{p}.jpg")
+        plain.push(q / f"Image{p}.jpg")
+    held = told.push(q / "Image150.jpg", stopped=True)
+    assert held.sequence["wait"] is True and held.topk_names[0] == before.topk_names[0]
+    for p in range(112, 124):
+        assert told.push(q / f"Image{p}.jpg").topk_names == plain.push(q / f"Image{p}.jpg").topk_names
+    with pytest.raises(NightlocError, match="stopped must be True, False or None, got 'yes'"):
+        told.push(q / "Image124.jpg", stopped="yes")  # type: ignore[arg-type]
+
+
 @pytest.mark.parametrize(
     "stamps,message",
     [

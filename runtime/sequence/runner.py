@@ -536,17 +536,26 @@ class StreamLocalizer:
         self._frames += 1
 
     def push(
-        self, image: np.ndarray | str | os.PathLike, timestamp: float | None = None, name: str | None = None
+        self,
+        image: np.ndarray | str | os.PathLike,
+        timestamp: float | None = None,
+        name: str | None = None,
+        stopped: bool | None = None,
     ) -> Localization:
-        """Localize one frame and answer it from the frames pushed so far."""
+        """Localize one frame and answer it from the frames pushed so far. ``stopped``: what
+        the robot's odometry says (True: the frame is a wait, its answer the last one's; False:
+        it moved); None: a wait when the frame repeats the one before."""
         label = name or (str(image) if isinstance(image, (str, os.PathLike)) else "frame")
+        if stopped is not None and not isinstance(stopped, (bool, np.bool_)):
+            raise NightlocError(f"{label}: stopped must be True, False or None, got {stopped!r}")
         gap = self._gap(timestamp, label)
         loc = self.localizer.localize(image, self.condition, name=name, candidates=self.options.candidates)
         if gap is not None and self.options.max_gap is not None and gap > self.options.max_gap:
             self.reset()
             gap = None
         t0 = time.perf_counter()
-        obs = observation(loc, self.localizer, self.waits(loc, self._frames == 0))
+        repeat = self.waits(loc, self._frames == 0)
+        obs = observation(loc, self.localizer, repeat if stopped is None else bool(stopped))
         res = self.filter.step(obs, Step(self._frames + 1, gap))
         d = self.decider.online(res, obs)
         info = {"id": "stream", "index": self._index, "mode": "online", "order": "pushed", **decision_json(d)}
