@@ -799,6 +799,30 @@ def test_rig_with_a_missing_camera_image_localizes_from_the_others(synth_world, 
     assert f"rear/{ts}" in (tmp_path / "r.txt").read_text()
 
 
+@pytest.mark.parametrize("mode", ["online", "offline"])
+def test_a_rig_that_waits_keeps_the_vehicles_answer(synth_world, tmp_path, mode):
+    """Every camera's image of one timestamp taken again a microsecond later (the vehicle
+    waits): that timestamp is a wait, and each camera keeps the pose of the one before."""
+    w = synth_world
+    shutil.copytree(w["world"], tmp_path / "world", symlinks=True)
+    night = tmp_path / "world" / "images" / "night"
+    for cam in ("left", "rear", "right"):
+        frames = sorted((night / cam).iterdir())
+        src = frames[4]
+        (night / cam / f"{int(src.stem) + 1:016d}.jpg").symlink_to(src.resolve())
+    args = ["--condition", "night", "--model", str(w["model"]), "--index", str(w["idx"]), "-q", "--rig"]
+    r = CliRunner().invoke(run_cli, [str(night), *args, "--sequence", mode, "-o", str(tmp_path / "r.txt")])
+    assert r.exit_code == 0, r.output
+    rows = {json.loads(x)["name"]: json.loads(x) for x in (tmp_path / "r.jsonl").read_text().splitlines()}
+    ts = src.stem
+    again = f"{int(ts) + 1:016d}"
+    for cam in ("left", "rear", "right"):
+        first, second = rows[f"night/{cam}/{ts}.jpg"], rows[f"night/{cam}/{again}.jpg"]
+        assert second["sequence"]["wait"] is True and first["sequence"]["wait"] is False
+        assert second["pose"] == first["pose"] and second["topk_names"][0] == first["topk_names"][0]
+    assert sum(x["sequence"]["wait"] for x in rows.values()) == 3
+
+
 def test_rig_needs_extrinsics_and_timestamps(gp_layout, tmp_path):
     r = _run(gp_layout, 1, tmp_path / "r.txt", "--rig")
     assert r.exit_code != 0 and "--rig needs" in r.output and not (tmp_path / "r.txt").exists()

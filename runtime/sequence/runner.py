@@ -409,13 +409,15 @@ class SequenceRunner:
         observations: list[Observation] = []
         hyps: list[Any] = []
         spent: list[float] = []
-        waits = Waits(params)
+        waits: dict[str, Waits] = {}  # per camera
         for g, step in steps:
             t0 = time.perf_counter()
+            # a wait: every camera of the timestamp repeats its frame before (each one's is kept)
+            repeat = all([waits.setdefault(f.camera, Waits(params))(loc, step.frames == 1) for f, loc in g])
             hyp, obs = (
-                self._rig_obs(g)
+                self._rig_obs(g, repeat)
                 if self.options.rig is not None
-                else (None, observation(g[0][1], self.localizer, waits(g[0][1], step.frames == 1)))
+                else (None, observation(g[0][1], self.localizer, repeat))
             )
             results.append(filt.step(obs, step))
             observations.append(obs)
@@ -433,13 +435,15 @@ class SequenceRunner:
             self._write(g, d.db_id, score, hyp, info, dt + extra)
         return frames
 
-    def _rig_obs(self, group: list[tuple[Frame, Localization]]) -> tuple[Hypotheses, Observation]:
+    def _rig_obs(
+        self, group: list[tuple[Frame, Localization]], repeat: bool = False
+    ) -> tuple[Hypotheses, Observation]:
         assert self.options.rig is not None
         cands = {f.camera: (loc.cand_ids, loc.cand_scores) for f, loc in group}
         hyp = hypotheses(cands, self.records, self.options.rig, self.options.rig_params)
         ids, support, _ = hyp.per_state()
         scale = float(np.mean([np.std(loc.cand_scores) for _, loc in group]))
-        return hyp, Observation(ids, support, scale=scale)
+        return hyp, Observation(ids, support, scale=scale, repeat=repeat)
 
     def _write(
         self,
