@@ -14,7 +14,7 @@ MODES = ("online", "offline")
 
 @dataclass(frozen=True)
 class SequenceParams:
-    """The sequence model's settings (see the module docstring); lengths in database spacings."""
+    """The sequence model's settings (see :mod:`.hmm`); lengths in database spacings."""
 
     #: database candidates per frame taken from the index
     topk: int = 50
