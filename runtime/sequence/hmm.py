@@ -256,14 +256,30 @@ class SequenceFilter:
 
     def reset(self) -> None:
         """Start a new sequence (uniform prior)."""
-        self.pos = np.zeros(0, np.int64)
-        self.code = np.zeros(0, np.int64)
-        self.belief = np.ones(1)  # all mass elsewhere = the uniform prior
+        self.last: StepResult | None = None  # the latest frame's support and posterior
         self.born = self.motion.base_born
         self.pace: np.ndarray | None = None  # the tracked motion when last on the database
         self._gaps: deque[float] = deque(maxlen=64)  # the latest time gaps (seconds)
-        self.last: StepResult | None = None
-        self.hubs = Hubs(self.params.hub_decay, self.chart.n)
+        #: retrieval's hubs so far (online only, and only while they are discounted)
+        self.hubs = (
+            Hubs(self.params.hub_decay, self.chart.n) if self.online and self.params.hub_weight > 0 else None
+        )
+
+    @property
+    def pos(self) -> np.ndarray:
+        """The support's database ids (none before the first frame)."""
+        return self.last.pos if self.last is not None else np.zeros(0, np.int64)
+
+    @property
+    def code(self) -> np.ndarray:
+        """The support's motion codes."""
+        return self.last.code if self.last is not None else np.zeros(0, np.int64)
+
+    @property
+    def belief(self) -> np.ndarray:
+        """The posterior over the support, last = elsewhere (all of it before the first frame:
+        the uniform prior)."""
+        return self.last.posterior if self.last is not None else np.ones(1)
 
     def frames_of(self, step: Step) -> float:
         """The step in frames: its positions, or with timestamps its gap over the sequence's
@@ -281,10 +297,9 @@ class SequenceFilter:
             self.last = _wait(self.last)
             return self.last
         res = forward_step(self, obs, k)
-        if self.online and self.params.hub_weight > 0:
+        if self.hubs is not None:
             self.hubs.add(obs.ids[: self.params.confirm_top])
         self.last = res
-        self.pos, self.code, self.belief = res.pos, res.code, res.posterior
         self.born, pace = _born_distribution(self.motion, res, self.pace, self.params.pace_memory)
         if res.posterior[-1] < 0.5 and pace is not None:
             self.pace = pace
@@ -379,10 +394,7 @@ def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult
     code[newborn] = -1
     prior = mass[states]
     prior_else = max(1.0 - float(prior.sum()), 0.0)
-    sc_pos, e_pos, e_else = _emission(p, obs, positions)
-    if filt.online and p.hub_weight > 0 and filt.hubs.frame:
-        # a hub's score lowered by ``hub_weight`` spreads per count beyond ``hub_free``
-        e_pos = e_pos * np.exp(-p.hub_weight / p.temperature * filt.hubs.excess(positions, p.hub_free))
+    sc_pos, e_pos, e_else = _emission(p, obs, positions, filt.hubs)
     e_state = e_pos[pos_local]
     post = np.append(prior * e_state, prior_else * e_else)
     total = float(post.sum())
@@ -488,10 +500,11 @@ def _distinct(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _emission(
-    p: SequenceParams, obs: Observation, positions: np.ndarray
+    p: SequenceParams, obs: Observation, positions: np.ndarray, hubs: Hubs | None = None
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """(score, relative emission) of each of the sorted ``positions`` (which hold the frame's
-    candidates) and the emission of elsewhere."""
+    candidates) and the emission of elsewhere; with ``hubs``, a hub's emission as if its score
+    were ``hub_weight`` spreads lower per count beyond ``hub_free``."""
     sc = np.full(len(positions), obs.floor)
     at = np.searchsorted(positions, obs.ids)
     sc[at] = obs.scores
@@ -501,7 +514,10 @@ def _emission(
     if obs.score_of is not None and missing.any():
         sc[missing] = np.minimum(np.asarray(obs.score_of(positions[missing]), np.float64), top)
     temp = p.temperature * obs.spread
-    return sc, np.exp((sc - top) / temp), math.exp((obs.floor - top) / temp)
+    e = np.exp((sc - top) / temp)
+    if hubs is not None:
+        e = e * np.exp(-p.hub_weight / p.temperature * hubs.excess(positions, p.hub_free))
+    return sc, e, math.exp((obs.floor - top) / temp)
 
 
 def _prune(p: SequenceParams, post: np.ndarray, newborn: np.ndarray) -> np.ndarray:

@@ -11,10 +11,11 @@ for a robot that feeds frames one by one.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import math
 import os
 import time
-from collections import deque
+from collections import defaultdict, deque
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -409,11 +410,11 @@ class SequenceRunner:
         observations: list[Observation] = []
         hyps: list[Any] = []
         spent: list[float] = []
-        waits: dict[str, Waits] = {}  # per camera
+        waits: defaultdict[str, Waits] = defaultdict(functools.partial(Waits, params))  # per camera
         for g, step in steps:
             t0 = time.perf_counter()
             # a wait: every camera of the timestamp repeats its frame before (each one's is kept)
-            repeat = all([waits.setdefault(f.camera, Waits(params))(loc, step.frames == 1) for f, loc in g])
+            repeat = all([waits[f.camera](loc, step.frames == 1) for f, loc in g])
             hyp, obs = (
                 self._rig_obs(g, repeat)
                 if self.options.rig is not None
