@@ -40,7 +40,7 @@ class SequenceParams:
     jump: float = 1e-3
     #: share of the "elsewhere" mass whose newborn states keep the pace the sequence showed
     #: when it was last on the database (the rest starts with any motion)
-    pace_memory: float = 0.5
+    pace_memory: float = 0.8
     #: posed databases: largest heading change (degrees) between a state and its successor
     max_turn: float = 45.0
     #: support kept per frame: tracked states and newborn states
