@@ -773,6 +773,32 @@ def section_sequence(doc: dict[str, Any]) -> str:
                 f"(queries: {mine[0]['queries']} on the forward walk; the detour's off-map frames are not "
                 f"counted); {worst(mine, 2)}. Command: `{run['command']}`\n\n" + matrix(mine, 2)
             )
+    for run in runs("cold_start"):
+        rows = run["rows"]
+        a, b = rows[0]["places"]
+        labels = ("forward from the start", "forward from there", "reverse")
+        body = [
+            [r["db"], r["db_stride"], fmt(r["forward from the start: single"], 1)]
+            + [fmt(r[f"{w}: online"], 1) for w in labels]
+            for r in rows
+        ]
+        out.append(
+            f"The cold start, Gardens Point night_right, {run['model']}: online R@1 (%) within ±2 frames "
+            f"on places {a}..{b} of the walk (single images score the same on each walk), reached by the "
+            f"forward walk from the start, by a forward walk that starts at {a}, and by the reverse walk "
+            f"(which starts at {b}). Command: `{run['command']}`\n\n"
+            + table(
+                [
+                    "database",
+                    "every",
+                    "single",
+                    "online: forward from the start",
+                    "forward from there",
+                    "reverse",
+                ],
+                body,
+            )
+        )
     for run in runs("nordland"):
         out.append(
             f"Nordland winter -> summer, places 1788..2287, {run['model']}: R@1 (%) within ±2 frames "
@@ -780,7 +806,8 @@ def section_sequence(doc: dict[str, Any]) -> str:
             + matrix(run["rows"], 2)
         )
     for run in runs("synthetic"):
-        syn = run["rows"]
+        seeds = list(dict.fromkeys(r.get("seed", 0) for r in run["rows"]))
+        syn = [r for r in run["rows"] if r.get("seed", 0) == seeds[0]]
         for route in dict.fromkeys(r.get("route", "drive") for r in syn):
             mine = [r for r in syn if r.get("route", "drive") == route]
             rows = [
@@ -793,10 +820,13 @@ def section_sequence(doc: dict[str, Any]) -> str:
             ]
             counts = ", ".join(f"{r['queries']}: {r['left_n']}" for r in mine if r["variant"] == "single")
             out.append(
-                f"Synthetic world (seed 0, `--route {route}`), {run['model']}: % localized at (0.25 m, 2°) / "
-                f"(0.5 m, 5°) / (5 m, 10°) per camera ({counts} per camera). Command: `{run['command']}`\n\n"
+                f"Synthetic world (seed {seeds[0]}, `--route {route}`), {run['model']}: % localized at "
+                f"(0.25 m, 2°) / (0.5 m, 5°) / (5 m, 10°) per camera ({counts} per camera). "
+                f"Command: `{run['command']}`\n\n"
                 + table(["queries", "variant", "left", "rear", "right"], rows)
             )
+        if len(seeds) > 1:
+            out.append(_synthetic_seeds(run, seeds))
     for run in runs("cost"):
         c = run["rows"][0]
         rows = [
@@ -848,6 +878,41 @@ def section_sequence(doc: dict[str, Any]) -> str:
             )
         )
     return "\n\n".join(out)
+
+
+def _synthetic_seeds(run: dict[str, Any], seeds: list[Any]) -> str:
+    """Each sequence variant against its base (single images; ``--rig`` for the rig's) summed
+    over the synthetic worlds of every seed and route: queries gained (lost) per camera at the
+    three thresholds, and the (seed, route, camera, threshold) cells below the base."""
+    at = {(r.get("seed", 0), r["route"], r["queries"], r["variant"]): r for r in run["rows"]}
+    body = []
+    for group in dict.fromkeys(k[2] for k in at):
+        for variant in ("online", "offline", "rig+online", "rig+offline"):
+            base = "rig" if variant.startswith("rig") else "single"
+            mine = [(k, r) for k, r in at.items() if k[2] == group and k[3] == variant]
+            if not mine:
+                continue
+            n = sum(r["left_n"] for _, r in mine)
+            cells: list[Any] = [f"{group} ({n} per camera)", f"{variant} vs {base}"]
+            below = total = 0
+            for cam in ("left", "rear", "right"):
+                net = [0.0, 0.0, 0.0]
+                for k, r in mine:
+                    b = at[(k[0], k[1], group, base)]
+                    for t in range(3):
+                        d = (r[cam][t] - b[cam][t]) * r[f"{cam}_n"] / 100
+                        net[t] += d
+                        below += d < -1e-6
+                        total += 1
+                cells.append("/".join(f"{x:+.0f}" for x in net))
+            body.append([*cells, f"{below} of {total}"])
+    return (
+        f"Synthetic worlds of seeds {', '.join(str(x) for x in seeds)}, every route, {run['model']}: "
+        "queries a sequence variant localizes more (fewer) than its base at (0.25 m, 2°) / (0.5 m, 5°) / "
+        "(5 m, 10°), summed over seeds and routes, and the (seed, route, camera, threshold) cells below "
+        f"the base. Command: `{run['command']}`\n\n"
+        + table(["queries", "variant", "left", "rear", "right", "cells below"], body)
+    )
 
 
 SECTIONS: dict[str, Callable[[dict[str, Any]], str]] = {

@@ -3,12 +3,15 @@
 (a) Gardens Point 100..199 (``../shared/data``): night_right walks against day_left and day_right,
     the database at every 1, 2 and 3 frames, on a route matrix (:func:`routes`): forward,
     reverse, 0.5x / 2x / 3x speed, stop-and-go, 30 % random drops, a mid-route start, a
-    teleport, a detour off the database and a loop; R@1 within +-2 frames.
+    teleport, a detour off the database and a loop; R@1 within +-2 frames. And the cold start
+    (``cold_start``): online R@1 on the walk's last 30 % of places, reached from the start,
+    started there forward, and started there in reverse.
 (b) Nordland: winter walks against the summer database on places 1788..2287 (outside the
     project's training places), the same matrix, R@1 within +-1 and +-2 frames.
 (c) The synthetic world, each query route of ``nightloc-synth --route`` (drive, reverse,
-    stop-and-go, scattered): night and day sequences of all three cameras, % localized at
-    (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg), single camera and rig.
+    stop-and-go, scattered) and world seed (``--seeds``): night and day sequences of all three
+    cameras, % localized at (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg), single camera and
+    rig.
 (d) The filter's cost per query at 1k, 20k and 1M database entries.
 (e) Deployment sizes for streams: Gardens Point R@1 (single, online) against describe time per
     frame at 160 / 240 / 320 / 512 / 1024 px, fp32 and int8.
@@ -34,6 +37,7 @@ _CORES = limit_cores_from_argv()
 
 import argparse  # noqa: E402
 import copy  # noqa: E402
+import dataclasses  # noqa: E402
 import json  # noqa: E402
 import os  # noqa: E402
 import subprocess  # noqa: E402
@@ -224,15 +228,80 @@ def place_set(
     return rows
 
 
+def cold_start(
+    db_desc: np.ndarray,
+    q_desc: np.ndarray,
+    db: str,
+    files: list[str],
+    strides: tuple[int, ...],
+    params: SequenceParams,
+    tail: float = 0.3,
+) -> list[dict[str, Any]]:
+    """Online R@1 (within +-2 frames) on the walk's last ``tail`` of places, reached three ways:
+    by the forward walk from the start (a track arrives there), by a forward walk that starts
+    there, and by the reverse walk (which starts there). Whether the reverse walk's online loss
+    is its direction or its cold start."""
+    n = len(files)
+    last = list(range(int(round((1 - tail) * n)), n))
+    walks = {"forward from the start": list(range(n)), "forward from there": last, "reverse": last[::-1]}
+    rows = []
+    for stride in strides:
+        keep = list(range(0, n, stride))
+        recs = [ImageRecord(f"{db}/{files[i]}", Path(files[i]), "overcast-reference", place=i) for i in keep]
+        index = MemoryIndex(recs, db_desc[keep])
+        row: dict[str, Any] = {"db": db, "db_stride": stride, "places": [last[0], last[-1]]}
+        for label, walk in walks.items():
+            names = [f"night_right/f{k:04d}_{files[i]}" for k, i in enumerate(walk)]
+            locs = localizations(index, names, q_desc[walk], params.topk)
+            for mode, opts in (("single", None), ("online", SequenceOptions("online", params, None))):
+                got = answers(index, names, locs, opts, listed=True)
+                hits = [
+                    abs(i - recs[g.topk_ids[0]].place) <= 2
+                    for i, g in zip(walk, got, strict=True)
+                    if i in last
+                ]
+                row[f"{label}: {mode}"] = round(100 * float(np.mean(hits)), 1)
+        rows.append(row)
+        log("  " + json.dumps(row))
+    return rows
+
+
+#: Gardens Point descriptors of this run, per (describer, places): the parts share them
+_GP: dict[tuple[Describer, int, int], tuple[list[str], np.ndarray, dict[str, np.ndarray]]] = {}
+
+
+def _gardens_point_descriptors(
+    describer: Describer, places: range
+) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
+    """(file names, night_right descriptors, each day side's), described once per run."""
+    key = (describer, places.start, places.stop)
+    if key not in _GP:
+        root = DATA / "gardens-point-100-199"
+        files = [f"Image{p:03d}.jpg" for p in places]
+        q = describe(describer, [root / "night_right" / f for f in files], "night")
+        sides = {
+            db: describe(describer, [root / db / f for f in files], "overcast-reference")
+            for db in ("day_left", "day_right")
+        }
+        _GP[key] = (files, q, sides)
+    return _GP[key]
+
+
 def gardens_point(describer: Describer, params: SequenceParams, places: range) -> list[dict[str, Any]]:
-    root = DATA / "gardens-point-100-199"
-    files = [f"Image{p:03d}.jpg" for p in places]
-    q = describe(describer, [root / "night_right" / f for f in files], "night")
-    out = []
-    for db in ("day_left", "day_right"):
-        d = describe(describer, [root / db / f for f in files], "overcast-reference")
-        out += place_set(d, q, db, "night_right", files, (1, 2, 3), (2,), params)
-    return out
+    files, q, sides = _gardens_point_descriptors(describer, places)
+    strides, tolerances = (1, 2, 3), (2,)
+    return [
+        r
+        for db, d in sides.items()
+        for r in place_set(d, q, db, "night_right", files, strides, tolerances, params)
+    ]
+
+
+def gardens_point_cold_start(
+    describer: Describer, params: SequenceParams, places: range
+) -> list[dict[str, Any]]:
+    files, q, sides = _gardens_point_descriptors(describer, places)
+    return [r for db, d in sides.items() for r in cold_start(d, q, db, files, (1, 2, 3), params)]
 
 
 def nordland(describer: Describer, params: SequenceParams) -> list[dict[str, Any]]:
@@ -279,7 +348,7 @@ def synthetic(
             }
             for name, opts in variants.items():
                 got = answers(index, names, locs, opts)
-                row: dict[str, Any] = {"route": route, "queries": group, "variant": name}
+                row: dict[str, Any] = {"seed": seed, "route": route, "queries": group, "variant": name}
                 for cam in ("left", "rear", "right"):
                     mine = [
                         (loc, q)
@@ -396,15 +465,22 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--model", type=Path, default=None, help="exported model dir [default: off-the-shelf]")
     ap.add_argument("--label", default=None, help="the model's name in the tables [default: its folder]")
     ap.add_argument("--side", type=int, default=320, help="max side of the off-the-shelf export")
-    ap.add_argument("--parts", default="gardens_point,nordland,synthetic,cost,sizes")
+    ap.add_argument("--parts", default="gardens_point,cold_start,nordland,synthetic,cost,sizes")
     ap.add_argument(
         "--gp-places", default="100-199", help="Gardens Point places (a trained model: the held-out 170-199)"
     )
     ap.add_argument("--sizes", default="1000,20000,1000000")
     ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--seed", type=int, default=0, help="synthetic world seed")
+    ap.add_argument("--seeds", default="0,1,2,3", help="synthetic world seeds (the tables show the first)")
     ap.add_argument("--routes", default="drive,reverse,stop-and-go,scattered", help="synthetic query routes")
     ap.add_argument("--cores", type=int, default=2)
+    ap.add_argument(
+        "--set",
+        action="append",
+        default=[],
+        metavar="KEY=VALUE",
+        help="a sequence setting other than its default (SequenceParams), e.g. --set pace_memory=0.5",
+    )
     ap.add_argument("--json", type=Path, default=None)
     ap.add_argument(
         "--merge", action="store_true", help="keep what --json holds of other parts and other models"
@@ -413,7 +489,7 @@ def main(argv: list[str] | None = None) -> int:
     started = time.time()
     machine = machine_info()
     log(machine_line(machine))
-    params = SequenceParams()
+    params = settings(a.set)
     parts = a.parts.split(",")
     lo, hi = (int(x) for x in a.gp_places.split("-"))
     results: dict[str, Any] = {}
@@ -429,11 +505,13 @@ def main(argv: list[str] | None = None) -> int:
 
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = a.model
-        if model_dir is None and set(parts) & {"gardens_point", "nordland", "synthetic"}:
+        if model_dir is None and set(parts) & {"gardens_point", "cold_start", "nordland", "synthetic"}:
             model_dir = _offtheshelf(Path(tmp) / "m", a.side)
         describer = Describer(model_dir, threads=a.cores) if model_dir is not None else None
         if "gardens_point" in parts:
             store("gardens_point", gardens_point(describer, params, range(lo, hi + 1)), label)  # type: ignore[arg-type]
+        if "cold_start" in parts:
+            store("cold_start", gardens_point_cold_start(describer, params, range(lo, hi + 1)), label)  # type: ignore[arg-type]
         if "nordland" in parts:
             store("nordland", nordland(describer, params), label)  # type: ignore[arg-type]
         if "synthetic" in parts:
@@ -441,7 +519,12 @@ def main(argv: list[str] | None = None) -> int:
             if a.model is None:
                 syn = Describer(_offtheshelf(Path(tmp) / "s", 160, scales="1"), threads=a.cores)
                 syn_label = "off-the-shelf EfficientNet-Lite0, 160 px"
-            rows = [r for route in a.routes.split(",") for r in synthetic(syn, params, a.seed, route)]  # type: ignore[arg-type]
+            rows = [
+                r
+                for seed in (int(x) for x in a.seeds.split(","))
+                for route in a.routes.split(",")
+                for r in synthetic(syn, params, seed, route)  # type: ignore[arg-type]
+            ]
             store("synthetic", rows, syn_label)
         if "cost" in parts:
             store("cost", cost(tuple(int(s) for s in a.sizes.split(",")), a.steps, params), "-")
@@ -458,6 +541,27 @@ def main(argv: list[str] | None = None) -> int:
         write_result(a.json, doc)
         log(f"wrote {a.json}")
     return 0
+
+
+def settings(pairs: list[str]) -> SequenceParams:
+    """The default :class:`SequenceParams` with ``KEY=VALUE`` pairs replaced (each value read as
+    its field's type)."""
+    base = SequenceParams()
+    over: dict[str, Any] = {}
+    for pair in pairs:
+        key, sep, value = pair.partition("=")
+        if not sep or not hasattr(base, key):
+            raise SystemExit(f"--set {pair}: expected KEY=VALUE with KEY a SequenceParams field")
+        try:
+            over[key] = type(getattr(base, key))(value)
+        except ValueError:
+            raise SystemExit(
+                f"--set {pair}: {value!r} is not a {type(getattr(base, key)).__name__}"
+            ) from None
+    try:
+        return dataclasses.replace(base, **over)
+    except ValueError as e:
+        raise SystemExit(f"--set: {e}") from None
 
 
 def merge(old: dict[str, Any], new: dict[str, Any]) -> dict[str, Any]:

@@ -837,15 +837,42 @@ def test_sequence_benchmark_cost_part_and_its_report(tmp_path):
     out = tmp_path / "seq.json"
     root = Path(__file__).resolve().parents[1]
     args = ["--parts", "cost", "--sizes", "1000", "--steps", "20", "--cores", "1", "--json", str(out)]
-    r = subprocess.run(
-        [sys.executable, str(root / "benchmarks" / "sequence.py"), *args], capture_output=True, text=True
-    )
+    bench = [sys.executable, str(root / "benchmarks" / "sequence.py")]
+    r = subprocess.run([*bench, *args, "--set", "pace_memory=0.5"], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr
     doc = json.loads(out.read_text())
     rows = doc["results"]["cost"]["runs"][0]["rows"][0]["filter"]
     assert {x["graph"] for x in rows} == {"order", "pose"} and all(x["online_ms"]["p50_ms"] > 0 for x in rows)
+    assert doc["params"]["sequence_params"]["pace_memory"] == 0.5 != SequenceParams().pace_memory
     text = section_sequence(doc)
     assert "| 1,000 | order |" in text and "--parts cost" in text
+    for bad, says in (
+        ("speeds=x", "--set speeds=x: 'x' is not a int"),
+        ("pace_memory=1.5", "invalid sequence setting(s): pace_memory=1.5"),
+        ("nope=1", "KEY a SequenceParams field"),
+    ):
+        r = subprocess.run([*bench, *args, "--set", bad], capture_output=True, text=True)
+        assert r.returncode != 0 and says in r.stderr and "Traceback" not in r.stderr
+
+
+def test_sequence_report_sums_the_synthetic_seeds_against_each_variants_base():
+    """The per-route tables show the first seed; the summary sums, over seeds and routes, the
+    queries each variant localizes more or fewer than its base (4 queries per camera here)."""
+    from benchmarks.report import section_sequence
+
+    rows = []
+    for seed, single, online in ((3, [50, 50, 50], [50, 50, 75]), (5, [25, 25, 50], [0, 25, 50])):
+        for variant, pct in (("single", single), ("online", online)):
+            cams = {c: pct for c in ("left", "rear", "right")} | {
+                f"{c}_n": 4 for c in ("left", "rear", "right")
+            }
+            rows.append({"seed": seed, "route": "drive", "queries": "night", "variant": variant, **cams})
+    doc = {"results": {"synthetic": {"runs": [{"model": "m", "command": "c", "rows": rows}]}}}
+    text = section_sequence(doc)
+    assert "Synthetic world (seed 3, `--route drive`)" in text and "(seed 5," not in text
+    assert "| night | online | 50/50/75 | 50/50/75 | 50/50/75 |" in text
+    # seed 3 gains a query at (5 m, 10 deg), seed 5 loses one at (0.25 m, 2 deg): 3 cells of 18 below
+    assert "| night (8 per camera) | online vs single | -1/+0/+1 | -1/+0/+1 | -1/+0/+1 | 3 of 18 |" in text
 
 
 def test_rig_messages_say_what_is_wrong():
