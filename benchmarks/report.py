@@ -836,16 +836,27 @@ def section_sequence(doc: dict[str, Any]) -> str:
                 r.get("evidence", "lost"),
                 fmt(r["online_ms"]["p50_ms"], 3),
                 fmt(r["online_ms"]["p95_ms"], 3),
+                fmt(get(r, "filter_ms", "p50_ms"), 3),
                 fmt(r["offline_extra_ms_per_frame"], 3),
             ]
             for r in c["filter"]
         ]
         out.append(
             f"Cost of the sequence model per query (ms; top-50 candidates; online: the filter and the "
-            f"fallback; offline: smoothing and the fallback, per frame).{load_of(run)} "
+            f"fallback, and the filter's step alone; offline: smoothing and the fallback, per frame)."
+            f"{load_of(run)} "
             f"Command: `{run['command']}`\n\n"
             + table(
-                ["database", "chart", "evidence", "online p50", "online p95", "offline extra per frame"], rows
+                [
+                    "database",
+                    "chart",
+                    "evidence",
+                    "online p50",
+                    "online p95",
+                    "the filter alone, p50",
+                    "offline extra per frame",
+                ],
+                rows,
             )
         )
     for run in runs("sizes"):

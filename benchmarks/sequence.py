@@ -386,7 +386,7 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
             for evidence in ("tracking", "lost"):
                 filt, decider = SequenceFilter(chart, params), Decider(chart, params)
                 true = 100
-                online, results, observations = [], [], []
+                online, alone, results, observations = [], [], [], []
                 for _ in range(steps):
                     true = min(n - 1, true + 1)
                     near = np.clip(true + rng.integers(-3, 4, 10), 0, n - 1)
@@ -400,8 +400,10 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
                     step = Step(1, 0.1 * (1 + 0.02 * jitter.normal()) if kind == "pose" else None)
                     t0 = time.perf_counter()
                     results.append(filt.step(obs, step))
+                    t1 = time.perf_counter()
                     decider.online(results[-1], obs)
                     online.append(time.perf_counter() - t0)
+                    alone.append(t1 - t0)
                     observations.append(obs)
                 t0 = time.perf_counter()
                 decide(chart, params, results, observations, "offline")
@@ -412,6 +414,7 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
                         "graph": kind,
                         "evidence": evidence,
                         "online_ms": summarize(online),
+                        "filter_ms": summarize(alone),
                         "offline_extra_ms_per_frame": round(1000 * offline, 4),
                         "charts_built_s": round(built, 2),
                     }

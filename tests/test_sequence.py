@@ -843,6 +843,7 @@ def test_sequence_benchmark_cost_part_and_its_report(tmp_path):
     doc = json.loads(out.read_text())
     rows = doc["results"]["cost"]["runs"][0]["rows"][0]["filter"]
     assert {x["graph"] for x in rows} == {"order", "pose"} and all(x["online_ms"]["p50_ms"] > 0 for x in rows)
+    assert all(0 < x["filter_ms"]["p50_ms"] <= x["online_ms"]["p50_ms"] for x in rows)  # a part of it
     assert doc["params"]["sequence_params"]["pace_memory"] == 0.5 != SequenceParams().pace_memory
     text = section_sequence(doc)
     assert "| 1,000 | order |" in text and "--parts cost" in text
