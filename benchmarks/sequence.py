@@ -185,6 +185,23 @@ def routes(n: int, seed: int = 0) -> dict[str, tuple[list[int], set[int]]]:
     }
 
 
+def place_index(
+    db_desc: np.ndarray, db: str, files: list[str], keep: list[int]
+) -> tuple[list[ImageRecord], MemoryIndex]:
+    """The database of the places ``keep``: their records and index."""
+    recs = [ImageRecord(f"{db}/{files[i]}", Path(files[i]), "overcast-reference", place=i) for i in keep]
+    return recs, MemoryIndex(recs, db_desc[keep])
+
+
+def walk_localizations(
+    index: MemoryIndex, q_desc: np.ndarray, query: str, files: list[str], walk: list[int], topk: int
+) -> tuple[list[str], list[Localization]]:
+    """(query names, localizations) of ``walk``: names unique in walk order (a frame shown twice
+    is two frames); the list gives the order."""
+    names = [f"{query}/f{k:04d}_{files[i]}" for k, i in enumerate(walk)]
+    return names, localizations(index, names, q_desc[walk], topk)
+
+
 def place_set(
     db_desc: np.ndarray,
     q_desc: np.ndarray,
@@ -200,13 +217,8 @@ def place_set(
     for stride in strides:
         for route, (walk, off) in routes(len(files)).items():
             keep = [i for i in range(0, len(files), stride) if i not in off]
-            recs = [
-                ImageRecord(f"{db}/{files[i]}", Path(files[i]), "overcast-reference", place=i) for i in keep
-            ]
-            index = MemoryIndex(recs, db_desc[keep])
-            # unique names in walk order (a frame shown twice is two frames); the list gives the order
-            names = [f"{query}/f{k:04d}_{files[i]}" for k, i in enumerate(walk)]
-            locs = localizations(index, names, q_desc[walk], params.topk)
+            recs, index = place_index(db_desc, db, files, keep)
+            names, locs = walk_localizations(index, q_desc, query, files, walk, params.topk)
             on_map = [k for k, i in enumerate(walk) if i not in off]
             row: dict[str, Any] = {
                 "db": db,
@@ -243,22 +255,20 @@ def cold_start(
     is its direction or its cold start."""
     n = len(files)
     last = list(range(int(round((1 - tail) * n)), n))
+    scored = set(last)
     walks = {"forward from the start": list(range(n)), "forward from there": last, "reverse": last[::-1]}
     rows = []
     for stride in strides:
-        keep = list(range(0, n, stride))
-        recs = [ImageRecord(f"{db}/{files[i]}", Path(files[i]), "overcast-reference", place=i) for i in keep]
-        index = MemoryIndex(recs, db_desc[keep])
+        recs, index = place_index(db_desc, db, files, list(range(0, n, stride)))
         row: dict[str, Any] = {"db": db, "db_stride": stride, "places": [last[0], last[-1]]}
         for label, walk in walks.items():
-            names = [f"night_right/f{k:04d}_{files[i]}" for k, i in enumerate(walk)]
-            locs = localizations(index, names, q_desc[walk], params.topk)
+            names, locs = walk_localizations(index, q_desc, "night_right", files, walk, params.topk)
             for mode, opts in (("single", None), ("online", SequenceOptions("online", params, None))):
                 got = answers(index, names, locs, opts, listed=True)
                 hits = [
                     abs(i - recs[g.topk_ids[0]].place) <= 2
                     for i, g in zip(walk, got, strict=True)
-                    if i in last
+                    if i in scored
                 ]
                 row[f"{label}: {mode}"] = round(100 * float(np.mean(hits)), 1)
         rows.append(row)
@@ -266,29 +276,24 @@ def cold_start(
     return rows
 
 
-#: Gardens Point descriptors of this run, per (describer, places): the parts share them
-_GP: dict[tuple[Describer, int, int], tuple[list[str], np.ndarray, dict[str, np.ndarray]]] = {}
+#: (file names, night_right descriptors, each day side's descriptors) of a Gardens Point place range
+GardensPoint = tuple[list[str], np.ndarray, dict[str, np.ndarray]]
 
 
-def _gardens_point_descriptors(
-    describer: Describer, places: range
-) -> tuple[list[str], np.ndarray, dict[str, np.ndarray]]:
-    """(file names, night_right descriptors, each day side's), described once per run."""
-    key = (describer, places.start, places.stop)
-    if key not in _GP:
-        root = DATA / "gardens-point-100-199"
-        files = [f"Image{p:03d}.jpg" for p in places]
-        q = describe(describer, [root / "night_right" / f for f in files], "night")
-        sides = {
-            db: describe(describer, [root / db / f for f in files], "overcast-reference")
-            for db in ("day_left", "day_right")
-        }
-        _GP[key] = (files, q, sides)
-    return _GP[key]
+def gardens_point_descriptors(describer: Describer, places: range) -> GardensPoint:
+    """The night_right walk's and both day sides' descriptors of ``places``."""
+    root = DATA / "gardens-point-100-199"
+    files = [f"Image{p:03d}.jpg" for p in places]
+    q = describe(describer, [root / "night_right" / f for f in files], "night")
+    sides = {
+        db: describe(describer, [root / db / f for f in files], "overcast-reference")
+        for db in ("day_left", "day_right")
+    }
+    return files, q, sides
 
 
-def gardens_point(describer: Describer, params: SequenceParams, places: range) -> list[dict[str, Any]]:
-    files, q, sides = _gardens_point_descriptors(describer, places)
+def gardens_point(gp: GardensPoint, params: SequenceParams) -> list[dict[str, Any]]:
+    files, q, sides = gp
     strides, tolerances = (1, 2, 3), (2,)
     return [
         r
@@ -297,10 +302,8 @@ def gardens_point(describer: Describer, params: SequenceParams, places: range) -
     ]
 
 
-def gardens_point_cold_start(
-    describer: Describer, params: SequenceParams, places: range
-) -> list[dict[str, Any]]:
-    files, q, sides = _gardens_point_descriptors(describer, places)
+def gardens_point_cold_start(gp: GardensPoint, params: SequenceParams) -> list[dict[str, Any]]:
+    files, q, sides = gp
     return [r for db, d in sides.items() for r in cold_start(d, q, db, files, (1, 2, 3), params)]
 
 
@@ -511,10 +514,12 @@ def main(argv: list[str] | None = None) -> int:
         if model_dir is None and set(parts) & {"gardens_point", "cold_start", "nordland", "synthetic"}:
             model_dir = _offtheshelf(Path(tmp) / "m", a.side)
         describer = Describer(model_dir, threads=a.cores) if model_dir is not None else None
-        if "gardens_point" in parts:
-            store("gardens_point", gardens_point(describer, params, range(lo, hi + 1)), label)  # type: ignore[arg-type]
-        if "cold_start" in parts:
-            store("cold_start", gardens_point_cold_start(describer, params, range(lo, hi + 1)), label)  # type: ignore[arg-type]
+        if {"gardens_point", "cold_start"} & set(parts):
+            gp = gardens_point_descriptors(describer, range(lo, hi + 1))  # type: ignore[arg-type]
+            if "gardens_point" in parts:
+                store("gardens_point", gardens_point(gp, params), label)
+            if "cold_start" in parts:
+                store("cold_start", gardens_point_cold_start(gp, params), label)
         if "nordland" in parts:
             store("nordland", nordland(describer, params), label)  # type: ignore[arg-type]
         if "synthetic" in parts:
@@ -550,10 +555,11 @@ def settings(pairs: list[str]) -> SequenceParams:
     """The default :class:`SequenceParams` with ``KEY=VALUE`` pairs replaced (each value read as
     its field's type)."""
     base = SequenceParams()
+    fields = {f.name for f in dataclasses.fields(base)}
     over: dict[str, Any] = {}
     for pair in pairs:
         key, sep, value = pair.partition("=")
-        if not sep or not hasattr(base, key):
+        if not sep or key not in fields:
             raise SystemExit(f"--set {pair}: expected KEY=VALUE with KEY a SequenceParams field")
         try:
             over[key] = type(getattr(base, key))(value)
