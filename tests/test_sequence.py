@@ -17,12 +17,12 @@ from nightloc.runtime.cli.run import cli as run_cli
 from nightloc.runtime.core.errors import NightlocError
 from nightloc.runtime.core.pose import Pose
 from nightloc.runtime.core.records import ImageRecord
+from nightloc.runtime.sequence.fallback import Decider, contrasts, decide
 from nightloc.runtime.sequence.frames import natural_key, split_sequences, timestamp
 from nightloc.runtime.sequence.graph import OrderChart, PoseChart, database_chart
 from nightloc.runtime.sequence.hmm import Motion, Observation, SequenceFilter, Step, StepResult, smooth
 from nightloc.runtime.sequence.params import SequenceParams
-from nightloc.runtime.sequence.rig import Rig, camera_answers, hypotheses, vehicle_of
-from nightloc.runtime.sequence.runner import Decider, decide
+from nightloc.runtime.sequence.rig import Rig, camera_answers, hypotheses, support_of, vehicle_of
 
 
 # -- the model ---------------------------------------------------------------------------------
@@ -262,6 +262,55 @@ def test_decider_falls_back_to_the_single_image_when_retrieval_stops_confirming(
     assert d[20].fallback is None and d[20].support == 1.0 and d[20].speed == pytest.approx(1.0)
 
 
+def test_offline_an_answer_that_matches_every_frame_alike_is_a_hub_and_the_single_answer_stands():
+    """Near-chance retrieval (the true place 0.05 above noise of 0.03) and a hub that scores
+    0.08 above it in every frame, a drive at 3 spacings per frame: smoothing explains the walk
+    as a camera creeping on the hub (measured: 8 of the 8 seeds' 192 frames right, against 27
+    for single images). The hub matches its frame no better than the sequence's other frames,
+    so its answers fall back (24 right; every seed within two frames of single images)."""
+    chart = OrderChart(np.arange(240))
+    right = {"single": 0, "off": 0, "on": 0}
+    for seed in range(8):
+        rng = np.random.default_rng(seed)
+        true = 30 + 3 * np.arange(24)
+        obs = []
+        for t in true:
+            s = rng.normal(0.5, 0.03, 240)
+            s[t] += 0.05
+            s[150] += 0.08  # the hub
+            ids = np.argsort(-s)[:30]
+            obs.append(Observation(ids, s[ids], lambda j, s=s: s[j]))
+        single = sum(abs(int(o.ids[0]) - t) <= 1 for o, t in zip(obs, true, strict=True))
+        right["single"] += single
+        for key, c in (("off", -np.inf), ("on", SequenceParams().contrast)):
+            p = SequenceParams(contrast=c)
+            f = SequenceFilter(chart, p, online=False)
+            d = decide(chart, p, [f.step(o) for o in obs], obs, "offline")
+            got = sum(abs(x.db_id - t) <= 1 for x, t in zip(d, true, strict=True))
+            right[key] += got
+            if key == "on":
+                assert got >= single - 2, (seed, got, single)
+                assert all(x.contrast is not None for x in d)
+                # an answer that does not stand out is the single image's (or agrees with it)
+                common = [(x, o) for x, o in zip(d, obs, strict=True) if x.contrast < c]
+                assert common and all(abs(x.db_id - int(o.ids[0])) <= 1 for x, o in common)
+    assert right["off"] < right["single"] - 10 and right["on"] >= right["single"] - 4, right
+
+
+def test_contrast_is_the_answers_score_in_its_frame_against_the_frames_further_away():
+    """In each frame's own units: minus the mean of its candidates, over their spread."""
+    scores = [np.array([0.9, 0.5, 0.4]), np.array([0.6, 0.5, 0.4]), np.array([0.7, 0.6, 0.5])] * 3
+    obs = [Observation(np.array([0, 1, 2]), s, lambda j, s=s: s[j]) for s in scores]
+    p = SequenceParams(contrast_gap=3, contrast_min=3)
+    c = contrasts(obs, list(range(9)), [0] * 9, p)
+    z = [(s[0] - s.mean()) / s.std() for s in scores]
+    assert c[0] == pytest.approx(z[0] - np.median([z[t] for t in (4, 5, 6, 7, 8)]))
+    assert c[4] is None  # frames 0 and 8 only lie more than 3 frames away
+    assert (
+        contrasts([Observation(np.array([0]), np.array([1.0]))] * 9, list(range(9)), [0] * 9, p) == [None] * 9
+    )
+
+
 def test_after_a_stretch_off_the_map_newborn_states_keep_the_walks_pace():
     """A walk at 2 frames per frame, then 12 frames of places the database lacks (their best
     matches anywhere): the states born afterwards still carry the walk's pace with
@@ -429,6 +478,10 @@ def test_rig_picks_the_vehicle_pose_the_cameras_agree_on():
     ans = camera_answers(hyp, vehicle, rig, ["left", "rear"])
     assert ans["rear"][1] == 5 and ans["rear"][0].center[0] == pytest.approx(19.5)
     assert ans["left"][0].center[0] == pytest.approx(20.5)
+    # the support of any database image's vehicle pose, retrieved or not (the model's score of a
+    # predicted state): place 2 has both cameras', place 4 rear's alone, place 0 none
+    got = support_of(hyp, np.array([4, 5, 8, 0]), recs, rig)
+    np.testing.assert_allclose(got, [0.8, 0.8, 0.425, 0.0])
 
 
 # -- nightloc-run --sequence on real Gardens Point night walks -----------------------------------
@@ -779,6 +832,54 @@ def test_rig_and_sequence_localize_more_night_queries_for_every_camera(synth_wor
     ]
     np.testing.assert_allclose(cars[0], cars[1], atol=1e-6)
     np.testing.assert_allclose(cars[0], cars[2], atol=1e-6)
+
+
+def _hits(world: Path, results: Path, condition: str) -> dict[str, list[int]]:
+    """Queries of ``condition`` per camera localized at each of the benchmark's thresholds."""
+    from nightloc.runtime.core.pose import THRESHOLDS, localized, pose_errors
+    from nightloc.runtime.readers import open_ground_truth
+
+    gt = {q.submission_name: q for q in open_ground_truth(world).queries if q.condition == condition}
+    hits = {c: [0] * len(THRESHOLDS) for c in ("left", "rear", "right")}
+    for line in results.read_text().splitlines():
+        name, *v = line.split()
+        if name in gt:
+            err = pose_errors(Pose.from_list([float(x) for x in v]), gt[name].pose)
+            for i, th in enumerate(THRESHOLDS):
+                hits[name.split("/")[0]][i] += localized(*err, th)
+    return hits
+
+
+def test_offline_sequences_are_never_below_single_images_on_the_synthetic_night(offtheshelf_graph, tmp_path):
+    """The seed-2 world, whose night has a hub: one camera offline against single images (was
+    0/0/0 and 0/0/2 night queries against 0/0/1 and 1/1/3 on the left and right cameras: the
+    smoother crept on the hub), and the rig offline against the rig, at every threshold."""
+    from nightloc.synth import synthesize
+
+    world = synthesize(tmp_path / "world", seed=2, route="drive")
+    model = offtheshelf_graph.parent
+    r = CliRunner().invoke(
+        index_cli, ["--model", str(model), "--db", str(world), "-o", str(tmp_path / "idx"), "-q"]
+    )
+    assert r.exit_code == 0, r.output
+    night = world / "images" / "night"
+    base = ["--condition", "night", "--model", str(model), "--index", str(tmp_path / "idx"), "-q"]
+    hits = {}
+    for name, extra in {
+        "single": [],
+        "offline": ["--sequence", "offline"],
+        "rig": ["--rig"],
+        "rig+offline": ["--rig", "--sequence", "offline"],
+    }.items():
+        out = tmp_path / f"{name.replace('+', '_')}.txt"
+        r = CliRunner().invoke(run_cli, [str(night), *base, *extra, "-o", str(out)])
+        assert r.exit_code == 0, r.output
+        hits[name] = _hits(world, out, "night")
+    for seq, ref in (("offline", "single"), ("rig+offline", "rig")):
+        for cam in ("left", "rear", "right"):
+            assert all(a >= b for a, b in zip(hits[seq][cam], hits[ref][cam], strict=True)), (seq, hits)
+    rows = [json.loads(x) for x in (tmp_path / "offline.jsonl").read_text().splitlines()]
+    assert any(x["sequence"]["contrast"] is not None for x in rows)
 
 
 def test_rig_with_a_missing_camera_image_localizes_from_the_others(synth_world, tmp_path):

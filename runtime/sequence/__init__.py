@@ -1,10 +1,11 @@
 """Time and rigs: frame sequences, the motion model over database charts, camera rigs, the stream."""
 
+from .fallback import Decider, decide
 from .graph import OrderChart, PoseChart
 from .hmm import Observation, SequenceFilter, Step
 from .params import MODES, SequenceParams
 from .rig import Rig
-from .runner import Decider, SequenceOptions, SequenceRunner, StreamLocalizer, decide
+from .runner import SequenceOptions, SequenceRunner, StreamLocalizer
 
 __all__ = [
     "MODES",

@@ -78,6 +78,14 @@ class SequenceParams:
     #: a frame whose descriptor has at least this cosine with the previous frame's is a wait
     #: (the camera did not move): the belief carries over (1: off)
     repeat_cos: float = 0.998
+    #: offline: the sequence's answer must score at least this many spreads higher in its own
+    #: frame than in the median of the sequence's frames more than ``contrast_gap`` frames away
+    #: (each in its frame's units; measured where at least ``contrast_min`` frames are that far);
+    #: an image that matches every frame a little is a hub, and the single-image answer stands
+    #: (-inf: off)
+    contrast: float = 0.5
+    contrast_gap: int = 3
+    contrast_min: int = 3
 
     def __post_init__(self) -> None:
         checks = {
@@ -110,6 +118,9 @@ class SequenceParams:
             "hub_free": _finite(self.hub_free) and self.hub_free >= 0,
             "hub_decay": _finite(self.hub_decay) and 0 < self.hub_decay < 1,
             "repeat_cos": _finite(self.repeat_cos) and 0 < self.repeat_cos <= 1,
+            "contrast": not math.isnan(self.contrast) and self.contrast < math.inf,
+            "contrast_gap": self.contrast_gap >= 0,
+            "contrast_min": self.contrast_min >= 1,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:

@@ -82,6 +82,27 @@ class Hypotheses:
         return self.ids[best], self.support[best], best
 
 
+def support_of(
+    hyp: Hypotheses,
+    ids: np.ndarray,
+    records: Sequence[ImageRecord],
+    rig: Rig,
+    params: RigParams = RigParams(),  # noqa: B008
+) -> np.ndarray:
+    """The support of the vehicle poses of database images ``ids`` at this timestamp: the mean
+    over its cameras of each camera's best score among its candidates that agree with the pose
+    (the support a candidate of that pose would have)."""
+    poses = np.stack([vehicle_of(hyp, int(j), records, rig, own=True) for j in ids])
+    agree = agreement(poses, hyp.vehicles, params)[1]
+    cams = np.asarray(hyp.cameras)
+    names = sorted(set(hyp.cameras))
+    out = np.zeros(len(poses))
+    for c in names:
+        mine = cams == c
+        out += np.max(np.where(agree[:, mine], hyp.scores[mine][None, :], 0.0), axis=1)
+    return out / len(names)
+
+
 def agreement(a: np.ndarray, b: np.ndarray, params: RigParams) -> tuple[np.ndarray, np.ndarray]:
     """(distances, agree) between the poses ``a`` (A, 4, 4) and ``b`` (B, 4, 4): (A, B) each;
     two poses agree within ``params.distance`` metres and ``params.angle`` degrees."""
@@ -124,11 +145,13 @@ def hypotheses(
     return Hypotheses(cams, np.asarray(ids, np.int64), sc, v, support, agree)
 
 
-def vehicle_of(hyp: Hypotheses, db_id: int, records: Sequence[ImageRecord], rig: Rig) -> np.ndarray:
+def vehicle_of(
+    hyp: Hypotheses, db_id: int, records: Sequence[ImageRecord], rig: Rig, own: bool = False
+) -> np.ndarray:
     """The vehicle pose of state ``db_id``: its best hypothesis, or (a state the sequence model
     predicted that no camera retrieved) the database image's own vehicle pose."""
     mine = np.flatnonzero(hyp.ids == db_id)
-    if len(mine):
+    if len(mine) and not own:
         return hyp.vehicles[mine[np.argmax(hyp.support[mine])]]
     rec = records[db_id]
     cam = rec.camera if rec.camera in rig.extrinsics else hyp.cameras[0]
