@@ -131,6 +131,20 @@ def test_a_repeated_frame_is_a_wait_that_keeps_the_belief_and_the_walks_pace():
     assert [d.db_id for d in offline[::2]] == [d.db_id for d in decide(chart, p, steps, obs, "offline")]
 
 
+def _walk_with_a_hub(seed: int, true: np.ndarray, place: float, hub: float) -> list[Observation]:
+    """Frames of a walk over 240 images in order: scores of noise 0.03 around 0.5, the true
+    place ``place`` above it and image 150 (a hub) ``hub`` above it in every frame; top-30."""
+    rng = np.random.default_rng(seed)
+    obs = []
+    for t in true:
+        s = rng.normal(0.5, 0.03, 240)
+        s[t] += place
+        s[150] += hub
+        ids = np.argsort(-s)[:30]
+        obs.append(Observation(ids, s[ids], lambda j, s=s: s[j]))
+    return obs
+
+
 def test_online_an_image_retrieved_wherever_the_walk_is_is_a_hub_and_discounted():
     """A hub (one image that scores as well as the true place in every frame of a walk) holds
     the online filter's answer; discounted by its count among the frames' top-10, the walk
@@ -138,15 +152,8 @@ def test_online_an_image_retrieved_wherever_the_walk_is_is_a_hub_and_discounted(
     pass) it is the plain model."""
     gains = []
     for seed in range(4):
-        rng = np.random.default_rng(seed)
         true = 40 + np.arange(60)
-        obs = []
-        for t in true:
-            s = rng.normal(0.5, 0.03, 240)
-            s[t] += 0.08
-            s[150] += 0.08  # the hub
-            ids = np.argsort(-s)[:30]
-            obs.append(Observation(ids, s[ids], lambda j, s=s: s[j]))
+        obs = _walk_with_a_hub(seed, true, place=0.08, hub=0.08)
         share = {}
         for w in (0.0, SequenceParams().hub_weight):
             f = SequenceFilter(OrderChart(np.arange(240)), SequenceParams(hub_weight=w))
@@ -271,15 +278,8 @@ def test_offline_an_answer_that_matches_every_frame_alike_is_a_hub_and_the_singl
     chart = OrderChart(np.arange(240))
     right = {"single": 0, "off": 0, "on": 0}
     for seed in range(8):
-        rng = np.random.default_rng(seed)
         true = 30 + 3 * np.arange(24)
-        obs = []
-        for t in true:
-            s = rng.normal(0.5, 0.03, 240)
-            s[t] += 0.05
-            s[150] += 0.08  # the hub
-            ids = np.argsort(-s)[:30]
-            obs.append(Observation(ids, s[ids], lambda j, s=s: s[j]))
+        obs = _walk_with_a_hub(seed, true, place=0.05, hub=0.08)
         single = sum(abs(int(o.ids[0]) - t) <= 1 for o, t in zip(obs, true, strict=True))
         right["single"] += single
         for key, c in (("off", -np.inf), ("on", SequenceParams().contrast)):
