@@ -778,18 +778,7 @@ def synth_world(tmp_path_factory, offtheshelf_graph):
 
 def _night_hits(world: Path, results: Path) -> dict[str, int]:
     """Night queries per camera within (5 m, 10 deg) of their true pose."""
-    from nightloc.runtime.core.pose import localized, pose_errors
-    from nightloc.runtime.readers import open_ground_truth
-
-    gt = {q.submission_name: q for q in open_ground_truth(world).queries if q.condition == "night"}
-    hits = {"left": 0, "rear": 0, "right": 0}
-    for line in results.read_text().splitlines():
-        name, *v = line.split()
-        if name in gt and localized(
-            *pose_errors(Pose.from_list([float(x) for x in v]), gt[name].pose), (5.0, 10.0)
-        ):
-            hits[name.split("/")[0]] += 1
-    return hits
+    return {cam: n[-1] for cam, n in _hits(world, results, "night").items()}
 
 
 def test_rig_and_sequence_localize_more_night_queries_for_every_camera(synth_world, tmp_path):

@@ -13,8 +13,6 @@ import os
 from collections.abc import Sequence
 from pathlib import Path
 
-import numpy as np
-
 from ..core.errors import NightlocError
 from ..core.localization import Localization
 from ..core.pose import Pose
@@ -68,6 +66,6 @@ def pose_messages(
         stamp = parsed[1]
         out.append(PoseMessage(it.camera or "camera", stamp, loc.pose, frame_score(loc)))
         if rig is not None and stamp not in vehicles:
-            v2w = loc.pose.cam_to_world() @ np.linalg.inv(rig.camera(it.camera, it.where))
+            v2w = loc.pose.cam_to_world() @ rig.to_vehicle(it.camera, it.where)
             vehicles[stamp] = PoseMessage(VEHICLE, stamp, Pose.from_cam_to_world(v2w), frame_score(loc))
     return out + sorted(vehicles.values(), key=lambda m: m.stamp_ns)

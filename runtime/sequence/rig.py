@@ -10,6 +10,7 @@ with the most support, and each camera's pose follows from it through its extrin
 
 from __future__ import annotations
 
+import functools
 import os
 from collections.abc import Sequence
 from dataclasses import dataclass
@@ -53,6 +54,15 @@ class Rig:
                 f"{', '.join(sorted(self.extrinsics))})"
             ) from None
 
+    def to_vehicle(self, cam: str, where: str = "") -> np.ndarray:
+        """``inv(E_cam)``: a camera-to-world pose of ``cam`` @ it = the vehicle-to-world pose."""
+        self.camera(cam, where)
+        return self._inverses[cam]
+
+    @functools.cached_property
+    def _inverses(self) -> dict[str, np.ndarray]:
+        return {cam: np.linalg.inv(e) for cam, e in self.extrinsics.items()}
+
 
 @dataclass(frozen=True)
 class RigParams:
@@ -92,14 +102,19 @@ def support_of(
     """The support of the vehicle poses of database images ``ids`` at this timestamp: the mean
     over its cameras of each camera's best score among its candidates that agree with the pose
     (the support a candidate of that pose would have)."""
-    poses = np.stack([vehicle_of(hyp, int(j), records, rig, own=True) for j in ids])
-    agree = agreement(poses, hyp.vehicles, params)[1]
-    cams = np.asarray(hyp.cameras)
-    names = sorted(set(hyp.cameras))
-    out = np.zeros(len(poses))
+    poses = np.stack([own_vehicle(records[int(j)], rig, hyp.cameras[0]) for j in ids])
+    return camera_mean(agreement(poses, hyp.vehicles, params)[1], hyp.cameras, hyp.scores)
+
+
+def camera_mean(agree: np.ndarray, cameras: Sequence[str], scores: np.ndarray) -> np.ndarray:
+    """Per row of ``agree`` (poses x hypotheses): the mean over the cameras of each camera's
+    best score among the hypotheses the pose agrees with (0 for a camera with none)."""
+    cams = np.asarray(cameras)
+    names = sorted(set(cameras))
+    out = np.zeros(len(agree))
     for c in names:
         mine = cams == c
-        out += np.max(np.where(agree[:, mine], hyp.scores[mine][None, :], 0.0), axis=1)
+        out += np.max(np.where(agree[:, mine], scores[mine][None, :], 0.0), axis=1)
     return out / len(names)
 
 
@@ -121,7 +136,7 @@ def hypotheses(
     """The vehicle hypotheses of one timestamp from ``{camera: (db ids, scores)}``."""
     cams, ids, scores, vehicles = [], [], [], []
     for cam, (cid, csc) in candidates.items():
-        inv_e = np.linalg.inv(rig.camera(cam))
+        inv_e = rig.to_vehicle(cam)
         for j, s in zip(cid, csc, strict=True):
             pose = records[int(j)].pose
             if pose is None:
@@ -135,27 +150,23 @@ def hypotheses(
     v = np.stack(vehicles)
     agree = agreement(v, v, params)[1]
     sc = np.asarray(scores)
-    names = sorted(set(cams))
-    cam_arr = np.asarray(cams)
-    support = np.zeros(len(sc))
-    for c in names:
-        mine = cam_arr == c
-        support += np.max(np.where(agree[:, mine], sc[mine][None, :], 0.0), axis=1)
-    support /= len(names)
-    return Hypotheses(cams, np.asarray(ids, np.int64), sc, v, support, agree)
+    return Hypotheses(cams, np.asarray(ids, np.int64), sc, v, camera_mean(agree, cams, sc), agree)
 
 
-def vehicle_of(
-    hyp: Hypotheses, db_id: int, records: Sequence[ImageRecord], rig: Rig, own: bool = False
-) -> np.ndarray:
+def vehicle_of(hyp: Hypotheses, db_id: int, records: Sequence[ImageRecord], rig: Rig) -> np.ndarray:
     """The vehicle pose of state ``db_id``: its best hypothesis, or (a state the sequence model
     predicted that no camera retrieved) the database image's own vehicle pose."""
     mine = np.flatnonzero(hyp.ids == db_id)
-    if len(mine) and not own:
+    if len(mine):
         return hyp.vehicles[mine[np.argmax(hyp.support[mine])]]
-    rec = records[db_id]
-    cam = rec.camera if rec.camera in rig.extrinsics else hyp.cameras[0]
-    return rec.pose.cam_to_world() @ np.linalg.inv(rig.camera(cam))  # type: ignore[union-attr]
+    return own_vehicle(records[db_id], rig, hyp.cameras[0])
+
+
+def own_vehicle(rec: ImageRecord, rig: Rig, default_camera: str) -> np.ndarray:
+    """The vehicle pose of a database image, through its own camera's mount (or
+    ``default_camera``'s when its camera is not in the rig)."""
+    cam = rec.camera if rec.camera in rig.extrinsics else default_camera
+    return rec.pose.cam_to_world() @ rig.to_vehicle(cam)  # type: ignore[union-attr]
 
 
 def camera_answers(
