@@ -306,6 +306,10 @@ def test_contrast_is_the_answers_score_in_its_frame_against_the_frames_further_a
     z = [(s[0] - s.mean()) / s.std() for s in scores]
     assert c[0] == pytest.approx(z[0] - np.median([z[t] for t in (4, 5, 6, 7, 8)]))
     assert c[4] is None  # frames 0 and 8 only lie more than 3 frames away
+    # within a horizon of 5 observations: frame 0 against frames 4 and 5 only
+    near = contrasts(obs, list(range(9)), [0] * 9, SequenceParams(contrast_min=2, contrast_horizon=5))
+    assert near[0] == pytest.approx(z[0] - np.median([z[4], z[5]]))
+    assert near[8] == pytest.approx(z[8] - np.median([z[3], z[4]]))
     assert (
         contrasts([Observation(np.array([0]), np.array([1.0]))] * 9, list(range(9)), [0] * 9, p) == [None] * 9
     )

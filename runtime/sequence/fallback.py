@@ -162,25 +162,37 @@ def contrasts(
     observations: Sequence[Observation], frames: Sequence[int], answers: Sequence[int], params: SequenceParams
 ) -> list[float | None]:
     """How much each frame's answer stands out in that frame: its score there minus its median
-    score in the sequence's frames more than ``contrast_gap`` frames away, each score in its
-    frame's own units (minus the mean of the frame's candidates, over their spread, so a frame
-    that matches everything a little more counts the same). A place is seen for a few frames; an
-    image that matches every frame a little (a hub) scores no better in its frame than
-    elsewhere. None where the scores cannot be read back or fewer than ``contrast_min`` frames
-    lie that far away. ``frames``: each observation's position in the sequence."""
+    score in the frames more than ``contrast_gap`` frames away (in the sequence's positions,
+    waits counted) and at most ``contrast_horizon`` observations away (waits not counted), each
+    score in its frame's own units (minus the mean of the frame's candidates, over their spread,
+    so a frame that matches everything a little more counts the same). A place is seen for a
+    few frames; an image that matches every frame a little (a hub) scores no better in its
+    frame than elsewhere. None where the scores cannot be read back or fewer than
+    ``contrast_min`` frames lie that far away. ``frames``: each observation's position in the
+    sequence. The scores are read for a block of ``contrast_horizon`` observations' answers at a
+    time, from the observations within reach of the block: the cost per frame is bounded."""
     out: list[float | None] = [None] * len(observations)
     if not observations or any(o.score_of is None for o in observations):
         return out
-    ids = np.unique(np.asarray(answers, np.int64))
-    z = np.array(
-        [(np.asarray(o.score_of(ids), np.float64) - o.scores.mean()) / o.spread for o in observations]  # type: ignore[misc]
-    )
-    col = np.searchsorted(ids, answers)
     at = np.asarray(frames)
-    for i, t in enumerate(frames):
-        far = np.abs(at - t) > params.contrast_gap
-        if far.sum() >= params.contrast_min:
-            out[i] = float(z[i, col[i]] - np.median(z[far, col[i]]))
+    wanted = np.asarray(answers, np.int64)
+    h = params.contrast_horizon
+    for start in range(0, len(at), h):
+        block = slice(start, min(start + h, len(at)))
+        lo, hi = max(0, block.start - h), min(len(at), block.stop + h)
+        ids = np.unique(wanted[block])
+        z = np.array(
+            [
+                (np.asarray(o.score_of(ids), np.float64) - o.scores.mean()) / o.spread  # type: ignore[misc]
+                for o in observations[lo:hi]
+            ]
+        )
+        reach, rank = at[lo:hi], np.arange(lo, hi)
+        for i in range(block.start, block.stop):
+            far = (np.abs(reach - at[i]) > params.contrast_gap) & (np.abs(rank - i) <= h)
+            if far.sum() >= params.contrast_min:
+                c = int(np.searchsorted(ids, wanted[i]))
+                out[i] = float(z[i - lo, c] - np.median(z[far, c]))
     return out
 
 

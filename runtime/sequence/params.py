@@ -79,13 +79,14 @@ class SequenceParams:
     #: (the camera did not move): the belief carries over (1: off)
     repeat_cos: float = 0.998
     #: offline: the sequence's answer must score at least this many spreads higher in its own
-    #: frame than in the median of the sequence's frames more than ``contrast_gap`` frames away
-    #: (each in its frame's units; measured where at least ``contrast_min`` frames are that far);
-    #: an image that matches every frame a little is a hub, and the single-image answer stands
-    #: (-inf: off)
+    #: frame than in the median of the frames more than ``contrast_gap`` frames and at most
+    #: ``contrast_horizon`` moving frames away (each in its frame's units; measured where at least
+    #: ``contrast_min`` frames are that far); an image that matches every frame a little is a
+    #: hub, and the single-image answer stands (-inf: off)
     contrast: float = 0.5
     contrast_gap: int = 3
     contrast_min: int = 3
+    contrast_horizon: int = 100
 
     def __post_init__(self) -> None:
         checks = {
@@ -121,6 +122,7 @@ class SequenceParams:
             "contrast": not math.isnan(self.contrast) and self.contrast < math.inf,
             "contrast_gap": self.contrast_gap >= 0,
             "contrast_min": self.contrast_min >= 1,
+            "contrast_horizon": self.contrast_horizon > self.contrast_gap,
         }
         bad = [k for k, ok in checks.items() if not ok]
         if bad:
