@@ -241,7 +241,13 @@ def test_observation_and_params_are_checked():
         SequenceParams(temperature=0)
     with pytest.raises(ValueError, match="max_step"):
         SequenceParams(max_step=float("nan"))
-    for bad in ({"pace_memory": 1.0}, {"speed_noise": -0.1}, {"rig_max_deficit": 0}, {"min_posterior": 1.0}):
+    for bad in (
+        {"pace_memory": 1.0},
+        {"speed_noise": -0.1},
+        {"rig_max_deficit": 0},
+        {"min_posterior": 1.0},
+        {"born_min": float("nan")},
+    ):
         with pytest.raises(ValueError, match=next(iter(bad))):
             SequenceParams(**bad)
 
@@ -335,6 +341,31 @@ def test_after_a_stretch_off_the_map_newborn_states_keep_the_walks_pace():
             f.step(o)
         born[memory] = f.born[two]
     assert born[0.5] > 0.4 and born[0.0] < 0.2, born
+
+
+def test_newborn_states_take_the_paces_few_speeds_once_the_walk_has_shown_one():
+    """Before any pace, a newborn state may move at every speed; once a walk at 2 spacings per
+    frame is tracked, newborn states take only the motions with ``born_min`` of their
+    distribution (about half of the support's transitions per step), and the walk is followed as
+    well as with all of them."""
+    true, obs = _walk(2.0)
+    chart = OrderChart(np.arange(240))
+    moves, hits = {}, {}
+    for born_min in (1e-4, 0.03):
+        f = SequenceFilter(chart, SequenceParams(born_min=born_min))
+        motion = f.motion
+        assert len(motion.transitions(np.array([-1]), 1, f.born)[1]) == motion.bins  # no pace yet
+        steps, count = [], []
+        for o in obs:
+            count.append(len(motion.transitions(f.code, 1, f.born)[0]))
+            steps.append(f.step(o))
+        moves[born_min] = np.mean(count[10:])
+        hits[born_min] = np.mean([abs(s.best()[0] - t) <= 1 for s, t in zip(steps, true, strict=True)])
+        codes = motion.transitions(np.array([-1]), 1, f.born)[1]
+        two = int(np.flatnonzero(np.isclose(f.params.velocities, 2.0))[0])
+        assert two in codes and (len(codes) <= 4 if born_min > 0.011 else len(codes) == motion.bins)
+    assert moves[0.03] < 0.65 * moves[1e-4], moves
+    assert hits[0.03] >= hits[1e-4] - 0.02 and hits[0.03] > 0.8, hits
 
 
 def test_speed_noise_widens_moves_on_posed_databases_only():

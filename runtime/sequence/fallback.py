@@ -83,7 +83,7 @@ class Decider:
         self.recent.append(ok)
         self.run = self.run + 1 if j == self.last else 1
         self.last = j
-        support = float(np.mean(self.recent))
+        support = sum(self.recent) / len(self.recent)
         self.previous = self._choose(res, obs, j, m, score, support, self.params.confirm_online, run=self.run)
         return self.previous
 

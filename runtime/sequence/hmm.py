@@ -73,17 +73,20 @@ class Observation:
             raise ValueError("an observation needs one score per candidate and at least one candidate")
         if not np.all(np.isfinite(self.scores)):
             raise ValueError("an observation's scores must be finite")
+        # read several times per frame by the filter and the fallback: computed once
+        self._spread = max(float(self.scores.std()) if self.scale is None else self.scale, 1e-3)
+        self._floor = float(self.scores.min())
 
     @property
     def spread(self) -> float:
         """How far apart the candidates' scores are (their standard deviation, or ``scale``;
         1e-3 at least)."""
-        return max(float(self.scores.std()) if self.scale is None else self.scale, 1e-3)
+        return self._spread
 
     @property
     def floor(self) -> float:
         """The score every state outside the candidates is given (at most the K-th)."""
-        return float(self.scores.min())
+        return self._floor
 
 
 @dataclass
@@ -153,14 +156,15 @@ class StepResult:
         """(database id, probability, score) of the most likely position."""
         ids, m = self.marginal(posterior)
         j = int(np.argmax(m))
-        score = float(self.scores[np.flatnonzero(self.pos == ids[j])[0]])
+        score = float(self.scores[np.searchsorted(self.pos, ids[j])])  # the support is sorted
         return int(ids[j]), float(m[j]), score
 
     def speed(self, db_id: int, velocities: np.ndarray, posterior: np.ndarray | None = None) -> float | None:
         """The most likely signed speed (spacings per frame; 0 when stopped) at ``db_id``, or
         None when its states are all newborn."""
         post = self.posterior if posterior is None else posterior
-        mine = np.flatnonzero((self.pos == db_id) & (self.code >= 0))
+        lo, hi = np.searchsorted(self.pos, [db_id, db_id + 1])  # the support is sorted
+        mine = lo + np.flatnonzero(self.code[lo:hi] >= 0)
         if len(mine) == 0:
             return None
         c = int(self.code[mine[np.argmax(post[mine])]])
@@ -189,7 +193,7 @@ class Motion:
         ``codes`` (-1: newborn, moving as ``born`` says) over ``frames`` frames."""
         start, count, to, prob = _code_rows(self.params, max(1, int(frames)))
         rows = np.where(codes < 0, self.codes, codes)
-        born_to = np.flatnonzero(born > 1e-4)
+        born_to = np.flatnonzero(born >= min(max(self.params.born_min, 1e-4), float(born.max())))
         count = np.append(count, len(born_to))
         start = np.append(start, len(to))
         to, prob = np.concatenate([to, born_to]), np.concatenate([prob, born[born_to]])
@@ -524,12 +528,11 @@ def _prune(p: SequenceParams, post: np.ndarray, newborn: np.ndarray) -> np.ndarr
     """Rows kept: the ``max_states`` most likely tracked states and ``newborn`` newborn ones."""
     if len(post) <= min(p.max_states, p.newborn):
         return np.arange(len(post))
-    out = []
+    keep = np.ones(len(post), bool)
     for rows, cap in ((np.flatnonzero(~newborn), p.max_states), (np.flatnonzero(newborn), p.newborn)):
         if len(rows) > cap:
-            rows = rows[np.argpartition(-post[rows], cap - 1)[:cap]]
-        out.append(rows)
-    return np.sort(np.concatenate(out))
+            keep[rows[np.argpartition(-post[rows], cap - 1)[cap:]]] = False
+    return np.flatnonzero(keep)
 
 
 def smooth(steps: list[StepResult]) -> list[np.ndarray]:

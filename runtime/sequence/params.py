@@ -41,11 +41,16 @@ class SequenceParams:
     #: share of the "elsewhere" mass whose newborn states keep the pace the sequence showed
     #: when it was last on the database (the rest starts with any motion)
     pace_memory: float = 0.8
+    #: a newborn state takes the motions with at least this share of the newborn distribution
+    #: (the most likely one always): once the sequence has shown a pace, its few speed bins,
+    #: not all of them (the any-motion part gives each bin 0.011): newborn states were half
+    #: of a step's cost
+    born_min: float = 0.03
     #: posed databases: largest heading change (degrees) between a state and its successor
     max_turn: float = 45.0
     #: support kept per frame: tracked states and newborn states
     max_states: int = 256
-    newborn: int = 64
+    newborn: int = 56
     #: fallback (:mod:`.runner`): frames over which the sequence answer must be confirmed
     #: by retrieval (within ``agree`` spacings of one of the frame's top-10), and the share of
     #: them needed online and offline; below it the single-image answer stands
@@ -102,6 +107,7 @@ class SequenceParams:
             "stay": 0 <= self.stay < 1,
             "jump": 0 < self.jump < 1,
             "pace_memory": 0 <= self.pace_memory < 1,
+            "born_min": _finite(self.born_min) and 0 <= self.born_min < 1,
             "max_turn": 0 < self.max_turn <= 180,
             "max_states": self.max_states >= 1,
             "newborn": self.newborn >= 1,
