@@ -722,6 +722,12 @@ def section_train_speed(doc: dict[str, Any]) -> str:
     return head + table(["weights, passes", "p50 ms/image", "p95 ms/image", "speed"], rows)
 
 
+def _round_range(row: dict[str, Any]) -> str:
+    """The lowest and highest of a cost row's per-round p50s (one round: its p50)."""
+    got = row.get("online_round_p50_ms") or [row["online_ms"]["p50_ms"]]
+    return fmt(min(got), 3) if len(got) == 1 else f"{fmt(min(got), 3)}-{fmt(max(got), 3)}"
+
+
 def section_sequence(doc: dict[str, Any]) -> str:
     """Sequences and rigs: the route matrix on place sets, the synthetic world's routes, cost, sizes."""
     res = doc["results"]
@@ -836,6 +842,7 @@ def section_sequence(doc: dict[str, Any]) -> str:
                 r.get("evidence", "lost"),
                 fmt(r["online_ms"]["p50_ms"], 3),
                 fmt(r["online_ms"]["p95_ms"], 3),
+                _round_range(r),
                 fmt(get(r, "filter_ms", "p50_ms"), 3),
                 fmt(r["offline_extra_ms_per_frame"], 3),
             ]
@@ -843,7 +850,8 @@ def section_sequence(doc: dict[str, Any]) -> str:
         ]
         out.append(
             f"Cost of the sequence model per query (ms; top-50 candidates; online: the filter and the "
-            f"fallback, and the filter's step alone; offline: smoothing and the fallback, per frame)."
+            f"fallback, and the filter's step alone; offline: smoothing and the fallback, per frame; "
+            f"p50 and p95 over every round's frames, and the lowest and highest round's p50)."
             f"{load_of(run)} "
             f"Command: `{run['command']}`\n\n"
             + table(
@@ -853,6 +861,7 @@ def section_sequence(doc: dict[str, Any]) -> str:
                     "evidence",
                     "online p50",
                     "online p95",
+                    "online p50 per round",
                     "the filter alone, p50",
                     "offline extra per frame",
                 ],

@@ -79,6 +79,7 @@ from nightloc.runtime.sequence import (  # noqa: E402
     Step,
     decide,
 )
+from nightloc.runtime.sequence.hmm import Chart  # noqa: E402
 
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 K = 10
@@ -369,12 +370,14 @@ def synthetic(
 
 
 # -- (d) cost ------------------------------------------------------------------------------------
-def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dict[str, Any]]:
+def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams, rounds: int = 1) -> list[dict[str, Any]]:
     """Filter + fallback cost per frame on a walk 1 m apart through a database of ``n``, two
     kinds of evidence: ``tracking`` (the walk's place scores above a clutter of candidates
     anywhere, as in a night walk the sequence follows) and ``lost`` (random scores: the
     newborn states never settle, the most states a frame can hold). Posed steps carry a 10 Hz
-    camera's timestamps with 2 % jitter, as real ones do."""
+    camera's timestamps with 2 % jitter, as real ones do. Each case's walk is replayed
+    ``rounds`` times, the cases taking turns: a host whose speed drifts by the minute shows it
+    in the spread of the rounds' medians instead of in one case."""
     rng = np.random.default_rng(0)
     jitter = np.random.default_rng(1)
     rows = []
@@ -385,45 +388,79 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams) -> list[dic
         t0 = time.perf_counter()
         charts = (("order", OrderChart(np.arange(n))), ("pose", PoseChart(centres, axes)))
         built = time.perf_counter() - t0
-        for kind, chart in charts:
-            for evidence in ("tracking", "lost"):
-                filt, decider = SequenceFilter(chart, params), Decider(chart, params)
-                true = 100
-                online, alone, results, observations = [], [], [], []
-                for _ in range(steps):
-                    true = min(n - 1, true + 1)
-                    near = np.clip(true + rng.integers(-3, 4, 10), 0, n - 1)
-                    ids = np.unique(np.concatenate([near, rng.integers(0, n, params.topk)]))[: params.topk]
-                    scores = rng.normal(0.5, 0.03, n)
-                    if evidence == "tracking":
-                        scores[true] += 0.1
-                    order = np.argsort(-scores[ids], kind="stable")
-                    obs = Observation(ids[order], scores[ids][order], lambda j, s=scores: s[j])
-                    # posed: a 10 Hz camera's timestamps, 2 % jitter (every step's reach differs)
-                    step = Step(1, 0.1 * (1 + 0.02 * jitter.normal()) if kind == "pose" else None)
-                    t0 = time.perf_counter()
-                    results.append(filt.step(obs, step))
-                    t1 = time.perf_counter()
-                    decider.online(results[-1], obs)
-                    online.append(time.perf_counter() - t0)
-                    alone.append(t1 - t0)
-                    observations.append(obs)
-                t0 = time.perf_counter()
-                decide(chart, params, results, observations, "offline")
-                offline = (time.perf_counter() - t0) / steps
-                rows.append(
-                    {
-                        "n": n,
-                        "graph": kind,
-                        "evidence": evidence,
-                        "online_ms": summarize(online),
-                        "filter_ms": summarize(alone),
-                        "offline_extra_ms_per_frame": round(1000 * offline, 4),
-                        "charts_built_s": round(built, 2),
-                    }
-                )
-                log(f"  cost n={n} {kind} {evidence}: online p50 {rows[-1]['online_ms']['p50_ms']:.3f} ms")
+        cases = [
+            (kind, chart, evidence, _cost_walk(rng, jitter, n, steps, params, kind, evidence))
+            for kind, chart in charts
+            for evidence in ("tracking", "lost")
+        ]
+        timed: dict[tuple[str, str], list[tuple[list[float], list[float], float]]] = {}
+        for _ in range(max(1, rounds)):
+            for kind, chart, evidence, walk in cases:
+                timed.setdefault((kind, evidence), []).append(_time_walk(chart, params, walk))
+        for kind, _, evidence, _ in cases:
+            got = timed[(kind, evidence)]
+            online = [t for r in got for t in r[0]]
+            rows.append(
+                {
+                    "n": n,
+                    "graph": kind,
+                    "evidence": evidence,
+                    "rounds": len(got),
+                    "online_ms": summarize(online),
+                    "filter_ms": summarize([t for r in got for t in r[1]]),
+                    # each round's p50: the lowest is the host at its quietest
+                    "online_round_p50_ms": [round(summarize(r[0])["p50_ms"], 4) for r in got],
+                    "offline_extra_ms_per_frame": round(1000 * float(np.median([r[2] for r in got])), 4),
+                    "charts_built_s": round(built, 2),
+                }
+            )
+            log(f"  cost n={n} {kind} {evidence}: online p50 {rows[-1]['online_ms']['p50_ms']:.3f} ms")
     return [{"filter": rows}]
+
+
+def _cost_walk(
+    rng: np.random.Generator,
+    jitter: np.random.Generator,
+    n: int,
+    steps: int,
+    params: SequenceParams,
+    kind: str,
+    evidence: str,
+) -> list[tuple[Observation, Step]]:
+    """The cost benchmark's walk: one observation and step per frame."""
+    walk = []
+    true = 100
+    for _ in range(steps):
+        true = min(n - 1, true + 1)
+        near = np.clip(true + rng.integers(-3, 4, 10), 0, n - 1)
+        ids = np.unique(np.concatenate([near, rng.integers(0, n, params.topk)]))[: params.topk]
+        scores = rng.normal(0.5, 0.03, n)
+        if evidence == "tracking":
+            scores[true] += 0.1
+        order = np.argsort(-scores[ids], kind="stable")
+        obs = Observation(ids[order], scores[ids][order], lambda j, s=scores: s[j])
+        # posed: a 10 Hz camera's timestamps, 2 % jitter (every step's reach differs)
+        walk.append((obs, Step(1, 0.1 * (1 + 0.02 * jitter.normal()) if kind == "pose" else None)))
+    return walk
+
+
+def _time_walk(
+    chart: Chart, params: SequenceParams, walk: list[tuple[Observation, Step]]
+) -> tuple[list[float], list[float], float]:
+    """(seconds per frame online: filter and fallback; the filter alone; offline's extra per
+    frame) of one pass over ``walk``."""
+    filt, decider = SequenceFilter(chart, params), Decider(chart, params)
+    online, alone, results = [], [], []
+    for obs, step in walk:
+        t0 = time.perf_counter()
+        results.append(filt.step(obs, step))
+        t1 = time.perf_counter()
+        decider.online(results[-1], obs)
+        online.append(time.perf_counter() - t0)
+        alone.append(t1 - t0)
+    t0 = time.perf_counter()
+    decide(chart, params, results, [o for o, _ in walk], "offline")
+    return online, alone, (time.perf_counter() - t0) / len(walk)
 
 
 # -- (e) deployment sizes --------------------------------------------------------------------------
@@ -477,6 +514,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--sizes", default="1000,20000,1000000")
     ap.add_argument("--steps", type=int, default=300)
+    ap.add_argument("--rounds", type=int, default=5, help="cost: passes over each walk, cases taking turns")
     ap.add_argument("--seeds", default="0,1,2,3", help="synthetic world seeds (the tables show the first)")
     ap.add_argument("--routes", default="drive,reverse,stop-and-go,scattered", help="synthetic query routes")
     ap.add_argument("--cores", type=int, default=2)
@@ -535,7 +573,8 @@ def main(argv: list[str] | None = None) -> int:
             ]
             store("synthetic", rows, syn_label)
         if "cost" in parts:
-            store("cost", cost(tuple(int(s) for s in a.sizes.split(",")), a.steps, params), "-")
+            sizes_ = tuple(int(s) for s in a.sizes.split(","))
+            store("cost", cost(sizes_, a.steps, params, a.rounds), "-")
         if "sizes" in parts:
             store(
                 "sizes",

@@ -458,32 +458,39 @@ def _moves(
     nb = filt.chart.neighbours(upos, reach)
     positions, inverse = _distinct(nb.dst, extra)
     local = inverse[: len(nb.dst)]
-    # kernel over (column, pair), normalised per (source, column) over the whole database;
-    # column-major nonzeros are sorted by (column, source): pairs come sorted by source
     ncol, nsrc = len(disp), len(upos)
-    diff = disp[:, None] - nb.along[None, :]
-    hit = np.flatnonzero(np.abs(diff) <= 3 * sigc[:, None])  # 1-D: half the cost of a 2-D nonzero
-    col = hit // len(nb.along)
-    pr = hit - col * len(nb.along)
-    kkey = col * nsrc + nb.owner[pr]
-    kern = diff.ravel()[hit]
+    # code transitions of each support state (newborn: the born distribution), and the
+    # (column, source) kernels they need: once a pace is known, a small share of all of them
+    s_idx, c2, prob = motion.transitions(filt.code, int(round(k)), filt.born)
+    want = motion.column(c2) * nsrc + src_u[s_idx]
+    needed = np.zeros(ncol * nsrc, bool)
+    needed[want] = True
+    combo = np.flatnonzero(needed)  # sorted by (column, source)
+    rank = np.cumsum(needed) - 1  # a needed kernel's row among them
+    ccol, csrc = np.divmod(combo, nsrc)
+    # each needed kernel over its source's neighbours (they come sorted by source) within 3
+    # sigma, normalised over the whole database
+    pcount = np.bincount(nb.owner, minlength=nsrc)
+    crow, pr = expand_ranges((np.cumsum(pcount) - pcount)[csrc], pcount[csrc])
+    col = ccol[crow]
+    kern = disp[col] - nb.along[pr]
+    hit = np.flatnonzero(np.abs(kern) <= (3 * sigc)[col])
+    crow, pr, col, kern = crow[hit], pr[hit], col[hit], kern[hit]
     kern *= kern
     if filt.chart.metric:  # a place order has no offset across the route
         kern += nb.lateral2[pr]
     kern *= (-0.5 / (sigc * sigc))[col]
     np.exp(kern, out=kern)
-    count = np.bincount(kkey, minlength=ncol * nsrc)
+    count = np.bincount(crow, minlength=len(combo))
     # normalised over the states reached, but never by less than a route with a state every
     # spacing would give: a move off the database's end (or into a gap) is mostly lost to
     # "elsewhere" instead of piling up on the last state
-    floor = np.repeat(0.9 * math.sqrt(2 * math.pi) * sigc, nsrc)
-    z = np.maximum(np.bincount(kkey, kern, minlength=ncol * nsrc), floor)
-    kern /= z[kkey]
+    floor = (0.9 * math.sqrt(2 * math.pi) * sigc)[ccol]
+    z = np.maximum(np.bincount(crow, kern, minlength=len(combo)), floor)
+    kern /= z[crow]
     start = np.cumsum(count) - count
-    # code transitions of each support state (newborn: the born distribution)
-    s_idx, c2, prob = motion.transitions(filt.code, int(round(k)), filt.born)
-    want = motion.column(c2) * nsrc + src_u[s_idx]
-    rep, at = expand_ranges(start[want], count[want])
+    mine = rank[want]
+    rep, at = expand_ranges(start[mine], count[mine])
     pair = pr[at]
     c2 = c2[rep]
     flip = nb.flip[pair]
