@@ -79,7 +79,6 @@ from nightloc.runtime.sequence import (  # noqa: E402
     Step,
     decide,
 )
-from nightloc.runtime.sequence.hmm import Chart  # noqa: E402
 
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
 K = 10
@@ -445,7 +444,7 @@ def _cost_walk(
 
 
 def _time_walk(
-    chart: Chart, params: SequenceParams, walk: list[tuple[Observation, Step]]
+    chart: OrderChart | PoseChart, params: SequenceParams, walk: list[tuple[Observation, Step]]
 ) -> tuple[list[float], list[float], float]:
     """(seconds per frame online: filter and fallback; the filter alone; offline's extra per
     frame) of one pass over ``walk``."""
