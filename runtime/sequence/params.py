@@ -69,7 +69,7 @@ class SequenceParams:
     rig_max_deficit: float = 0.75
     #: posed databases: the least probability with which the sequence's answer may override
     #: retrieval (its posterior is spread over the many images of a place)
-    min_posterior: float = 0.15
+    min_posterior: float = 0.3
     #: online: a moving track's answer may stay on one image for at most this many times the
     #: frames its speed needs to cross one spacing (3 frames at least); longer, a hub holds it
     #: and the single-image answer stands (0: off)
