@@ -874,7 +874,7 @@ def _hits(world: Path, results: Path, condition: str) -> dict[str, list[int]]:
     return hits
 
 
-def test_offline_sequences_are_never_below_single_images_on_the_synthetic_night(offtheshelf_graph, tmp_path):
+def test_sequences_are_never_below_single_images_on_the_synthetic_night(offtheshelf_graph, tmp_path):
     """The seed-2 world, whose night has a hub: one camera online and offline against single
     images (offline was 0/0/0 and 0/0/2 night queries against 0/0/1 and 1/1/3 on the left and
     right cameras: the smoother crept on the hub), and the rig offline against the rig, at
@@ -887,36 +887,41 @@ def test_offline_sequences_are_never_below_single_images_on_the_synthetic_night(
         index_cli, ["--model", str(model), "--db", str(world), "-o", str(tmp_path / "idx"), "-q"]
     )
     assert r.exit_code == 0, r.output
-    night = world / "images" / "night"
-    base = ["--condition", "night", "--model", str(model), "--index", str(tmp_path / "idx"), "-q"]
-    hits = {}
-    for name, extra in {
-        "single": [],
-        "online": ["--sequence", "online"],
-        "offline": ["--sequence", "offline"],
-        "rig": ["--rig"],
-        "rig+offline": ["--rig", "--sequence", "offline"],
-    }.items():
-        out = tmp_path / f"{name.replace('+', '_')}.txt"
-        r = CliRunner().invoke(run_cli, [str(night), *base, *extra, "-o", str(out)])
-        assert r.exit_code == 0, r.output
-        hits[name] = _hits(world, out, "night")
-    for seq, ref in (("online", "single"), ("offline", "single"), ("rig+offline", "rig")):
+
+    def hits_of(condition: str, variants: dict[str, list[str]]) -> dict[str, dict[str, list[int]]]:
+        base = ["--condition", condition, "--model", str(model), "--index", str(tmp_path / "idx"), "-q"]
+        hits = {}
+        for name, extra in variants.items():
+            out = tmp_path / f"{condition}_{name.replace('+', '_')}.txt"
+            r = CliRunner().invoke(
+                run_cli, [str(world / "images" / condition), *base, *extra, "-o", str(out)]
+            )
+            assert r.exit_code == 0, r.output
+            hits[name] = _hits(world, out, condition)
+        return hits
+
+    def never_below(hits: dict[str, dict[str, list[int]]], seq: str, ref: str) -> None:
         for cam in ("left", "rear", "right"):
             assert all(a >= b for a, b in zip(hits[seq][cam], hits[ref][cam], strict=True)), (seq, hits)
-    rows = [json.loads(x) for x in (tmp_path / "offline.jsonl").read_text().splitlines()]
+
+    online = ["--sequence", "online"]
+    hits = hits_of(
+        "night",
+        {
+            "single": [],
+            "online": online,
+            "offline": ["--sequence", "offline"],
+            "rig": ["--rig"],
+            "rig+offline": ["--rig", "--sequence", "offline"],
+        },
+    )
+    for seq, ref in (("online", "single"), ("offline", "single"), ("rig+offline", "rig")):
+        never_below(hits, seq, ref)
+    rows = [json.loads(x) for x in (tmp_path / "night_offline.jsonl").read_text().splitlines()]
     assert any(x["sequence"]["contrast"] is not None for x in rows)
-    # in the rain, the left camera online was 0/0/1 against single images' 1/1/3 while a track
-    # held 0.15-0.3 of the posterior (a posed answer now needs 0.3, ``min_posterior``)
-    rain = world / "images" / "night-rain"
-    base[1] = "night-rain"
-    for name, extra in {"single": [], "online": ["--sequence", "online"]}.items():
-        out = tmp_path / f"rain_{name}.txt"
-        r = CliRunner().invoke(run_cli, [str(rain), *base, *extra, "-o", str(out)])
-        assert r.exit_code == 0, r.output
-        hits[name] = _hits(world, out, "night-rain")
-    for cam in ("left", "rear", "right"):
-        assert all(a >= b for a, b in zip(hits["online"][cam], hits["single"][cam], strict=True)), hits
+    # in the rain, the left camera online was 0/0/1 against single images' 1/1/3 while 0.15 of
+    # the posterior let a posed answer override retrieval (it now needs 0.3, ``min_posterior``)
+    never_below(hits_of("night-rain", {"single": [], "online": online}), "online", "single")
 
 
 def test_rig_with_a_missing_camera_image_localizes_from_the_others(synth_world, tmp_path):

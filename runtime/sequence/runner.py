@@ -16,7 +16,7 @@ import math
 import os
 import time
 from collections import defaultdict
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -102,14 +102,31 @@ class SequenceReport:
         )
 
 
-def observation(loc: Localization, localizer: Localizer, repeat: bool = False) -> Observation:
+def observation(loc: Localization, vectors: StoredVectors, repeat: bool = False) -> Observation:
     """The sequence model's evidence of one localized query: its top-K and, for predicted
     states outside it, their similarity to the query's descriptor; ``repeat``: a wait."""
     if loc.descriptor is None:
         return Observation(loc.cand_ids, loc.cand_scores, repeat=repeat)
     return Observation(
-        loc.cand_ids, loc.cand_scores, lambda ids: similarity(loc, ids, localizer), repeat=repeat
+        loc.cand_ids, loc.cand_scores, lambda ids: similarity(loc, ids, vectors), repeat=repeat
     )
+
+
+class StoredVectors:
+    """The index's stored descriptors of the ids asked for, the last request kept: offline,
+    the contrast asks every observation near a block of answers for that block's scores (one
+    set of ids, read up to 300 times)."""
+
+    def __init__(self, index: Any) -> None:
+        self.index = index
+        self._ids: np.ndarray | None = None
+        self._rows = np.zeros((0, 0), np.float32)
+
+    def __call__(self, ids: Sequence[int] | np.ndarray) -> np.ndarray:
+        key = np.asarray(ids, np.int64).reshape(-1)
+        if self._ids is None or not np.array_equal(key, self._ids):
+            self._rows, self._ids = self.index.vectors([int(i) for i in key]), key
+        return self._rows
 
 
 class Waits:
@@ -142,9 +159,12 @@ def cosine(a: Localization, b: Localization) -> float | None:
     return float(x @ y) / den if den > 0 else None
 
 
-def similarity(loc: Localization, ids: Sequence[int] | np.ndarray, localizer: Localizer) -> np.ndarray:
-    """The query descriptor's inner product with the stored descriptors of ``ids``."""
-    return localizer.index.vectors([int(i) for i in ids]) @ np.asarray(loc.descriptor, np.float32)
+def similarity(
+    loc: Localization, ids: Sequence[int] | np.ndarray, vectors: Callable[[Sequence[int]], np.ndarray]
+) -> np.ndarray:
+    """The query descriptor's inner product with the stored descriptors of ``ids`` (read by
+    ``vectors``: an index's ``vectors`` or a :class:`StoredVectors`)."""
+    return vectors([int(i) for i in ids]) @ np.asarray(loc.descriptor, np.float32)
 
 
 def answer(
@@ -269,6 +289,7 @@ class SequenceRunner:
         hyps: list[Any] = []
         spent: list[float] = []
         waits: defaultdict[str, Waits] = defaultdict(functools.partial(Waits, params))  # per camera
+        vectors = StoredVectors(self.localizer.index) if self.options.rig is None else None
         for g, step in steps:
             t0 = time.perf_counter()
             # a wait: every camera of the timestamp repeats its frame before (each one's is kept)
@@ -276,7 +297,7 @@ class SequenceRunner:
             hyp, obs = (
                 self._rig_obs(g, repeat)
                 if self.options.rig is not None
-                else (None, observation(g[0][1], self.localizer, repeat))
+                else (None, observation(g[0][1], vectors, repeat))  # type: ignore[arg-type]
             )
             results.append(filt.step(obs, step))
             observations.append(obs)
@@ -349,7 +370,7 @@ def own_score(loc: Localization, db_id: int, localizer: Localizer) -> float:
         return float(loc.cand_scores[hit[0]])
     if loc.descriptor is None:
         return float("nan")
-    return float(similarity(loc, [db_id], localizer)[0])
+    return float(similarity(loc, [db_id], localizer.index.vectors)[0])
 
 
 class StreamLocalizer:
@@ -378,6 +399,7 @@ class StreamLocalizer:
         self._frames = 0
         self._index = 0
         self.waits = Waits(self.options.params)
+        self.vectors = StoredVectors(localizer.index)
 
     def reset(self) -> None:
         """Start a new sequence."""
@@ -410,7 +432,7 @@ class StreamLocalizer:
             gap = None
         t0 = time.perf_counter()
         repeat = self.waits(loc, self._frames == 0)
-        obs = observation(loc, self.localizer, repeat if stopped is None else bool(stopped))
+        obs = observation(loc, self.vectors, repeat if stopped is None else bool(stopped))
         res = self.filter.step(obs, Step(self._frames + 1, gap))
         d = self.decider.online(res, obs)
         info = {"id": "stream", "index": self._index, "mode": "online", "order": "pushed", **decision_json(d)}
