@@ -901,14 +901,15 @@ def section_sequence(doc: dict[str, Any]) -> str:
 
 
 def _synthetic_seeds(run: dict[str, Any], seeds: list[Any]) -> str:
-    """Each sequence variant against its base (single images; ``--rig`` for the rig's) summed
-    over the synthetic worlds of every seed and route: queries gained (lost) per camera at the
-    three thresholds, and the (seed, route, camera, threshold) cells below the base."""
+    """Each sequence variant against its base (single images; ``--rig`` for the rig's), and the
+    rig against single images, summed over the synthetic worlds of every seed and route: queries
+    gained (lost) per camera at the three thresholds, and the (seed, route, camera, threshold)
+    cells below the base."""
     at = {(r.get("seed", 0), r["route"], r["queries"], r["variant"]): r for r in run["rows"]}
     body = []
     for group in dict.fromkeys(k[2] for k in at):
-        for variant in ("online", "offline", "rig+online", "rig+offline"):
-            base = "rig" if variant.startswith("rig") else "single"
+        for variant in ("online", "offline", "rig", "rig+online", "rig+offline"):
+            base = "rig" if variant.startswith("rig+") else "single"
             mine = [(k, r) for k, r in at.items() if k[2] == group and k[3] == variant]
             if not mine:
                 continue
@@ -928,7 +929,7 @@ def _synthetic_seeds(run: dict[str, Any], seeds: list[Any]) -> str:
             body.append([*cells, f"{below} of {total}"])
     return (
         f"Synthetic worlds of seeds {', '.join(str(x) for x in seeds)}, every route, {run['model']}: "
-        "queries a sequence variant localizes more (fewer) than its base at (0.25 m, 2°) / (0.5 m, 5°) / "
+        "queries a variant localizes more (fewer) than its base at (0.25 m, 2°) / (0.5 m, 5°) / "
         "(5 m, 10°), summed over seeds and routes, and the (seed, route, camera, threshold) cells below "
         f"the base. Command: `{run['command']}`\n\n"
         + table(["queries", "variant", "left", "rear", "right", "cells below"], body)

@@ -375,45 +375,47 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams, rounds: int
     anywhere, as in a night walk the sequence follows) and ``lost`` (random scores: the
     newborn states never settle, the most states a frame can hold). Posed steps carry a 10 Hz
     camera's timestamps with 2 % jitter, as real ones do. Each case's walk is replayed
-    ``rounds`` times, the cases taking turns: a host whose speed drifts by the minute shows it
-    in the spread of the rounds' medians instead of in one case."""
+    ``rounds`` times, every size's cases taking turns: a host whose speed drifts by the minute
+    shows it in the spread of the rounds' medians instead of in one case or one size."""
     rng = np.random.default_rng(0)
     jitter = np.random.default_rng(1)
-    rows = []
+    cases, built = [], {}
     for n in sizes:
         x = np.arange(n, dtype=np.float64)
         centres = np.stack([x, rng.normal(0, 0.3, n), np.zeros(n)], axis=1)
         axes = np.tile([1.0, 0.0, 0.0], (n, 1))
         t0 = time.perf_counter()
         charts = (("order", OrderChart(np.arange(n))), ("pose", PoseChart(centres, axes)))
-        built = time.perf_counter() - t0
-        cases = [
-            (kind, chart, evidence, _cost_walk(rng, jitter, n, steps, params, kind, evidence))
+        built[n] = time.perf_counter() - t0
+        cases += [
+            (n, kind, chart, evidence, _cost_walk(rng, jitter, n, steps, params, kind, evidence))
             for kind, chart in charts
             for evidence in ("tracking", "lost")
         ]
-        timed: dict[tuple[str, str], list[tuple[list[float], list[float], float]]] = {}
-        for _ in range(max(1, rounds)):
-            for kind, chart, evidence, walk in cases:
-                timed.setdefault((kind, evidence), []).append(_time_walk(chart, params, walk))
-        for kind, _, evidence, _ in cases:
-            got = timed[(kind, evidence)]
-            online = [t for r in got for t in r[0]]
-            rows.append(
-                {
-                    "n": n,
-                    "graph": kind,
-                    "evidence": evidence,
-                    "rounds": len(got),
-                    "online_ms": summarize(online),
-                    "filter_ms": summarize([t for r in got for t in r[1]]),
-                    # each round's p50: the lowest is the host at its quietest
-                    "online_round_p50_ms": [round(summarize(r[0])["p50_ms"], 4) for r in got],
-                    "offline_extra_ms_per_frame": round(1000 * float(np.median([r[2] for r in got])), 4),
-                    "charts_built_s": round(built, 2),
-                }
-            )
-            log(f"  cost n={n} {kind} {evidence}: online p50 {rows[-1]['online_ms']['p50_ms']:.3f} ms")
+    # every size and case takes its turn in each round: a slow minute lands on all of them
+    timed: dict[tuple[int, str, str], list[tuple[list[float], list[float], float]]] = {}
+    for _ in range(max(1, rounds)):
+        for n, kind, chart, evidence, walk in cases:
+            timed.setdefault((n, kind, evidence), []).append(_time_walk(chart, params, walk))
+    rows = []
+    for n, kind, _, evidence, _ in cases:
+        got = timed[(n, kind, evidence)]
+        online = [t for r in got for t in r[0]]
+        rows.append(
+            {
+                "n": n,
+                "graph": kind,
+                "evidence": evidence,
+                "rounds": len(got),
+                "online_ms": summarize(online),
+                "filter_ms": summarize([t for r in got for t in r[1]]),
+                # each round's p50: the lowest is the host at its quietest
+                "online_round_p50_ms": [round(summarize(r[0])["p50_ms"], 4) for r in got],
+                "offline_extra_ms_per_frame": round(1000 * float(np.median([r[2] for r in got])), 4),
+                "charts_built_s": round(built[n], 2),
+            }
+        )
+        log(f"  cost n={n} {kind} {evidence}: online p50 {rows[-1]['online_ms']['p50_ms']:.3f} ms")
     return [{"filter": rows}]
 
 
@@ -513,7 +515,7 @@ def main(argv: list[str] | None = None) -> int:
     )
     ap.add_argument("--sizes", default="1000,20000,1000000")
     ap.add_argument("--steps", type=int, default=300)
-    ap.add_argument("--rounds", type=int, default=5, help="cost: passes over each walk, cases taking turns")
+    ap.add_argument("--rounds", type=int, default=5, help="cost: passes per walk, all cases taking turns")
     ap.add_argument("--seeds", default="0,1,2,3", help="synthetic world seeds (the tables show the first)")
     ap.add_argument("--routes", default="drive,reverse,stop-and-go,scattered", help="synthetic query routes")
     ap.add_argument("--cores", type=int, default=2)

@@ -22,7 +22,14 @@ from nightloc.runtime.sequence.frames import natural_key, split_sequences, times
 from nightloc.runtime.sequence.graph import OrderChart, PoseChart, database_chart
 from nightloc.runtime.sequence.hmm import Motion, Observation, SequenceFilter, Step, StepResult, smooth
 from nightloc.runtime.sequence.params import SequenceParams
-from nightloc.runtime.sequence.rig import Rig, camera_answers, hypotheses, support_of, vehicle_of
+from nightloc.runtime.sequence.rig import (
+    Coverage,
+    Rig,
+    camera_answers,
+    hypotheses,
+    support_of,
+    vehicle_of,
+)
 
 
 # -- the model ---------------------------------------------------------------------------------
@@ -519,6 +526,93 @@ def test_rig_picks_the_vehicle_pose_the_cameras_agree_on():
     np.testing.assert_allclose(got, [0.8, 0.8, 0.425, 0.0])
 
 
+def _yaw(deg: float, x: float = 0.0, y: float = 0.0) -> np.ndarray:
+    a = np.radians(deg)
+    T = np.eye(4)
+    T[:2, :2] = [[np.cos(a), -np.sin(a)], [np.sin(a), np.cos(a)]]
+    T[:2, 3] = x, y
+    return T
+
+
+def _facing_rig() -> Rig:
+    """RobotCar's layout: left and right cameras look sideways, the rear one back (a camera
+    looks along its z axis; vehicle x forward, y left)."""
+    look = {"left": 90.0, "rear": 180.0, "right": -90.0}
+    ext = {}
+    for cam, yaw in look.items():
+        cam_to_body = np.array([[0.0, 0.0, 1.0], [-1.0, 0.0, 0.0], [0.0, -1.0, 0.0]])  # z forward
+        E = _yaw(yaw, *{"left": (0.0, 0.8), "rear": (-2.0, 0.0), "right": (0.0, -0.8)}[cam])
+        E[:3, :3] = E[:3, :3] @ cam_to_body
+        ext[cam] = E
+    return Rig(ext)
+
+
+def _forward_drive(rig: Rig, places: int = 10) -> list[ImageRecord]:
+    """Database images of a drive east along x, every camera every 10 m (id = 3 * place + cam)."""
+    return [
+        ImageRecord(
+            f"db/{cam}/{i}.jpg",
+            Path("x"),
+            "overcast-reference",
+            cam,
+            Pose.from_cam_to_world(_yaw(0.0, 10.0 * i) @ rig.extrinsics[cam]),
+        )
+        for i in range(places)
+        for cam in ("left", "rear", "right")
+    ]
+
+
+def test_coverage_finds_the_database_images_a_pose_sees():
+    rig = _facing_rig()
+    recs = _forward_drive(rig)
+    cov = Coverage(recs)
+    left_at_30 = recs[9].pose.cam_to_world()
+    moved = [left_at_30.copy() for _ in range(4)]
+    moved[1][0, 3] += 4.0  # within 5 m
+    moved[2][0, 3] += 105.0  # beyond the drive's end
+    moved[3][:3, :3] = _yaw(-90.0)[:3, :3] @ left_at_30[:3, :3]  # looks ahead, as no image does
+    np.testing.assert_array_equal(cov.covered(np.stack(moved)), [True, True, False, False])
+    # a car turned round: its left and right cameras see what the other side's saw, its rear
+    # camera looks east, where no database camera looked
+    turned = _yaw(180.0, 30.0)
+    got = {c: bool(cov.covered((turned @ rig.extrinsics[c])[None])[0]) for c in ("left", "rear", "right")}
+    assert got == {"left": True, "rear": False, "right": True}
+    assert not Coverage([]).covered(turned[None]).any()
+
+
+def test_a_rig_turned_round_is_not_outvoted_by_the_camera_that_cannot_see():
+    """The car drives the database's route the other way: its left camera retrieves the
+    database's right image of place 3 and its right camera the left one. Its rear camera looks
+    where no database camera did and retrieves a wrong place (7), which, with a weaker left and
+    right candidate there, backs a forward-facing car at place 7 with all three cameras."""
+    rig = _facing_rig()
+    recs = _forward_drive(rig)
+    cam_id = {"left": 0, "rear": 1, "right": 2}
+    at = lambda place, cam: 3 * place + cam_id[cam]  # noqa: E731
+    cands = {
+        "left": (np.array([at(3, "right"), at(7, "left")]), np.array([0.9, 0.7])),
+        "right": (np.array([at(3, "left"), at(7, "right")]), np.array([0.85, 0.7])),
+        "rear": (np.array([at(7, "rear")]), np.array([0.8])),
+    }
+    truth = _yaw(180.0, 30.0)
+    old = hypotheses(cands, recs, rig)
+    ids, _, best = old.per_state()
+    assert old.vehicles[best[0]][0, 3] == pytest.approx(70.0)  # without coverage: outvoted
+    hyp = hypotheses(cands, recs, rig, coverage=Coverage(recs))
+    ids, support, best = hyp.per_state()
+    np.testing.assert_allclose(hyp.vehicles[best[0]], truth, atol=1e-9)
+    # the rear camera counts with its typical value (what it adds where it sees): 0.8
+    assert hyp.typical["rear"] == pytest.approx(0.8)
+    # the turned car's two images (left's and right's), then the forward car's three
+    np.testing.assert_allclose(support, [(0.9 + 0.85 + 0.8) / 3] * 2 + [(0.7 + 0.8 + 0.7) / 3] * 3)
+    ans = camera_answers(hyp, hyp.vehicles[best[0]], rig, ["left", "right"])
+    assert ans["left"][1] == at(3, "right") and ans["right"][1] == at(3, "left")
+    # a predicted state keeps the same rule: place 5's forward car, which no candidate backs,
+    # has 0 from the left and right cameras (they see the database there) and 0 from the rear
+    got = support_of(hyp, np.array([at(5, "left"), at(7, "left")]), recs, rig, coverage=Coverage(recs))
+    np.testing.assert_allclose(got, [0.0, (0.7 + 0.8 + 0.7) / 3])
+
+
 # -- nightloc-run --sequence on real Gardens Point night walks -----------------------------------
 def _r1(jsonl: Path) -> float:
     rows = [json.loads(line) for line in jsonl.read_text().splitlines()]
@@ -1001,12 +1095,16 @@ def test_sequence_benchmark_cost_part_and_its_report(tmp_path):
 
 def test_sequence_report_sums_the_synthetic_seeds_against_each_variants_base():
     """The per-route tables show the first seed; the summary sums, over seeds and routes, the
-    queries each variant localizes more or fewer than its base (4 queries per camera here)."""
+    queries each variant localizes more or fewer than its base (4 queries per camera here); the
+    rig's base is single images."""
     from benchmarks.report import section_sequence
 
     rows = []
-    for seed, single, online in ((3, [50, 50, 50], [50, 50, 75]), (5, [25, 25, 50], [0, 25, 50])):
-        for variant, pct in (("single", single), ("online", online)):
+    for seed, single, online, rig in (
+        (3, [50, 50, 50], [50, 50, 75], [75, 75, 75]),
+        (5, [25, 25, 50], [0, 25, 50], [25, 25, 25]),
+    ):
+        for variant, pct in (("single", single), ("online", online), ("rig", rig)):
             cams = {c: pct for c in ("left", "rear", "right")} | {
                 f"{c}_n": 4 for c in ("left", "rear", "right")
             }
@@ -1017,6 +1115,8 @@ def test_sequence_report_sums_the_synthetic_seeds_against_each_variants_base():
     assert "| night | online | 50/50/75 | 50/50/75 | 50/50/75 |" in text
     # seed 3 gains a query at (5 m, 10 deg), seed 5 loses one at (0.25 m, 2 deg): 3 cells of 18 below
     assert "| night (8 per camera) | online vs single | -1/+0/+1 | -1/+0/+1 | -1/+0/+1 | 3 of 18 |" in text
+    # seed 3's rig gains a query at every threshold, seed 5's loses one at (5 m, 10 deg)
+    assert "| night (8 per camera) | rig vs single | +1/+1/+0 | +1/+1/+0 | +1/+1/+0 | 3 of 18 |" in text
 
 
 def test_rig_messages_say_what_is_wrong():

@@ -6,6 +6,11 @@ image @ ``inv(E_c)``). A candidate's support is the mean over the rig's cameras 
 frame of the best score among that camera's candidates agreeing with it (within ``distance``
 metres and ``angle`` degrees; a camera with none adds 0). The vehicle pose is the candidate
 with the most support, and each camera's pose follows from it through its extrinsics.
+
+A camera that sees no database image from a vehicle pose (the car turned round: its rear
+camera looks where no database camera looked) is no evidence for or against that pose: with a
+:class:`Coverage` of the database, it counts with its typical value there, the mean of what it
+adds to the poses it can see, instead of 0.
 """
 
 from __future__ import annotations
@@ -13,7 +18,7 @@ from __future__ import annotations
 import functools
 import os
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
@@ -21,6 +26,7 @@ import numpy as np
 from ..core.errors import FormatError, NightlocError
 from ..core.pose import Pose
 from ..core.records import ImageRecord
+from .hmm import expand_ranges
 
 
 @dataclass(frozen=True)
@@ -72,6 +78,54 @@ class RigParams:
     angle: float = 20.0
 
 
+class Coverage:
+    """Which camera poses the database sees: a pose is covered when a database image lies
+    within ``distance`` metres and ``angle`` degrees of it (the images' centres on a grid of
+    ``distance`` cells; a lookup reads the 27 cells around a pose)."""
+
+    _BITS = 21  # per axis of a cell key
+
+    def __init__(self, records: Sequence[ImageRecord], params: RigParams = RigParams()) -> None:  # noqa: B008
+        T = [r.pose.cam_to_world() for r in records if r.pose is not None]
+        poses = np.stack(T) if T else np.zeros((0, 4, 4))
+        self.params = params
+        self.cell = max(float(params.distance), 1e-6)
+        cells = np.floor(poses[:, :3, 3] / self.cell).astype(np.int64)
+        self.lo = cells.min(axis=0) - 1 if len(cells) else np.zeros(3, np.int64)
+        keys = self._keys(cells)
+        order = np.argsort(keys, kind="stable")
+        self.keys = keys[order]
+        self.centres = poses[order, :3, 3]
+        self.rotations = poses[order, :3, :3].astype(np.float32)
+
+    def _keys(self, cells: np.ndarray) -> np.ndarray:
+        """Each cell's key (-1: outside the grid)."""
+        c = cells - self.lo
+        inside = ((c >= 0) & (c < 1 << self._BITS)).all(axis=-1)
+        keys = (c[..., 0] << (2 * self._BITS)) | (c[..., 1] << self._BITS) | c[..., 2]
+        return np.where(inside, keys, -1)
+
+    def covered(self, poses: np.ndarray) -> np.ndarray:
+        """(A,) bool: whether some database image agrees with each of ``poses`` (A, 4, 4)."""
+        out = np.zeros(len(poses), bool)
+        if not len(poses) or not len(self.keys):
+            return out
+        cells = np.floor(poses[:, :3, 3] / self.cell).astype(np.int64)
+        keys = self._keys(cells[:, None, :] + _AROUND[None]).ravel()  # (A * 27,)
+        first = np.searchsorted(self.keys, keys, "left")
+        count = np.where(keys >= 0, np.searchsorted(self.keys, keys, "right") - first, 0)
+        row, at = expand_ranges(first, count)
+        owner = row // len(_AROUND)
+        dist = np.linalg.norm(self.centres[at] - poses[owner, :3, 3], axis=1)
+        rel = np.einsum("nij,nij->n", self.rotations[at], poses[owner, :3, :3])
+        ang = np.degrees(np.arccos(np.clip((rel - 1) / 2, -1, 1)))
+        out[owner[(dist <= self.params.distance) & (ang <= self.params.angle)]] = True
+        return out
+
+
+_AROUND = np.stack(np.meshgrid(*[np.arange(-1, 2)] * 3, indexing="ij"), -1).reshape(-1, 3)
+
+
 @dataclass
 class Hypotheses:
     """Every camera's candidates of one timestamp as vehicle poses, with their support."""
@@ -82,6 +136,8 @@ class Hypotheses:
     vehicles: np.ndarray  # (H, 4, 4) vehicle-to-world
     support: np.ndarray  # (H,)
     agree: np.ndarray  # (H, H) bool
+    #: per camera: what it adds to a pose it cannot see (its typical value; absent: 0)
+    typical: dict[str, float] = field(default_factory=dict)
 
     def per_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(database ids, best support, hypothesis index) per distinct database id, best first."""
@@ -98,24 +154,46 @@ def support_of(
     records: Sequence[ImageRecord],
     rig: Rig,
     params: RigParams = RigParams(),  # noqa: B008
+    coverage: Coverage | None = None,
 ) -> np.ndarray:
     """The support of the vehicle poses of database images ``ids`` at this timestamp: the mean
     over its cameras of each camera's best score among its candidates that agree with the pose
-    (the support a candidate of that pose would have)."""
+    (the support a candidate of that pose would have; a camera that sees no database image
+    from it: its typical value)."""
     poses = np.stack([own_vehicle(records[int(j)], rig, hyp.cameras[0]) for j in ids])
-    return camera_mean(agreement(poses, hyp.vehicles, params)[1], hyp.cameras, hyp.scores)
+    values = camera_values(agreement(poses, hyp.vehicles, params)[1], hyp.cameras, hyp.scores)
+    out = np.zeros(len(poses))
+    for c, (v, none) in values.items():
+        if coverage is not None and none.any() and c in hyp.typical:
+            blind = _blind(poses, none, rig, c, coverage)
+            v = np.where(blind, hyp.typical[c], v)
+        out += v
+    return out / len(values)
 
 
-def camera_mean(agree: np.ndarray, cameras: Sequence[str], scores: np.ndarray) -> np.ndarray:
-    """Per row of ``agree`` (poses x hypotheses): the mean over the cameras of each camera's
-    best score among the hypotheses the pose agrees with (0 for a camera with none)."""
+def camera_values(
+    agree: np.ndarray, cameras: Sequence[str], scores: np.ndarray
+) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per camera, per row of ``agree`` (poses x hypotheses): (its best score among the
+    hypotheses the pose agrees with, 0 where none; whether there are none)."""
     cams = np.asarray(cameras)
-    names = sorted(set(cameras))
-    out = np.zeros(len(agree))
-    for c in names:
+    out = {}
+    for c in sorted(set(cameras)):
         mine = cams == c
-        out += np.max(np.where(agree[:, mine], scores[mine][None, :], 0.0), axis=1)
-    return out / len(names)
+        best = np.max(np.where(agree[:, mine], scores[mine][None, :], -np.inf), axis=1)
+        none = ~np.isfinite(best)
+        out[c] = (np.where(none, 0.0, np.maximum(best, 0.0)), none)
+    return out
+
+
+def _blind(poses: np.ndarray, none: np.ndarray, rig: Rig, cam: str, coverage: Coverage) -> np.ndarray:
+    """Of the vehicle ``poses`` where camera ``cam`` has no agreeing candidate (``none``), those
+    from which it sees no database image."""
+    blind = np.zeros(len(poses), bool)
+    rows = np.flatnonzero(none)
+    if len(rows):
+        blind[rows] = ~coverage.covered(poses[rows] @ rig.camera(cam))
+    return blind
 
 
 def agreement(a: np.ndarray, b: np.ndarray, params: RigParams) -> tuple[np.ndarray, np.ndarray]:
@@ -132,8 +210,10 @@ def hypotheses(
     records: Sequence[ImageRecord],
     rig: Rig,
     params: RigParams = RigParams(),  # noqa: B008
+    coverage: Coverage | None = None,
 ) -> Hypotheses:
-    """The vehicle hypotheses of one timestamp from ``{camera: (db ids, scores)}``."""
+    """The vehicle hypotheses of one timestamp from ``{camera: (db ids, scores)}``; with
+    ``coverage``, a camera counts with its typical value where it sees no database image."""
     cams, ids, scores, vehicles = [], [], [], []
     for cam, (cid, csc) in candidates.items():
         inv_e = rig.to_vehicle(cam)
@@ -150,7 +230,16 @@ def hypotheses(
     v = np.stack(vehicles)
     agree = agreement(v, v, params)[1]
     sc = np.asarray(scores)
-    return Hypotheses(cams, np.asarray(ids, np.int64), sc, v, camera_mean(agree, cams, sc), agree)
+    support = np.zeros(len(v))
+    typical: dict[str, float] = {}
+    values = camera_values(agree, cams, sc)
+    for c, (val, none) in values.items():
+        if coverage is not None:
+            blind = _blind(v, none, rig, c, coverage)
+            typical[c] = float(val[~blind].mean()) if (~blind).any() else 0.0
+            val = np.where(blind, typical[c], val)
+        support += val
+    return Hypotheses(cams, np.asarray(ids, np.int64), sc, v, support / len(values), agree, typical)
 
 
 def vehicle_of(hyp: Hypotheses, db_id: int, records: Sequence[ImageRecord], rig: Rig) -> np.ndarray:

@@ -31,7 +31,16 @@ from .frames import Frame, FrameSequence, split_sequences
 from .graph import database_chart
 from .hmm import Observation, SequenceFilter, Step, StepResult
 from .params import MODES, SequenceParams
-from .rig import Hypotheses, Rig, RigParams, camera_answers, hypotheses, support_of, vehicle_of
+from .rig import (
+    Coverage,
+    Hypotheses,
+    Rig,
+    RigParams,
+    camera_answers,
+    hypotheses,
+    support_of,
+    vehicle_of,
+)
 
 #: a :class:`~nightloc.runtime.localize.localizer.Localizer` (or anything with its ``index`` and ``k``)
 Localizer = Any
@@ -204,6 +213,8 @@ class SequenceRunner:
             )
         rig = options.rig.extrinsics if options.rig is not None else None
         self.chart, self.geometry = database_chart(self.records, options.params, rig)
+        # where the database sees from: a camera that sees nothing from a pose is no evidence
+        self.coverage = Coverage(self.records, options.rig_params) if rig is not None else None
 
     def split(
         self,
@@ -320,12 +331,16 @@ class SequenceRunner:
     ) -> tuple[Hypotheses, Observation]:
         assert self.options.rig is not None
         cands = {f.camera: (loc.cand_ids, loc.cand_scores) for f, loc in group}
-        hyp = hypotheses(cands, self.records, self.options.rig, self.options.rig_params)
+        hyp = hypotheses(cands, self.records, self.options.rig, self.options.rig_params, self.coverage)
         ids, support, _ = hyp.per_state()
         scale = float(np.mean([np.std(loc.cand_scores) for _, loc in group]))
         rig, rp = self.options.rig, self.options.rig_params
         return hyp, Observation(
-            ids, support, lambda j: support_of(hyp, j, self.records, rig, rp), scale=scale, repeat=repeat
+            ids,
+            support,
+            lambda j: support_of(hyp, j, self.records, rig, rp, self.coverage),
+            scale=scale,
+            repeat=repeat,
         )
 
     def _write(
