@@ -24,7 +24,9 @@ from nightloc.runtime.sequence.hmm import Motion, Observation, SequenceFilter, S
 from nightloc.runtime.sequence.params import SequenceParams
 from nightloc.runtime.sequence.rig import (
     Coverage,
+    Orientation,
     Rig,
+    RigParams,
     camera_answers,
     hypotheses,
     support_of,
@@ -611,6 +613,83 @@ def test_a_rig_turned_round_is_not_outvoted_by_the_camera_that_cannot_see():
     # has 0 from the left and right cameras (they see the database there) and 0 from the rear
     got = support_of(hyp, np.array([at(5, "left"), at(7, "left")]), recs, rig, coverage=Coverage(recs))
     np.testing.assert_allclose(got, [0.0, (0.7 + 0.8 + 0.7) / 3])
+
+
+def test_orientation_keeps_the_blind_rule_for_a_sequence_that_drives_the_other_way():
+    """The turned car of the test above leads by 0.117; a timestamp where a forward car leads
+    by more (0.3) keeps the blind rule while the last window's margins sum above 0, and after
+    enough such timestamps the sequence drives the database's way: a blind camera adds 0."""
+    rig = _facing_rig()
+    recs = _forward_drive(rig)
+    cov = Coverage(recs)
+    at = lambda place, cam: 3 * place + {"left": 0, "rear": 1, "right": 2}[cam]  # noqa: E731
+    turned = hypotheses(
+        {
+            "left": (np.array([at(3, "right"), at(7, "left")]), np.array([0.9, 0.7])),
+            "right": (np.array([at(3, "left"), at(7, "right")]), np.array([0.85, 0.7])),
+            "rear": (np.array([at(7, "rear")]), np.array([0.8])),
+        },
+        recs,
+        rig,
+        coverage=cov,
+    )
+    forward = hypotheses(
+        {
+            "left": (np.array([at(3, "right"), at(7, "left")]), np.array([0.6, 0.9])),
+            "right": (np.array([at(3, "left"), at(7, "right")]), np.array([0.6, 0.9])),
+            "rear": (np.array([at(7, "rear")]), np.array([0.9])),
+        },
+        recs,
+        rig,
+        coverage=cov,
+    )
+    assert turned.blind_margin() == pytest.approx((0.9 + 0.85 + 0.8) / 3 - (0.7 + 0.8 + 0.7) / 3)
+    assert forward.blind_margin() == pytest.approx((0.6 + 0.6 + 0.9) / 3 - 0.9)
+    orient = Orientation(window=3)
+    assert orient(turned) is turned and orient(turned) is turned
+    assert orient(forward) is forward  # 0.117 + 0.117 - 0.2 > 0: still turned round
+    chosen = orient(forward)  # the window: 0.117 - 0.2 - 0.2
+    assert chosen.typical == {} and chosen.strict is None
+    np.testing.assert_allclose(chosen.support, forward.strict)
+    assert chosen.support[0] == pytest.approx((0.6 + 0.6 + 0.0) / 3)  # the rear camera's 0
+    # without a coverage nothing is blind and the rule cannot matter
+    plain = hypotheses({"left": (np.array([at(3, "right")]), np.array([0.9]))}, recs, rig)
+    assert plain.blind_margin() == 0.0 and plain.without_blind_rule() is plain
+    with pytest.raises(ValueError, match="window >= 1"):
+        RigParams(window=0)
+
+
+def test_a_rig_driven_the_other_way_localizes_as_well_as_its_side_cameras(offtheshelf_graph, tmp_path):
+    """The seed-0 world driven the other way (the car turned round): its left camera sees what
+    the database's right camera saw, and its rear camera looks where no database camera looked
+    (0 of 12 alone). By day ``--rig`` localized none of it (the rear camera's 0 outvoted the
+    side cameras); now every camera, the rear one too, is at least as good through the rig as the
+    best side camera alone, and the sequence keeps it."""
+    from nightloc.synth import synthesize
+
+    world = synthesize(tmp_path / "world", seed=0, route="reverse")
+    model = offtheshelf_graph.parent
+    r = CliRunner().invoke(
+        index_cli, ["--model", str(model), "--db", str(world), "-o", str(tmp_path / "idx"), "-q"]
+    )
+    assert r.exit_code == 0, r.output
+    cond = "overcast-summer"
+    base = ["--condition", cond, "--model", str(model), "--index", str(tmp_path / "idx"), "-q"]
+    hits = {}
+    for name, extra in {
+        "single": [],
+        "rig": ["--rig"],
+        "rig+online": ["--rig", "--sequence", "online"],
+    }.items():
+        out = tmp_path / f"{name.replace('+', '_')}.txt"
+        r = CliRunner().invoke(run_cli, [str(world / "images" / cond), *base, *extra, "-o", str(out)])
+        assert r.exit_code == 0, r.output
+        hits[name] = {cam: n[-1] for cam, n in _hits(world, out, cond).items()}  # (5 m, 10 deg)
+    single = hits["single"]
+    assert single["rear"] == 0 and min(single["left"], single["right"]) > 6, hits
+    best = max(single["left"], single["right"])
+    assert all(hits["rig"][c] >= best for c in single), hits
+    assert all(hits["rig+online"][c] >= hits["rig"][c] for c in single), hits
 
 
 # -- nightloc-run --sequence on real Gardens Point night walks -----------------------------------

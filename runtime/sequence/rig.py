@@ -10,11 +10,15 @@ with the most support, and each camera's pose follows from it through its extrin
 A camera that sees no database image from a vehicle pose (the car turned round: its rear
 camera looks where no database camera looked) is no evidence for or against that pose: with a
 :class:`Coverage` of the database, it counts with its typical value there, the mean of what it
-adds to the poses it can see, instead of 0.
+adds to the poses it can see, instead of 0, while the sequence's last timestamps say the car
+drives the database's route the other way (:class:`Orientation`; the database's way, a pose of
+the car turned round must still beat the blind camera's 0).
 """
 
 from __future__ import annotations
 
+import collections
+import dataclasses
 import functools
 import os
 from collections.abc import Sequence
@@ -72,10 +76,16 @@ class Rig:
 
 @dataclass(frozen=True)
 class RigParams:
-    """When two cameras' vehicle poses agree."""
+    """When two cameras' vehicle poses agree, and how many timestamps say which way a sequence
+    drives (:class:`Orientation`)."""
 
     distance: float = 5.0
     angle: float = 20.0
+    window: int = 10
+
+    def __post_init__(self) -> None:
+        if not (self.distance > 0 and self.angle > 0 and self.window >= 1):
+            raise ValueError(f"invalid rig parameters {self}: distance and angle > 0, window >= 1")
 
 
 class Coverage:
@@ -138,6 +148,24 @@ class Hypotheses:
     agree: np.ndarray  # (H, H) bool
     #: per camera: what it adds to a pose it cannot see (its typical value; absent: 0)
     typical: dict[str, float] = field(default_factory=dict)
+    #: (H,) the support with 0 for a camera that cannot see (None: no camera is blind)
+    strict: np.ndarray | None = None
+
+    def blind_margin(self) -> float:
+        """How far the best pose some camera cannot see leads the best pose every camera sees
+        (0 when either kind is missing)."""
+        if self.strict is None:
+            return 0.0
+        blind = self.strict != self.support
+        if blind.all() or not blind.any():
+            return 0.0
+        return float(self.support[blind].max() - self.support[~blind].max())
+
+    def without_blind_rule(self) -> Hypotheses:
+        """The same hypotheses with a blind camera's 0 (the database's way of driving)."""
+        if self.strict is None:
+            return self
+        return dataclasses.replace(self, support=self.strict, typical={}, strict=None)
 
     def per_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(database ids, best support, hypothesis index) per distinct database id, best first."""
@@ -230,16 +258,34 @@ def hypotheses(
     v = np.stack(vehicles)
     agree = agreement(v, v, params)[1]
     sc = np.asarray(scores)
-    support = np.zeros(len(v))
+    support, strict = np.zeros(len(v)), np.zeros(len(v))
     typical: dict[str, float] = {}
     values = camera_values(agree, cams, sc)
     for c, (val, none) in values.items():
+        strict += val
         if coverage is not None:
             blind = _blind(v, none, rig, c, coverage)
             typical[c] = float(val[~blind].mean()) if (~blind).any() else 0.0
             val = np.where(blind, typical[c], val)
         support += val
-    return Hypotheses(cams, np.asarray(ids, np.int64), sc, v, support / len(values), agree, typical)
+    n = len(values)
+    return Hypotheses(
+        cams, np.asarray(ids, np.int64), sc, v, support / n, agree, typical, strict / n if coverage else None
+    )
+
+
+class Orientation:
+    """Whether a sequence drives the database's way or turned round, from its last ``window``
+    timestamps: the sum of their :meth:`Hypotheses.blind_margin`. Turned round, a camera that
+    cannot see is no evidence; the database's way, it adds 0 (a pose of the car turned round
+    must then beat the rear camera too)."""
+
+    def __init__(self, window: int = 10) -> None:
+        self.margins: collections.deque[float] = collections.deque(maxlen=window)
+
+    def __call__(self, hyp: Hypotheses) -> Hypotheses:
+        self.margins.append(hyp.blind_margin())
+        return hyp if sum(self.margins) > 0 else hyp.without_blind_rule()
 
 
 def vehicle_of(hyp: Hypotheses, db_id: int, records: Sequence[ImageRecord], rig: Rig) -> np.ndarray:

@@ -34,6 +34,7 @@ from .params import MODES, SequenceParams
 from .rig import (
     Coverage,
     Hypotheses,
+    Orientation,
     Rig,
     RigParams,
     camera_answers,
@@ -287,10 +288,11 @@ class SequenceRunner:
         if self.options.mode is not None and len(steps) == 1 and self.options.rig is None:
             rep.notes.append(f"sequence {seq.id} has one image: it keeps its single-image answer")
             return frames
+        orient = Orientation(self.options.rig_params.window)  # which way the car drives
         if self.options.mode is None:  # the rig alone: each timestamp by itself
             for g, _ in steps:
                 t0 = time.perf_counter()
-                hyp, obs = self._rig_obs(g)
+                hyp, obs = self._rig_obs(g, orient)
                 self._write(g, int(obs.ids[0]), float(obs.scores[0]), hyp, base, time.perf_counter() - t0)
             return frames
         params = self.options.params
@@ -306,7 +308,7 @@ class SequenceRunner:
             # a wait: every camera of the timestamp repeats its frame before (each one's is kept)
             repeat = all([waits[f.camera](loc, step.frames == 1) for f, loc in g])
             hyp, obs = (
-                self._rig_obs(g, repeat)
+                self._rig_obs(g, orient, repeat)
                 if self.options.rig is not None
                 else (None, observation(g[0][1], vectors, repeat))  # type: ignore[arg-type]
             )
@@ -327,14 +329,14 @@ class SequenceRunner:
         return frames
 
     def _rig_obs(
-        self, group: list[tuple[Frame, Localization]], repeat: bool = False
+        self, group: list[tuple[Frame, Localization]], orient: Orientation, repeat: bool = False
     ) -> tuple[Hypotheses, Observation]:
         assert self.options.rig is not None
         cands = {f.camera: (loc.cand_ids, loc.cand_scores) for f, loc in group}
-        hyp = hypotheses(cands, self.records, self.options.rig, self.options.rig_params, self.coverage)
+        rig, rp = self.options.rig, self.options.rig_params
+        hyp = orient(hypotheses(cands, self.records, rig, rp, self.coverage))
         ids, support, _ = hyp.per_state()
         scale = float(np.mean([np.std(loc.cand_scores) for _, loc in group]))
-        rig, rp = self.options.rig, self.options.rig_params
         return hyp, Observation(
             ids,
             support,
