@@ -6,6 +6,7 @@ import json
 import re
 import shutil
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 import pytest
@@ -564,6 +565,22 @@ def _forward_drive(rig: Rig, places: int = 10) -> list[ImageRecord]:
     ]
 
 
+def _at(place: int, cam: str) -> int:
+    """The id of camera ``cam``'s image of ``place`` in :func:`_forward_drive`."""
+    return 3 * place + {"left": 0, "rear": 1, "right": 2}[cam]
+
+
+def _two_cars(turned: tuple[float, float], forward: tuple[float, float, float]) -> dict[str, Any]:
+    """Candidates for a car turned round at place 3 (its left camera retrieves the database's
+    right image, its right camera the left one; scores ``turned``) and for a forward car at place
+    7 (left, right and rear images; scores ``forward``)."""
+    return {
+        "left": (np.array([_at(3, "right"), _at(7, "left")]), np.array([turned[0], forward[0]])),
+        "right": (np.array([_at(3, "left"), _at(7, "right")]), np.array([turned[1], forward[1]])),
+        "rear": (np.array([_at(7, "rear")]), np.array([forward[2]])),
+    }
+
+
 def test_coverage_finds_the_database_images_a_pose_sees():
     rig = _facing_rig()
     recs = _forward_drive(rig)
@@ -589,13 +606,8 @@ def test_a_rig_turned_round_is_not_outvoted_by_the_camera_that_cannot_see():
     right candidate there, backs a forward-facing car at place 7 with all three cameras."""
     rig = _facing_rig()
     recs = _forward_drive(rig)
-    cam_id = {"left": 0, "rear": 1, "right": 2}
-    at = lambda place, cam: 3 * place + cam_id[cam]  # noqa: E731
-    cands = {
-        "left": (np.array([at(3, "right"), at(7, "left")]), np.array([0.9, 0.7])),
-        "right": (np.array([at(3, "left"), at(7, "right")]), np.array([0.85, 0.7])),
-        "rear": (np.array([at(7, "rear")]), np.array([0.8])),
-    }
+    at = _at
+    cands = _two_cars((0.9, 0.85), (0.7, 0.7, 0.8))
     truth = _yaw(180.0, 30.0)
     old = hypotheses(cands, recs, rig)
     ids, _, best = old.per_state()
@@ -622,27 +634,8 @@ def test_orientation_keeps_the_blind_rule_for_a_sequence_that_drives_the_other_w
     rig = _facing_rig()
     recs = _forward_drive(rig)
     cov = Coverage(recs)
-    at = lambda place, cam: 3 * place + {"left": 0, "rear": 1, "right": 2}[cam]  # noqa: E731
-    turned = hypotheses(
-        {
-            "left": (np.array([at(3, "right"), at(7, "left")]), np.array([0.9, 0.7])),
-            "right": (np.array([at(3, "left"), at(7, "right")]), np.array([0.85, 0.7])),
-            "rear": (np.array([at(7, "rear")]), np.array([0.8])),
-        },
-        recs,
-        rig,
-        coverage=cov,
-    )
-    forward = hypotheses(
-        {
-            "left": (np.array([at(3, "right"), at(7, "left")]), np.array([0.6, 0.9])),
-            "right": (np.array([at(3, "left"), at(7, "right")]), np.array([0.6, 0.9])),
-            "rear": (np.array([at(7, "rear")]), np.array([0.9])),
-        },
-        recs,
-        rig,
-        coverage=cov,
-    )
+    turned = hypotheses(_two_cars((0.9, 0.85), (0.7, 0.7, 0.8)), recs, rig, coverage=cov)
+    forward = hypotheses(_two_cars((0.6, 0.6), (0.9, 0.9, 0.9)), recs, rig, coverage=cov)
     assert turned.blind_margin() == pytest.approx((0.9 + 0.85 + 0.8) / 3 - (0.7 + 0.8 + 0.7) / 3)
     assert forward.blind_margin() == pytest.approx((0.6 + 0.6 + 0.9) / 3 - 0.9)
     orient = Orientation(window=3)
@@ -653,7 +646,7 @@ def test_orientation_keeps_the_blind_rule_for_a_sequence_that_drives_the_other_w
     np.testing.assert_allclose(chosen.support, forward.strict)
     assert chosen.support[0] == pytest.approx((0.6 + 0.6 + 0.0) / 3)  # the rear camera's 0
     # without a coverage nothing is blind and the rule cannot matter
-    plain = hypotheses({"left": (np.array([at(3, "right")]), np.array([0.9]))}, recs, rig)
+    plain = hypotheses({"left": (np.array([_at(3, "right")]), np.array([0.9]))}, recs, rig)
     assert plain.blind_margin() == 0.0 and plain.without_blind_rule() is plain
     with pytest.raises(ValueError, match="window >= 1"):
         RigParams(window=0)
