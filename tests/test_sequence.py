@@ -642,7 +642,7 @@ def test_orientation_keeps_the_blind_rule_for_a_sequence_that_drives_the_other_w
     assert orient(turned) is turned and orient(turned) is turned
     assert orient(forward) is forward  # 0.117 + 0.117 - 0.2 > 0: still turned round
     chosen = orient(forward)  # the window: 0.117 - 0.2 - 0.2
-    assert chosen.typical == {} and chosen.strict is None
+    assert chosen.typical == {} and chosen.strict is None and chosen.blind is None
     np.testing.assert_allclose(chosen.support, forward.strict)
     assert chosen.support[0] == pytest.approx((0.6 + 0.6 + 0.0) / 3)  # the rear camera's 0
     # without a coverage nothing is blind and the rule cannot matter

@@ -148,24 +148,23 @@ class Hypotheses:
     agree: np.ndarray  # (H, H) bool
     #: per camera: what it adds to a pose it cannot see (its typical value; absent: 0)
     typical: dict[str, float] = field(default_factory=dict)
-    #: (H,) the support with 0 for a camera that cannot see (None: no camera is blind)
+    #: (H,) the support with 0 for a camera that cannot see (None: without a coverage)
     strict: np.ndarray | None = None
+    #: (H,) whether some camera cannot see the pose (None: without a coverage)
+    blind: np.ndarray | None = None
 
     def blind_margin(self) -> float:
         """How far the best pose some camera cannot see leads the best pose every camera sees
         (0 when either kind is missing)."""
-        if self.strict is None:
+        if self.blind is None or self.blind.all() or not self.blind.any():
             return 0.0
-        blind = self.strict != self.support
-        if blind.all() or not blind.any():
-            return 0.0
-        return float(self.support[blind].max() - self.support[~blind].max())
+        return float(self.support[self.blind].max() - self.support[~self.blind].max())
 
     def without_blind_rule(self) -> Hypotheses:
         """The same hypotheses with a blind camera's 0 (the database's way of driving)."""
         if self.strict is None:
             return self
-        return dataclasses.replace(self, support=self.strict, typical={}, strict=None)
+        return dataclasses.replace(self, support=self.strict, typical={}, strict=None, blind=None)
 
     def per_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(database ids, best support, hypothesis index) per distinct database id, best first."""
@@ -258,7 +257,7 @@ def hypotheses(
     v = np.stack(vehicles)
     agree = agreement(v, v, params)[1]
     sc = np.asarray(scores)
-    support, strict = np.zeros(len(v)), np.zeros(len(v))
+    support, strict, any_blind = np.zeros(len(v)), np.zeros(len(v)), np.zeros(len(v), bool)
     typical: dict[str, float] = {}
     values = camera_values(agree, cams, sc)
     for c, (val, none) in values.items():
@@ -267,11 +266,13 @@ def hypotheses(
             blind = _blind(v, none, rig, c, coverage)
             typical[c] = float(val[~blind].mean()) if (~blind).any() else 0.0
             val = np.where(blind, typical[c], val)
+            any_blind |= blind
         support += val
     n = len(values)
-    return Hypotheses(
-        cams, np.asarray(ids, np.int64), sc, v, support / n, agree, typical, strict / n if coverage else None
-    )
+    hyp = Hypotheses(cams, np.asarray(ids, np.int64), sc, v, support / n, agree, typical)
+    if coverage is not None:
+        hyp.strict, hyp.blind = strict / n, any_blind
+    return hyp
 
 
 class Orientation:
