@@ -680,6 +680,8 @@ def test_a_rig_driven_the_other_way_localizes_as_well_as_its_side_cameras(offthe
         hits[name] = {cam: n[-1] for cam, n in _hits(world, out, cond).items()}  # (5 m, 10 deg)
     single = hits["single"]
     assert single["rear"] == 0 and min(single["left"], single["right"]) > 6, hits
+    rows = [json.loads(x) for x in (tmp_path / "rig.jsonl").read_text().splitlines()]
+    assert sum(x["sequence"]["rig_turned"] for x in rows) > 3 * len(rows) / 4  # the other way
     best = max(single["left"], single["right"])
     assert all(hits["rig"][c] >= best for c in single), hits
     assert all(hits["rig+online"][c] >= hits["rig"][c] for c in single), hits
@@ -1012,6 +1014,7 @@ def test_rig_and_sequence_localize_more_night_queries_for_every_camera(synth_wor
     )
     rows = [json.loads(x) for x in (tmp_path / "rig.jsonl").read_text().splitlines()]
     assert all(x["sequence"]["rig_cameras"] == 3 and x["sequence"]["mode"] == "online" for x in rows)
+    assert sum(x["sequence"]["rig_turned"] for x in rows) < len(rows) / 4  # the database's way
     # each camera's pose follows from one vehicle pose through the rig
     rig_def = Rig.from_dataset(w["world"])
     poses = {x["name"]: Pose.from_list(x["pose"]) for x in rows}

@@ -367,7 +367,13 @@ class SequenceRunner:
         assert rig is not None
         vehicle = vehicle_of(hyp, db_id, self.records, rig)
         cams = camera_answers(hyp, vehicle, rig, [f.camera for f, _ in group], self.options.rig_params)
-        rig_info = {**info, "rig_support": score, "rig_cameras": len(group)}
+        # turned: the last timestamps say the car drives the database's route the other way
+        rig_info = {
+            **info,
+            "rig_support": score,
+            "rig_cameras": len(group),
+            "rig_turned": hyp.blind is not None,
+        }
         for f, loc in group:
             pose, j, s = cams[f.camera]
             own = s if math.isfinite(s) else own_score(loc, j, self.localizer)
