@@ -289,7 +289,7 @@ class SequenceRunner:
             rep.notes.append(f"sequence {seq.id} has one image: it keeps its single-image answer")
             return frames
         orient = Orientation(self.options.rig_params.window)  # which way the car drives
-        if self.options.mode is None:  # the rig alone: each timestamp by itself
+        if self.options.mode is None:  # the rig alone: each timestamp's own answer (its way: the vote)
             for g, _ in steps:
                 t0 = time.perf_counter()
                 hyp, obs = self._rig_obs(g, orient)
