@@ -629,8 +629,9 @@ def test_a_rig_turned_round_is_not_outvoted_by_the_camera_that_cannot_see():
 
 def test_orientation_keeps_the_blind_rule_for_a_sequence_that_drives_the_other_way():
     """The turned car of the test above leads by 0.117; a timestamp where a forward car leads
-    by more (0.3) keeps the blind rule while the last window's margins sum above 0, and after
-    enough such timestamps the sequence drives the database's way: a blind camera adds 0."""
+    by 0.2 keeps the blind rule while the last window's margins sum above 0, and after enough
+    such timestamps the sequence drives the database's way: a blind camera adds 0. Turned round,
+    the camera that cannot see from the turned car is no evidence for any pose."""
     rig = _facing_rig()
     recs = _forward_drive(rig)
     cov = Coverage(recs)
@@ -639,25 +640,42 @@ def test_orientation_keeps_the_blind_rule_for_a_sequence_that_drives_the_other_w
     assert turned.blind_margin() == pytest.approx((0.9 + 0.85 + 0.8) / 3 - (0.7 + 0.8 + 0.7) / 3)
     assert forward.blind_margin() == pytest.approx((0.6 + 0.6 + 0.9) / 3 - 0.9)
     orient = Orientation(window=3)
-    assert orient(turned) is turned and orient(turned) is turned
-    assert orient(forward) is forward  # 0.117 + 0.117 - 0.2 > 0: still turned round
+    for _ in range(2):
+        got = orient(turned)  # turned round: the rear camera is no evidence for any pose
+        assert got.deaf == {"rear"} and got.strict is not None
+        np.testing.assert_allclose(got.support, turned.support)  # its typical value is its 0.8
+    got = orient(forward)  # 0.117 + 0.117 - 0.2 > 0: still turned round
+    assert got.deaf == {"rear"}
     chosen = orient(forward)  # the window: 0.117 - 0.2 - 0.2
-    assert chosen.typical == {} and chosen.strict is None and chosen.blind is None
+    assert chosen.typical == {} and chosen.strict is None and chosen.blind is None and not chosen.deaf
     np.testing.assert_allclose(chosen.support, forward.strict)
     assert chosen.support[0] == pytest.approx((0.6 + 0.6 + 0.0) / 3)  # the rear camera's 0
+    # turned round, the rear camera's chance match (place 7, 0.9) backs the forward car no more
+    # than any pose: its typical value, over the poses it sees (0.9 three times, and 0 at a
+    # forward car at place 5 that left alone retrieves)
+    cands = _two_cars((0.6, 0.6), (0.9, 0.9, 0.9))
+    cands["left"] = (np.append(cands["left"][0], _at(5, "left")), np.append(cands["left"][1], 0.5))
+    ft = hypotheses(cands, recs, rig, coverage=cov).turned()
+    t = (0.9 * 3 + 0.0) / 4
+    assert ft.deaf == {"rear"} and ft.typical["rear"] == pytest.approx(t)
+    # poses: left's turned car, forward 7, forward 5; right's turned car, forward 7; rear's forward 7
+    expect = [1.2 + t, 1.8 + t, 0.5 + t, 1.2 + t, 1.8 + t, 1.8 + t]
+    np.testing.assert_allclose(ft.support, np.array(expect) / 3)
+    got = support_of(ft, np.array([_at(7, "left"), _at(9, "left")]), recs, rig, coverage=cov)
+    np.testing.assert_allclose(got, [(1.8 + t) / 3, t / 3])  # a predicted state's rear: the same
     # without a coverage nothing is blind and the rule cannot matter
     plain = hypotheses({"left": (np.array([_at(3, "right")]), np.array([0.9]))}, recs, rig)
-    assert plain.blind_margin() == 0.0 and plain.without_blind_rule() is plain
+    assert plain.blind_margin() == 0.0 and plain.without_blind_rule() is plain and plain.turned() is plain
     with pytest.raises(ValueError, match="window >= 1"):
         RigParams(window=0)
 
 
-def test_a_rig_driven_the_other_way_localizes_as_well_as_its_side_cameras(offtheshelf_graph, tmp_path):
+def test_a_rig_driven_the_other_way_localizes_better_than_its_side_cameras(offtheshelf_graph, tmp_path):
     """The seed-0 world driven the other way (the car turned round): its left camera sees what
     the database's right camera saw, and its rear camera looks where no database camera looked
-    (0 of 12 alone). By day ``--rig`` localized none of it (the rear camera's 0 outvoted the
-    side cameras); now every camera, the rear one too, is at least as good through the rig as the
-    best side camera alone, and the sequence keeps it."""
+    (0 of 12 alone; the side cameras 9 each). In the sun ``--rig`` localized none of it (the
+    rear camera's 0 outvoted the side cameras); now every camera, the rear one too, is better
+    through the rig than the best side camera alone, and the sequence keeps it."""
     from nightloc.synth import synthesize
 
     world = synthesize(tmp_path / "world", seed=0, route="reverse")
@@ -666,7 +684,7 @@ def test_a_rig_driven_the_other_way_localizes_as_well_as_its_side_cameras(offthe
         index_cli, ["--model", str(model), "--db", str(world), "-o", str(tmp_path / "idx"), "-q"]
     )
     assert r.exit_code == 0, r.output
-    cond = "overcast-summer"
+    cond = "sun"
     base = ["--condition", cond, "--model", str(model), "--index", str(tmp_path / "idx"), "-q"]
     hits = {}
     for name, extra in {
@@ -683,7 +701,7 @@ def test_a_rig_driven_the_other_way_localizes_as_well_as_its_side_cameras(offthe
     rows = [json.loads(x) for x in (tmp_path / "rig.jsonl").read_text().splitlines()]
     assert sum(x["sequence"]["rig_turned"] for x in rows) > 3 * len(rows) / 4  # the other way
     best = max(single["left"], single["right"])
-    assert all(hits["rig"][c] >= best for c in single), hits
+    assert all(hits["rig"][c] > best for c in single), hits
     assert all(hits["rig+online"][c] >= hits["rig"][c] for c in single), hits
 
 

@@ -152,6 +152,10 @@ class Hypotheses:
     strict: np.ndarray | None = None
     #: (H,) whether some camera cannot see the pose (None: without a coverage)
     blind: np.ndarray | None = None
+    #: per camera: (what it adds to each pose, whether it cannot see the pose)
+    parts: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
+    #: cameras that are no evidence for any pose (:meth:`turned`)
+    deaf: frozenset[str] = frozenset()
 
     def blind_margin(self) -> float:
         """How far the best pose some camera cannot see leads the best pose every camera sees
@@ -164,7 +168,21 @@ class Hypotheses:
         """The same hypotheses with a blind camera's 0 (the database's way of driving)."""
         if self.strict is None:
             return self
-        return dataclasses.replace(self, support=self.strict, typical={}, strict=None, blind=None)
+        return dataclasses.replace(self, support=self.strict, typical={}, strict=None, blind=None, parts={})
+
+    def turned(self) -> Hypotheses:
+        """Driven the other way: the cameras that cannot see from the best pose some camera
+        cannot see (the rear one of a car turned round) are no evidence for any pose, so their
+        chance matches to the database's own rear images back no forward-facing pose (their
+        typical value everywhere)."""
+        if self.blind is None or not self.blind.any():
+            return self
+        best = int(np.flatnonzero(self.blind)[np.argmax(self.support[self.blind])])
+        deaf = frozenset(c for c, (_, b) in self.parts.items() if b[best])
+        support = np.zeros(len(self.support))
+        for c, (v, b) in self.parts.items():
+            support += self.typical[c] if c in deaf else np.where(b, self.typical[c], v)
+        return dataclasses.replace(self, support=support / len(self.parts), deaf=deaf)
 
     def per_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(database ids, best support, hypothesis index) per distinct database id, best first."""
@@ -191,7 +209,9 @@ def support_of(
     values = camera_values(agreement(poses, hyp.vehicles, params)[1], hyp.cameras, hyp.scores)
     out = np.zeros(len(poses))
     for c, (v, none) in values.items():
-        if coverage is not None and none.any() and c in hyp.typical:
+        if c in hyp.deaf:
+            v = np.full(len(poses), hyp.typical[c])
+        elif coverage is not None and none.any() and c in hyp.typical:
             blind = _blind(poses, none, rig, c, coverage)
             v = np.where(blind, hyp.typical[c], v)
         out += v
@@ -259,34 +279,36 @@ def hypotheses(
     sc = np.asarray(scores)
     support, strict, any_blind = np.zeros(len(v)), np.zeros(len(v)), np.zeros(len(v), bool)
     typical: dict[str, float] = {}
+    parts: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     values = camera_values(agree, cams, sc)
     for c, (val, none) in values.items():
         strict += val
         if coverage is not None:
             blind = _blind(v, none, rig, c, coverage)
             typical[c] = float(val[~blind].mean()) if (~blind).any() else 0.0
+            parts[c] = (val, blind)
             val = np.where(blind, typical[c], val)
             any_blind |= blind
         support += val
     n = len(values)
     hyp = Hypotheses(cams, np.asarray(ids, np.int64), sc, v, support / n, agree, typical)
     if coverage is not None:
-        hyp.strict, hyp.blind = strict / n, any_blind
+        hyp.strict, hyp.blind, hyp.parts = strict / n, any_blind, parts
     return hyp
 
 
 class Orientation:
     """Whether a sequence drives the database's way or turned round, from its last ``window``
     timestamps: the sum of their :meth:`Hypotheses.blind_margin`. Turned round, a camera that
-    cannot see is no evidence; the database's way, it adds 0 (a pose of the car turned round
-    must then beat the rear camera too)."""
+    cannot see is no evidence (:meth:`Hypotheses.turned`); the database's way, it adds 0 (a
+    pose of the car turned round must then beat the rear camera too)."""
 
     def __init__(self, window: int = 10) -> None:
         self.margins: collections.deque[float] = collections.deque(maxlen=window)
 
     def __call__(self, hyp: Hypotheses) -> Hypotheses:
         self.margins.append(hyp.blind_margin())
-        return hyp if sum(self.margins) > 0 else hyp.without_blind_rule()
+        return hyp.turned() if sum(self.margins) > 0 else hyp.without_blind_rule()
 
 
 def vehicle_of(hyp: Hypotheses, db_id: int, records: Sequence[ImageRecord], rig: Rig) -> np.ndarray:
