@@ -259,10 +259,18 @@ class _Grid:
         return owner, self._flat[at]
 
 
+def camera_poses(records: Sequence[ImageRecord]) -> np.ndarray | None:
+    """(N, 4, 4) camera-to-world of every record, or None when one has no pose."""
+    if not records or any(r.pose is None for r in records):
+        return None
+    return np.stack([r.pose.cam_to_world() for r in records])  # type: ignore[union-attr]
+
+
 def database_chart(
     records: Sequence[ImageRecord],
     params: SequenceParams,
     rig: dict[str, np.ndarray] | None = None,
+    c2w: np.ndarray | None = None,
 ) -> tuple[Chart, str]:
     """The chart of an indexed database and how its geometry was found: poses where every
     image has one, else the place order of a place set, else the images' name order (a folder
@@ -270,9 +278,10 @@ def database_chart(
 
     With a ``rig`` (camera-to-vehicle by camera name) a state is where its image's *vehicle*
     was, heading along the vehicle's x axis: a step may go from a left-camera image to a
-    rear-camera one of the next place, which the cameras' own headings would forbid."""
-    if records and all(r.pose is not None for r in records):
-        c2w = np.stack([r.pose.cam_to_world() for r in records])  # type: ignore[union-attr]
+    rear-camera one of the next place, which the cameras' own headings would forbid.
+    ``c2w``: the records' :func:`camera_poses`, when the caller has them."""
+    c2w = camera_poses(records) if c2w is None else c2w
+    if c2w is not None:
         if rig:
             inv = {cam: np.linalg.inv(E) for cam, E in rig.items()}
             c2w = np.stack(

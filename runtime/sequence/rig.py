@@ -95,9 +95,17 @@ class Coverage:
 
     _BITS = 21  # per axis of a cell key
 
-    def __init__(self, records: Sequence[ImageRecord], params: RigParams = RigParams()) -> None:  # noqa: B008
-        T = [r.pose.cam_to_world() for r in records if r.pose is not None]
-        poses = np.stack(T) if T else np.zeros((0, 4, 4))
+    def __init__(
+        self,
+        records: Sequence[ImageRecord],
+        params: RigParams = RigParams(),  # noqa: B008
+        c2w: np.ndarray | None = None,
+    ) -> None:
+        """``c2w``: the records' camera-to-world poses, when the caller has them."""
+        if c2w is None:
+            T = [r.pose.cam_to_world() for r in records if r.pose is not None]
+            c2w = np.stack(T) if T else np.zeros((0, 4, 4))
+        poses: np.ndarray = c2w
         self.params = params
         self.cell = max(float(params.distance), 1e-6)
         cells = np.floor(poses[:, :3, 3] / self.cell).astype(np.int64)
@@ -148,41 +156,51 @@ class Hypotheses:
     agree: np.ndarray  # (H, H) bool
     #: per camera: what it adds to a pose it cannot see (its typical value; absent: 0)
     typical: dict[str, float] = field(default_factory=dict)
-    #: (H,) the support with 0 for a camera that cannot see (None: without a coverage)
-    strict: np.ndarray | None = None
-    #: (H,) whether some camera cannot see the pose (None: without a coverage)
-    blind: np.ndarray | None = None
-    #: per camera: (what it adds to each pose, whether it cannot see the pose)
+    #: per camera: (what it adds to each pose, 0 without an agreeing candidate; whether it
+    #: cannot see the pose); empty without a coverage, or with the blind rule off
     parts: dict[str, tuple[np.ndarray, np.ndarray]] = field(default_factory=dict)
     #: cameras that are no evidence for any pose (:meth:`turned`)
     deaf: frozenset[str] = frozenset()
 
+    @property
+    def strict(self) -> np.ndarray | None:
+        """(H,) the support with 0 for a camera that cannot see (None: no parts)."""
+        if not self.parts:
+            return None
+        return sum(v for v, _ in self.parts.values()) / len(self.parts)  # type: ignore[return-value]
+
+    @property
+    def blind(self) -> np.ndarray | None:
+        """(H,) whether some camera cannot see the pose (None: no parts)."""
+        if not self.parts:
+            return None
+        return np.any([b for _, b in self.parts.values()], axis=0)
+
     def blind_margin(self) -> float:
         """How far the best pose some camera cannot see leads the best pose every camera sees
         (0 when either kind is missing)."""
-        if self.blind is None or self.blind.all() or not self.blind.any():
+        blind = self.blind
+        if blind is None or blind.all() or not blind.any():
             return 0.0
-        return float(self.support[self.blind].max() - self.support[~self.blind].max())
+        return float(self.support[blind].max() - self.support[~blind].max())
 
     def without_blind_rule(self) -> Hypotheses:
         """The same hypotheses with a blind camera's 0 (the database's way of driving)."""
-        if self.strict is None:
+        if not self.parts:
             return self
-        return dataclasses.replace(self, support=self.strict, typical={}, strict=None, blind=None, parts={})
+        return dataclasses.replace(self, support=self.strict, typical={}, parts={})
 
     def turned(self) -> Hypotheses:
         """Driven the other way: the cameras that cannot see from the best pose some camera
         cannot see (the rear one of a car turned round) are no evidence for any pose, so their
         chance matches to the database's own rear images back no forward-facing pose (their
         typical value everywhere)."""
-        if self.blind is None or not self.blind.any():
+        blind = self.blind
+        if blind is None or not blind.any():
             return self
-        best = int(np.flatnonzero(self.blind)[np.argmax(self.support[self.blind])])
+        best = int(np.flatnonzero(blind)[np.argmax(self.support[blind])])
         deaf = frozenset(c for c, (_, b) in self.parts.items() if b[best])
-        support = np.zeros(len(self.support))
-        for c, (v, b) in self.parts.items():
-            support += self.typical[c] if c in deaf else np.where(b, self.typical[c], v)
-        return dataclasses.replace(self, support=support / len(self.parts), deaf=deaf)
+        return dataclasses.replace(self, support=combine(self.parts, self.typical, deaf), deaf=deaf)
 
     def per_state(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
         """(database ids, best support, hypothesis index) per distinct database id, best first."""
@@ -207,15 +225,28 @@ def support_of(
     from it: its typical value)."""
     poses = np.stack([own_vehicle(records[int(j)], rig, hyp.cameras[0]) for j in ids])
     values = camera_values(agreement(poses, hyp.vehicles, params)[1], hyp.cameras, hyp.scores)
-    out = np.zeros(len(poses))
-    for c, (v, none) in values.items():
-        if c in hyp.deaf:
-            v = np.full(len(poses), hyp.typical[c])
-        elif coverage is not None and none.any() and c in hyp.typical:
-            blind = _blind(poses, none, rig, c, coverage)
-            v = np.where(blind, hyp.typical[c], v)
-        out += v
-    return out / len(values)
+    if coverage is None or not hyp.parts:  # the blind rule off: a blind camera adds 0
+        return combine({c: (v, np.zeros(len(v), bool)) for c, (v, _) in values.items()}, {})
+    parts = {
+        c: (v, none if c in hyp.deaf else _blind(poses, none, rig, c, coverage))  # deaf: no lookup
+        for c, (v, none) in values.items()
+    }
+    return combine(parts, hyp.typical, hyp.deaf)
+
+
+def combine(
+    parts: dict[str, tuple[np.ndarray, np.ndarray]],
+    typical: dict[str, float],
+    deaf: frozenset[str] = frozenset(),
+) -> np.ndarray:
+    """The support of each pose: the mean over the cameras of what each adds to it (``parts``:
+    its value and whether it cannot see the pose), a blind camera its ``typical`` value, a
+    ``deaf`` one its typical value everywhere."""
+    out = np.zeros(len(next(iter(parts.values()))[0]))
+    for c, (v, blind) in parts.items():
+        t = typical.get(c, 0.0)
+        out += t if c in deaf else np.where(blind, t, v)
+    return out / len(parts)
 
 
 def camera_values(
@@ -277,24 +308,14 @@ def hypotheses(
     v = np.stack(vehicles)
     agree = agreement(v, v, params)[1]
     sc = np.asarray(scores)
-    support, strict, any_blind = np.zeros(len(v)), np.zeros(len(v)), np.zeros(len(v), bool)
-    typical: dict[str, float] = {}
-    parts: dict[str, tuple[np.ndarray, np.ndarray]] = {}
     values = camera_values(agree, cams, sc)
-    for c, (val, none) in values.items():
-        strict += val
-        if coverage is not None:
-            blind = _blind(v, none, rig, c, coverage)
-            typical[c] = float(val[~blind].mean()) if (~blind).any() else 0.0
-            parts[c] = (val, blind)
-            val = np.where(blind, typical[c], val)
-            any_blind |= blind
-        support += val
-    n = len(values)
-    hyp = Hypotheses(cams, np.asarray(ids, np.int64), sc, v, support / n, agree, typical)
-    if coverage is not None:
-        hyp.strict, hyp.blind, hyp.parts = strict / n, any_blind, parts
-    return hyp
+    hyp_ids = np.asarray(ids, np.int64)
+    if coverage is None:
+        parts = {c: (val, np.zeros(len(val), bool)) for c, (val, _) in values.items()}
+        return Hypotheses(cams, hyp_ids, sc, v, combine(parts, {}), agree)
+    parts = {c: (val, _blind(v, none, rig, c, coverage)) for c, (val, none) in values.items()}
+    typical = {c: float(val[~b].mean()) if (~b).any() else 0.0 for c, (val, b) in parts.items()}
+    return Hypotheses(cams, hyp_ids, sc, v, combine(parts, typical), agree, typical, parts)
 
 
 class Orientation:

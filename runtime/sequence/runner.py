@@ -28,7 +28,7 @@ from ..core.pose import Pose
 from ..core.records import ImageRecord
 from .fallback import Decider, decide, decision_json
 from .frames import Frame, FrameSequence, split_sequences
-from .graph import database_chart
+from .graph import camera_poses, database_chart
 from .hmm import Observation, SequenceFilter, Step, StepResult
 from .params import MODES, SequenceParams
 from .rig import (
@@ -213,9 +213,10 @@ class SequenceRunner:
                 f"{len(self.records)} images have none"
             )
         rig = options.rig.extrinsics if options.rig is not None else None
-        self.chart, self.geometry = database_chart(self.records, options.params, rig)
+        c2w = camera_poses(self.records) if rig is not None else None  # once, for both
+        self.chart, self.geometry = database_chart(self.records, options.params, rig, c2w)
         # where the database sees from: a camera that sees nothing from a pose is no evidence
-        self.coverage = Coverage(self.records, options.rig_params) if rig is not None else None
+        self.coverage = Coverage(self.records, options.rig_params, c2w) if rig is not None else None
 
     def split(
         self,
