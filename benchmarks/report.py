@@ -1139,11 +1139,27 @@ def doc_block(name: str, results_dir: str | Path) -> str:
     head = [f"Stored results: `benchmarks/results/{name}.json`."]
     if doc.get("command"):
         took = f" ({fmt(doc['duration_s'], 0)} s)" if doc.get("duration_s") else ""
-        head.append(f"Command: `{doc['command']}`{took}.")
+        if _merged(doc):  # parts written by several runs: each table names its own command
+            head.append(f"Each table names the command of its run; the last run: `{doc['command']}`{took}.")
+        else:
+            head.append(f"Command: `{doc['command']}`{took}.")
     m = doc.get("machine") or {}
     if m.get("cpu_model"):
         head.append(f"Machine: {m['cpu_model']}, {m.get('logical_cpus', '?')} logical CPUs.")
     return portable(" ".join(head) + "\n\n" + fn(doc).strip() + "\n")
+
+
+def _merged(doc: dict[str, Any]) -> bool:
+    """Whether a results file's parts carry runs of their own commands (``--merge``)."""
+    parts = doc.get("results")
+    if not isinstance(parts, dict) or not parts:
+        return False
+    return all(
+        isinstance(v, dict)
+        and v.get("runs")
+        and all(isinstance(r, dict) and r.get("command") for r in v["runs"])
+        for v in parts.values()
+    )
 
 
 def fill_docs(text: str, results_dir: str | Path, where: str = "docs page") -> str:

@@ -68,6 +68,7 @@ from nightloc.runtime.describe import Describer  # noqa: E402
 from nightloc.runtime.imaging import read_image  # noqa: E402
 from nightloc.runtime.sequence import (  # noqa: E402
     Decider,
+    Fall,
     Observation,
     OrderChart,
     PoseChart,
@@ -81,6 +82,12 @@ from nightloc.runtime.sequence import (  # noqa: E402
 )
 
 THRESHOLDS = ((0.25, 2.0), (0.5, 5.0), (5.0, 10.0))
+#: the cost part's database fall (Gardens Point day_left's, per place: :mod:`~nightloc.runtime.sequence.pace`)
+COST_FALL = Fall(
+    np.array([0.965, 0.923, 0.881, 0.844, 0.828, 0.813, 0.801, 0.790, 0.781, 0.770, 0.760, 0.750, 0.746])
+)
+#: the cost part's descriptor size (EfficientNet-Lite0's 1280)
+COST_DIM = 1280
 K = 10
 SIDES = (160, 240, 320, 512, 1024)
 
@@ -373,12 +380,15 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams, rounds: int
     """Filter + fallback cost per frame on a walk 1 m apart through a database of ``n``, two
     kinds of evidence: ``tracking`` (the walk's place scores above a clutter of candidates
     anywhere, as in a night walk the sequence follows) and ``lost`` (random scores: the
-    newborn states never settle, the most states a frame can hold). Posed steps carry a 10 Hz
+    newborn states never settle, the most states a frame can hold). Each frame carries a
+    descriptor, and the fallback a database fall (:data:`COST_FALL`), so the pace a slow track
+    needs is read as in a run (:mod:`~nightloc.runtime.sequence.pace`). Posed steps carry a 10 Hz
     camera's timestamps with 2 % jitter, as real ones do. Each case's walk is replayed
     ``rounds`` times, every size's cases taking turns: a host whose speed drifts by the minute
     shows it in the spread of the rounds' medians instead of in one case or one size."""
     rng = np.random.default_rng(0)
     jitter = np.random.default_rng(1)
+    frames = np.random.default_rng(2)  # the descriptors: the walks' own draws stay as they were
     cases, built = [], {}
     for n in sizes:
         x = np.arange(n, dtype=np.float64)
@@ -388,7 +398,7 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams, rounds: int
         charts = (("order", OrderChart(np.arange(n))), ("pose", PoseChart(centres, axes)))
         built[n] = time.perf_counter() - t0
         cases += [
-            (n, kind, chart, evidence, _cost_walk(rng, jitter, n, steps, params, kind, evidence))
+            (n, kind, chart, evidence, _cost_walk(rng, jitter, frames, n, steps, params, kind, evidence))
             for kind, chart in charts
             for evidence in ("tracking", "lost")
         ]
@@ -422,6 +432,7 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams, rounds: int
 def _cost_walk(
     rng: np.random.Generator,
     jitter: np.random.Generator,
+    frames: np.random.Generator,
     n: int,
     steps: int,
     params: SequenceParams,
@@ -439,7 +450,8 @@ def _cost_walk(
         if evidence == "tracking":
             scores[true] += 0.1
         order = np.argsort(-scores[ids], kind="stable")
-        obs = Observation(ids[order], scores[ids][order], lambda j, s=scores: s[j])
+        desc = frames.standard_normal(COST_DIM).astype(np.float32)
+        obs = Observation(ids[order], scores[ids][order], lambda j, s=scores: s[j], descriptor=desc)
         # posed: a 10 Hz camera's timestamps, 2 % jitter (every step's reach differs)
         walk.append((obs, Step(1, 0.1 * (1 + 0.02 * jitter.normal()) if kind == "pose" else None)))
     return walk
@@ -450,7 +462,7 @@ def _time_walk(
 ) -> tuple[list[float], list[float], float]:
     """(seconds per frame online: filter and fallback; the filter alone; offline's extra per
     frame) of one pass over ``walk``."""
-    filt, decider = SequenceFilter(chart, params), Decider(chart, params)
+    filt, decider = SequenceFilter(chart, params), Decider(chart, params, COST_FALL)
     online, alone, results = [], [], []
     for obs, step in walk:
         t0 = time.perf_counter()

@@ -22,6 +22,7 @@ from nightloc.runtime.sequence.fallback import Decider, contrasts, decide
 from nightloc.runtime.sequence.frames import natural_key, split_sequences, timestamp
 from nightloc.runtime.sequence.graph import OrderChart, PoseChart, database_chart
 from nightloc.runtime.sequence.hmm import Motion, Observation, SequenceFilter, Step, StepResult, smooth
+from nightloc.runtime.sequence.pace import Fall, PaceWatch
 from nightloc.runtime.sequence.params import SequenceParams
 from nightloc.runtime.sequence.rig import (
     Coverage,
@@ -1111,6 +1112,35 @@ def test_sequences_are_never_below_single_images_on_the_synthetic_night(offthesh
     never_below(hits_of("night-rain", {"single": [], "online": online}), "online", "single")
 
 
+def test_online_a_night_drive_is_not_taken_for_a_car_creeping_past_a_hub(offtheshelf_graph, tmp_path):
+    """The seed-3 world's night drive (3.5 spacings per frame, each place in about one frame):
+    online, the left camera's track crept backwards at 0.25 spacings per frame past a night hub
+    and overrode a right single answer (1/1/2 night queries against single images' 1/1/3 at
+    the three thresholds). Its stream does not fall as a creeping camera's would: the single
+    answer stands (``sequence.pace`` below 0.2), and every camera is at least level with single
+    images."""
+    from nightloc.synth import synthesize
+
+    world = synthesize(tmp_path / "world", seed=3, route="drive")
+    model = offtheshelf_graph.parent
+    r = CliRunner().invoke(
+        index_cli, ["--model", str(model), "--db", str(world), "-o", str(tmp_path / "idx"), "-q"]
+    )
+    assert r.exit_code == 0, r.output
+    base = ["--condition", "night", "--model", str(model), "--index", str(tmp_path / "idx"), "-q"]
+    hits = {}
+    for name, extra in (("single", []), ("online", ["--sequence", "online"])):
+        out = tmp_path / f"{name}.txt"
+        r = CliRunner().invoke(run_cli, [str(world / "images" / "night"), *base, *extra, "-o", str(out)])
+        assert r.exit_code == 0, r.output
+        hits[name] = _hits(world, out, "night")
+    for cam in ("left", "rear", "right"):
+        assert all(a >= b for a, b in zip(hits["online"][cam], hits["single"][cam], strict=True)), hits
+    rows = [json.loads(x) for x in (tmp_path / "online.jsonl").read_text().splitlines()]
+    creeping = [x for x in rows if x["sequence"]["pace"] is not None and x["sequence"]["pace"] < 0.2]
+    assert creeping and all(x["sequence"]["fallback"] == "single" for x in creeping)
+
+
 def test_rig_with_a_missing_camera_image_localizes_from_the_others(synth_world, tmp_path):
     w = synth_world
     q = tmp_path / "world"
@@ -1252,3 +1282,80 @@ def test_online_a_moving_answer_that_stays_on_one_image_is_a_hub_and_the_single_
         assert [x.fallback for x in got] == ["single" if w == 30 else None for w in want]
     with pytest.raises(ValueError, match="held_frames"):
         SequenceParams(held_frames=float("nan"))
+
+
+def _street(x: np.ndarray, night: bool, seed: int = 0) -> np.ndarray:
+    """Descriptors of views at positions ``x`` (spacings) along one street: scene content that
+    changes within a spacing or two on a shared part, unit length; ``night``: another domain
+    (its own offset) and more noise per frame."""
+    rng = np.random.default_rng(seed)
+    knots = rng.standard_normal((100, 64))
+    shared, dark = rng.standard_normal(64), rng.standard_normal(64)
+    w = np.exp(-0.5 * ((np.asarray(x, float)[:, None] - np.arange(100)[None]) / 1.0) ** 2)
+    v = w @ knots / np.sqrt((w**2).sum(1, keepdims=True)) + 2.0 * shared
+    noise = np.random.default_rng(seed + 1 + night).standard_normal(v.shape)
+    v = v + (1.5 * dark + 0.3 * noise if night else 0.2 * noise)
+    return v / np.linalg.norm(v, axis=1, keepdims=True)
+
+
+def test_the_stream_falls_as_fast_as_the_database_at_its_own_pace():
+    """The database's similarity falls with the offset between its images; a night stream
+    creeping at 0.25 spacings per frame falls (its frames are more alike at a lag of 1 than at
+    4-10) by more than 0.2 of what the database shows at that pace, one driving 5 spacings per
+    frame (a new place in every frame) by less, though night frames' own level is another."""
+    db = _street(np.arange(90), night=False)
+    fall = Fall.of(OrderChart(np.arange(90)), lambda ids: db[np.asarray(ids)])
+    assert fall is not None
+    assert np.all(np.diff(fall.curve[:5]) < 0)  # alike nearby, less so further away
+    assert fall.expected(0.25) > 0.05 and fall.expected(0.25, 1) < fall.expected(0.25)
+    got = {}
+    for name, x in (("creeps", 10 + 0.25 * np.arange(16)), ("drives", 5.0 * np.arange(16))):
+        watch = PaceWatch(10)
+        got[name] = []
+        for d in _street(x, night=True):
+            watch.push(d)
+            got[name].append(watch.ratio(fall, 0.25))
+        assert got[name][:4] == [None] * 4  # no frame 4 back yet
+    assert all(r > 0.2 for r in got["creeps"][4:]), got
+    assert all(r < 0.2 for r in got["drives"][4:]), got
+    assert Fall.of(OrderChart(np.arange(2)), lambda ids: db[np.asarray(ids)]) is None
+
+
+def test_online_a_slow_track_whose_stream_does_not_slow_down_is_a_hub():
+    """A track at 0.25 spacings per frame on place 10, confirmed by retrieval, against the
+    single top-1 (place 30): from the fifth frame (the first with a frame 4 back) the stream of
+    a car that sees a new place in every frame says the track is not its motion, and the
+    single answer stands, with ``sequence.pace`` below 0.2; a stream that creeps keeps the
+    sequence's answer, as do a faster track (no pace measured) and the rule switched off."""
+    chart = OrderChart(np.arange(90))
+    db = _street(np.arange(90), night=False)
+    fall = Fall.of(chart, lambda ids: db[np.asarray(ids)])
+    params = SequenceParams(held_frames=0)
+    v = params.velocities
+    slow, fast = int(np.argmin(np.abs(v - 0.25))), int(np.argmin(np.abs(v - 2.0)))
+    streams = {"creeps": 10 + 0.25 * np.arange(8), "drives": 5.0 * np.arange(8)}
+    off = SequenceParams(held_frames=0, pace_ratio=0)
+    for stream, code, p, want in (
+        ("drives", slow, params, [10] * 4 + [30] * 4),
+        ("creeps", slow, params, [10] * 8),
+        ("drives", fast, params, [10] * 8),
+        ("drives", slow, off, [10] * 8),
+    ):
+        d = Decider(chart, p, fall)
+        got = [
+            d.online(
+                _two_states((10, 30), code, (0.8, 0.1, 0.1), 90),
+                Observation([30, 10, 40, 1], [0.9, 0.89, 0.5, 0.4], descriptor=q),
+            )
+            for q in _street(streams[stream], night=True)
+        ]
+        assert [x.db_id for x in got] == want, (stream, code)
+        assert [x.fallback for x in got] == ["single" if w == 30 else None for w in want]
+        paces = [x.pace for x in got]
+        assert paces[:4] == [None] * 4
+        if code == fast:
+            assert paces[4:] == [None] * 4
+        else:
+            assert all((x < 0.2) == (stream == "drives") for x in paces[4:]), paces
+    with pytest.raises(ValueError, match="pace_ratio"):
+        SequenceParams(pace_ratio=1.5)

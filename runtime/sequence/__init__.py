@@ -3,6 +3,7 @@
 from .fallback import Decider, decide
 from .graph import OrderChart, PoseChart
 from .hmm import Observation, SequenceFilter, Step
+from .pace import Fall
 from .params import MODES, SequenceParams
 from .rig import Rig
 from .runner import SequenceOptions, SequenceRunner, StreamLocalizer
@@ -10,6 +11,7 @@ from .runner import SequenceOptions, SequenceRunner, StreamLocalizer
 __all__ = [
     "MODES",
     "Decider",
+    "Fall",
     "Observation",
     "OrderChart",
     "PoseChart",

@@ -12,6 +12,7 @@ from typing import Any
 import numpy as np
 
 from .hmm import Chart, Observation, StepResult, smooth
+from .pace import Fall, PaceWatch
 from .params import SequenceParams
 
 
@@ -31,6 +32,9 @@ class Decision:
     #: offline: how much better (in spreads) the sequence's answer matches this frame than the
     #: sequence's frames further away (:func:`contrasts`; None: not measured)
     contrast: float | None = None
+    #: online, a slow track: the stream's fall over the fall the database shows at the track's
+    #: speed (:mod:`.pace`; None: not measured)
+    pace: float | None = None
 
 
 def confirmed(chart: Chart, db_id: int, candidates: np.ndarray, spacings: float) -> bool:
@@ -47,20 +51,26 @@ class Decider:
     Where both agree (within ``agree`` spacings), a posed database answers with the single
     image's match (the best pose of that place), a place set with the sequence's place. Online,
     an answer that stays on one image for over ``held_frames`` times the frames the track's
-    speed needs per spacing is a hub holding the track: the single-image top-1 stands. Offline,
+    speed needs per spacing is a hub holding the track: the single-image top-1 stands; and with
+    the database's ``fall`` (:mod:`.pace`), so does it where a slow track (at most
+    ``pace_speed`` spacings per frame) has a stream that falls under ``pace_ratio`` of what the
+    database shows at that speed: a camera that creeps sees much the same in consecutive
+    frames, one that sees a new place in every frame does not. Offline,
     the answer must also stand out in its own frame (:func:`contrasts`, ``contrast``). A wait
     (a repeated frame) keeps the answer of the frame before it."""
 
-    def __init__(self, chart: Chart, params: SequenceParams) -> None:
-        self.chart, self.params = chart, params
+    def __init__(self, chart: Chart, params: SequenceParams, fall: Fall | None = None) -> None:
+        self.chart, self.params, self.fall = chart, params, fall
         self.recent: deque[bool] = deque(maxlen=params.window)
         self.last, self.run = -1, 0  # the latest sequence answer and for how many frames
         self.previous: Decision | None = None
+        self.watch = PaceWatch(params.window)
 
     def reset(self) -> None:
         self.recent.clear()
         self.last, self.run = -1, 0
         self.previous = None
+        self.watch.reset()
 
     def best(
         self, res: StepResult, obs: Observation, post: np.ndarray | None = None
@@ -84,7 +94,11 @@ class Decider:
         self.run = self.run + 1 if j == self.last else 1
         self.last = j
         support = sum(self.recent) / len(self.recent)
-        self.previous = self._choose(res, obs, j, m, score, support, self.params.confirm_online, run=self.run)
+        if obs.descriptor is not None and self.fall is not None:
+            self.watch.push(obs.descriptor)
+        self.previous = self._choose(
+            res, obs, j, m, score, support, self.params.confirm_online, run=self.run, online=True
+        )
         return self.previous
 
     def offline(self, results: Sequence[StepResult], observations: Sequence[Observation]) -> list[Decision]:
@@ -128,9 +142,11 @@ class Decider:
         post: np.ndarray | None = None,
         run: int = 1,
         contrast: float | None = None,
+        online: bool = False,
     ) -> Decision:
         """The decision (``run``: online, the frames the sequence's answer has stayed on ``j``;
-        ``contrast``: offline, how much the answer stands out in this frame, None: unknown)."""
+        ``contrast``: offline, how much the answer stands out in this frame; ``online``: the
+        stream's recent frames are in ``self.watch``)."""
         single = int(obs.ids[0])
         p = self.params
         speed = res.speed(j, p.velocities, post)
@@ -143,19 +159,30 @@ class Decider:
         # is held by a hub (an image that matches many frames a little), not following the route
         moving = speed is not None and speed != 0.0
         held = moving and p.held_frames > 0 and run > max(3.0, p.held_frames / abs(speed))  # type: ignore[arg-type]
+        # online: a slow track whose stream changes as if it saw a new place in every frame
+        pace = self._pace(speed) if moving and online else None
+        creeps = p.pace_ratio > 0 and pace is not None and pace < p.pace_ratio
         # offline: an image that matches this frame no better than the sequence's other frames is
         # a hub (it matches every frame a little), not the place this frame saw
         common = contrast is not None and contrast < p.contrast
-        weak = diffuse or common or support < need or deficit > p.max_deficit
+        weak = diffuse or common or creeps or support < need or deficit > p.max_deficit
         if not held and (agrees or not weak):
             # at the sequence's place, the best-scoring retrieved image (within ``snap``)
             near = obs.ids[self.chart.close(np.full(len(obs.ids), j), obs.ids, p.snap)] if p.snap else []
-            return Decision(int(near[0]) if len(near) else j, m, support, None, speed, contrast=contrast)
+            return Decision(
+                int(near[0]) if len(near) else j, m, support, None, speed, contrast=contrast, pace=pace
+            )
         ids, mass = res.marginal(post)
         at = np.flatnonzero(ids == single)
-        return Decision(
-            single, float(mass[at[0]]) if len(at) else 0.0, support, "single", None, contrast=contrast
-        )
+        mass_at = float(mass[at[0]]) if len(at) else 0.0
+        return Decision(single, mass_at, support, "single", None, contrast=contrast, pace=pace)
+
+    def _pace(self, speed: float | None) -> float | None:
+        """A slow track's stream fall over the database's at its speed (None: not slow, or
+        either unknown)."""
+        if self.fall is None or speed is None or abs(speed) > self.params.pace_speed:
+            return None
+        return self.watch.ratio(self.fall, speed)
 
 
 def contrasts(
@@ -202,9 +229,10 @@ def decide(
     results: Sequence[StepResult],
     observations: Sequence[Observation],
     mode: str,
+    fall: Fall | None = None,
 ) -> list[Decision]:
     """Every frame's answer of one sequence (see :class:`Decider`)."""
-    d = Decider(chart, params)
+    d = Decider(chart, params, fall)
     if mode == "offline":
         return d.offline(results, observations)
     return [d.online(r, o) for r, o in zip(results, observations, strict=True)]
@@ -219,4 +247,5 @@ def decision_json(d: Decision) -> dict[str, Any]:
         "speed": d.speed,
         "wait": d.wait,
         "contrast": d.contrast,
+        "pace": d.pace,
     }

@@ -162,6 +162,9 @@ class PoseChart(Chart):
             self._tables[key] = table
         return table.gather(src, None if key == reach else reach)
 
+    def near(self, src: np.ndarray, reach: float) -> Neighbours:
+        return self._near(src, reach)
+
     def _near(self, src: np.ndarray, reach: float) -> Neighbours:
         """Neighbours of ``src`` computed from the grid."""
         r = reach * self.unit

@@ -65,6 +65,8 @@ class Observation:
     #: the frame shows what the one before showed (a camera that waits): no motion and no new
     #: evidence, the belief stays as it was
     repeat: bool = False
+    #: the query's own descriptor (None: unknown): how fast the stream changes (:mod:`.pace`)
+    descriptor: np.ndarray | None = None
 
     def __post_init__(self) -> None:
         self.ids = np.asarray(self.ids, np.int64).reshape(-1)
@@ -116,6 +118,10 @@ class Chart:
     def neighbours(self, src: np.ndarray, reach: float) -> Neighbours:
         """Every state within ``reach`` spacings of each source (itself included)."""
         raise NotImplementedError
+
+    def near(self, src: np.ndarray, reach: float) -> Neighbours:
+        """As :meth:`neighbours`, for a one-off question (nothing kept for later steps)."""
+        return self.neighbours(src, reach)
 
     def close(self, a: np.ndarray, b: np.ndarray, spacings: float) -> np.ndarray:
         """Whether states ``a[i]`` and ``b[i]`` are within ``spacings`` of each other (and, for

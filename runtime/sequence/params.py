@@ -74,6 +74,12 @@ class SequenceParams:
     #: frames its speed needs to cross one spacing (3 frames at least); longer, a hub holds it
     #: and the single-image answer stands (0: off)
     held_frames: float = 2.0
+    #: online: a track at most ``pace_speed`` spacings per frame whose stream's fall (its frames'
+    #: similarity at a lag of 1 minus that at lags 4-10) is under ``pace_ratio`` of the fall the
+    #: database's images show at that speed is a hub holding the track, not the camera's motion,
+    #: and the single-image answer stands (:mod:`.pace`; 0: off)
+    pace_ratio: float = 0.2
+    pace_speed: float = 1.0
     #: online: retrieval's hubs (images among many frames' top ``confirm_top``, wherever the
     #: walk is) are discounted: each appearance beyond ``hub_free`` (counted with ``hub_decay``
     #: per frame) lowers an image's score by ``hub_weight`` spreads (0: off)
@@ -121,6 +127,8 @@ class SequenceParams:
             "rig_max_deficit": self.rig_max_deficit > 0,
             "min_posterior": 0 <= self.min_posterior < 1,
             "held_frames": _finite(self.held_frames) and self.held_frames >= 0,
+            "pace_ratio": _finite(self.pace_ratio) and 0 <= self.pace_ratio <= 1,
+            "pace_speed": _finite(self.pace_speed) and self.pace_speed > 0,
             "hub_weight": _finite(self.hub_weight) and self.hub_weight >= 0,
             "hub_free": _finite(self.hub_free) and self.hub_free >= 0,
             "hub_decay": _finite(self.hub_decay) and 0 < self.hub_decay < 1,

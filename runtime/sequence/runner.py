@@ -30,6 +30,7 @@ from .fallback import Decider, decide, decision_json
 from .frames import Frame, FrameSequence, split_sequences
 from .graph import camera_poses, database_chart
 from .hmm import Observation, SequenceFilter, Step, StepResult
+from .pace import Fall
 from .params import MODES, SequenceParams
 from .rig import (
     Coverage,
@@ -118,7 +119,11 @@ def observation(loc: Localization, vectors: StoredVectors, repeat: bool = False)
     if loc.descriptor is None:
         return Observation(loc.cand_ids, loc.cand_scores, repeat=repeat)
     return Observation(
-        loc.cand_ids, loc.cand_scores, lambda ids: similarity(loc, ids, vectors), repeat=repeat
+        loc.cand_ids,
+        loc.cand_scores,
+        lambda ids: similarity(loc, ids, vectors),
+        repeat=repeat,
+        descriptor=np.asarray(loc.descriptor),
     )
 
 
@@ -217,6 +222,15 @@ class SequenceRunner:
         self.chart, self.geometry = database_chart(self.records, options.params, rig, c2w)
         # where the database sees from: a camera that sees nothing from a pose is no evidence
         self.coverage = Coverage(self.records, options.rig_params, c2w) if rig is not None else None
+        self._db_fall: tuple[Fall | None] | None = None  # read on first use
+
+    def _fall(self, vectors: StoredVectors | None) -> Fall | None:
+        """The database's fall (:mod:`.pace`), read once, for a single camera's sequence online."""
+        if vectors is None or self.options.mode != "online" or self.options.params.pace_ratio <= 0:
+            return None
+        if self._db_fall is None:
+            self._db_fall = (Fall.of(self.chart, vectors),)
+        return self._db_fall[0]
 
     def split(
         self,
@@ -321,7 +335,7 @@ class SequenceRunner:
         mode = self.options.mode
         if self.options.rig is not None:  # the rig's support is a mean over its cameras
             params = dataclasses.replace(params, max_deficit=params.rig_max_deficit)
-        decisions = decide(self.chart, params, results, observations, mode)
+        decisions = decide(self.chart, params, results, observations, mode, self._fall(vectors))
         extra = (time.perf_counter() - t0) / len(results)
         for pos, ((g, _), d, hyp, dt) in enumerate(zip(steps, decisions, hyps, spent, strict=True)):
             info = {**base, "index": pos, "mode": mode, **decision_json(d)}
@@ -418,12 +432,13 @@ class StreamLocalizer:
         self.options = SequenceOptions("online", params or SequenceParams(), max_gap)
         self.chart, _ = database_chart(localizer.index.records, self.options.params)
         self.filter = SequenceFilter(self.chart, self.options.params)
-        self.decider = Decider(self.chart, self.options.params)
+        self.vectors = StoredVectors(localizer.index)
+        fall = Fall.of(self.chart, self.vectors) if self.options.params.pace_ratio > 0 else None
+        self.decider = Decider(self.chart, self.options.params, fall)
         self._last: float | None = None
         self._frames = 0
         self._index = 0
         self.waits = Waits(self.options.params)
-        self.vectors = StoredVectors(localizer.index)
 
     def reset(self) -> None:
         """Start a new sequence."""
