@@ -42,7 +42,7 @@ class Fall:
     ) -> Fall | None:
         """From ``sources`` states (a fixed sample) and their neighbours within ``reach``
         spacings along the route (looking the same way, at most half a spacing across); None
-        where the database is too small or its images cannot be read back."""
+        where the database is too small or has no such pairs 1 and 2 spacings apart."""
         if chart.n < 3:
             return None
         src = np.random.default_rng(0).choice(chart.n, min(sources, chart.n), replace=False)
