@@ -222,15 +222,12 @@ class SequenceRunner:
         self.chart, self.geometry = database_chart(self.records, options.params, rig, c2w)
         # where the database sees from: a camera that sees nothing from a pose is no evidence
         self.coverage = Coverage(self.records, options.rig_params, c2w) if rig is not None else None
-        self._db_fall: tuple[Fall | None] | None = None  # read on first use
 
-    def _fall(self, vectors: StoredVectors | None) -> Fall | None:
-        """The database's fall (:mod:`.pace`), read once, for a single camera's sequence online."""
-        if vectors is None or self.options.mode != "online" or self.options.params.pace_ratio <= 0:
-            return None
-        if self._db_fall is None:
-            self._db_fall = (Fall.of(self.chart, vectors),)
-        return self._db_fall[0]
+    @functools.cached_property
+    def fall(self) -> Fall | None:
+        """The database's fall (:mod:`.pace`), read on first use: a single camera's sequence
+        online needs it."""
+        return Fall.of(self.chart, self.localizer.index.vectors)
 
     def split(
         self,
@@ -335,7 +332,8 @@ class SequenceRunner:
         mode = self.options.mode
         if self.options.rig is not None:  # the rig's support is a mean over its cameras
             params = dataclasses.replace(params, max_deficit=params.rig_max_deficit)
-        decisions = decide(self.chart, params, results, observations, mode, self._fall(vectors))
+        paced = mode == "online" and self.options.rig is None and params.pace_ratio > 0
+        decisions = decide(self.chart, params, results, observations, mode, self.fall if paced else None)
         extra = (time.perf_counter() - t0) / len(results)
         for pos, ((g, _), d, hyp, dt) in enumerate(zip(steps, decisions, hyps, spent, strict=True)):
             info = {**base, "index": pos, "mode": mode, **decision_json(d)}
@@ -387,7 +385,7 @@ class SequenceRunner:
             **info,
             "rig_support": score,
             "rig_cameras": len(group),
-            "rig_turned": hyp.blind is not None,
+            "rig_turned": bool(hyp.parts),
         }
         for f, loc in group:
             pose, j, s = cams[f.camera]
@@ -432,13 +430,13 @@ class StreamLocalizer:
         self.options = SequenceOptions("online", params or SequenceParams(), max_gap)
         self.chart, _ = database_chart(localizer.index.records, self.options.params)
         self.filter = SequenceFilter(self.chart, self.options.params)
-        self.vectors = StoredVectors(localizer.index)
-        fall = Fall.of(self.chart, self.vectors) if self.options.params.pace_ratio > 0 else None
+        fall = Fall.of(self.chart, localizer.index.vectors) if self.options.params.pace_ratio > 0 else None
         self.decider = Decider(self.chart, self.options.params, fall)
         self._last: float | None = None
         self._frames = 0
         self._index = 0
         self.waits = Waits(self.options.params)
+        self.vectors = StoredVectors(localizer.index)
 
     def reset(self) -> None:
         """Start a new sequence."""
