@@ -158,9 +158,9 @@ def _walk_with_a_hub(seed: int, true: np.ndarray, place: float, hub: float) -> l
 
 def test_online_an_image_retrieved_wherever_the_walk_is_is_a_hub_and_discounted():
     """A hub (one image that scores as well as the true place in every frame of a walk) holds
-    the online filter's answer; discounted by its count among the frames' top-10, the walk
-    wins back half of the frames where the hub held it. Without hub counts (offline's forward
-    pass) it is the plain model."""
+    the online filter's answer; discounted by how strongly it was retrieved in the frames so
+    far, the walk wins back most of the frames where the hub held it. Without hub sums
+    (offline's forward pass) it is the plain model."""
     gains = []
     for seed in range(4):
         true = 40 + np.arange(60)
@@ -173,19 +173,24 @@ def test_online_an_image_retrieved_wherever_the_walk_is_is_a_hub_and_discounted(
         off = np.mean([abs(plain.step(o).best()[0] - t) <= 1 for o, t in zip(obs, true, strict=True)])
         assert share[w] >= share[0.0] and off == share[0.0], (seed, share, off)
         gains.append(share[w] - share[0.0])
-    assert np.mean(gains) >= 0.2, gains  # measured: +0.50, +0.50, 0 (no hold), 0
+    assert np.mean(gains) >= 0.2, gains  # measured: +0.65, +0.67, 0 (no hold), 0
 
 
-def test_hub_counts_decay_per_frame():
+def test_hub_sums_add_each_frames_scores_above_its_floor_and_decay_per_frame():
     from nightloc.runtime.sequence.hmm import Hubs
 
     h = Hubs(0.5, 12)
     assert h.excess(np.array([1, 3]), 0.0).tolist() == [0.0, 0.0]
+    # scores 0.9 / 0.8 / 0.7 / 0.6: spread sqrt(0.0125), floor 0.6; image 7 listed twice counts
+    # its best score once
+    obs = Observation(np.array([7, 3, 7, 5]), np.array([0.9, 0.8, 0.7, 0.6]))
+    z7, z3 = 0.3 / obs.spread, 0.2 / obs.spread
     for _ in range(3):
-        h.add(np.array([7, 3, 7]))  # counted once per frame
-    h.add(np.array([9]))
-    assert h.now(np.array([3, 7, 9, 11])).tolist() == [0.875, 0.875, 1.0, 0.0]
-    assert h.excess(np.array([1, 3, 9]), 0.5).tolist() == [0.0, pytest.approx(0.875 - 0.5), 0.5]
+        h.add(obs)
+    h.add(Observation(np.array([9, 5]), np.array([0.7, 0.5])))  # spread 0.1: 2 spreads above
+    now = h.now(np.array([3, 7, 9, 5, 11]))
+    assert now == pytest.approx([z3 * 0.875, z7 * 0.875, 2.0, 0.0, 0.0])
+    assert h.excess(np.array([1, 9, 7]), 1.5).tolist() == pytest.approx([0.0, 0.5, z7 * 0.875 - 1.5])
 
 
 def test_a_wait_is_a_descriptor_within_repeat_cos_of_the_frame_before():

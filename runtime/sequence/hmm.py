@@ -15,7 +15,7 @@ while it waits). The motion is estimated from the frames themselves:
   has shown (a robot that skipped frames still drives at its speed);
 * **emission** ``exp((score - top) / (temperature x spread))`` over the index's top-K and the
   predicted states (their true similarity), a floor for every other state; online, an image
-  among many frames' top candidates (a hub, :class:`Hubs`) scores lower;
+  retrieved strongly in many frames (a hub, :class:`Hubs`) scores lower;
 * a **wait** (an observation that repeats the frame before) moves nothing and adds no
   evidence: the belief carries over.
 
@@ -308,7 +308,7 @@ class SequenceFilter:
             return self.last
         res = forward_step(self, obs, k)
         if self.hubs is not None:
-            self.hubs.add(obs.ids[: self.params.confirm_top])
+            self.hubs.add(obs)
         self.last = res
         self.born, pace = _born_distribution(self.motion, res, self.pace, self.params.pace_memory)
         if res.posterior[-1] < 0.5 and pace is not None:
@@ -317,10 +317,11 @@ class SequenceFilter:
 
 
 class Hubs:
-    """How often each image was among the frames' top candidates so far, decayed per frame: an
-    image retrieved over many more frames than one place spans is a hub (it matches many frames
-    a little, wherever the walk is). Counts are decayed lazily, when an image is read or
-    counted, so a frame costs the same whatever the database size."""
+    """How strongly each image was retrieved in the frames so far: the sum over frames of its
+    score above the frame's floor (the K-th score), in that frame's spreads, decayed per frame.
+    An image retrieved strongly over many more frames than one place spans is a hub (it matches
+    many frames, wherever the walk is). Sums are decayed lazily, when an image is read or
+    added to, so a frame costs the same whatever the database size."""
 
     def __init__(self, decay: float, n: int) -> None:
         self.decay, self.n = decay, n
@@ -328,23 +329,23 @@ class Hubs:
         self.count: np.ndarray | None = None  # per database image, as of ``seen``
         self.seen = np.zeros(0, np.int64)
 
-    def add(self, ids: np.ndarray) -> None:
-        """Count one frame's top candidates (each once)."""
+    def add(self, obs: Observation) -> None:
+        """Add one frame's candidates (an image listed twice counts its best score)."""
         if self.count is None:
             self.count, self.seen = np.zeros(self.n), np.zeros(self.n, np.int64)
         self.frame += 1
-        ids = np.unique(ids)
-        self.count[ids] = self.now(ids) + 1.0
+        ids, first = np.unique(obs.ids, return_index=True)  # best first: the first is the best
+        self.count[ids] = self.now(ids) + (obs.scores[first] - obs.floor) / obs.spread
         self.seen[ids] = self.frame
 
     def now(self, ids: np.ndarray) -> np.ndarray:
-        """The counts of ``ids`` at the latest frame."""
+        """The sums of ``ids`` at the latest frame."""
         if self.count is None:
             return np.zeros(len(ids))
         return self.count[ids] * self.decay ** (self.frame - self.seen[ids])
 
     def excess(self, positions: np.ndarray, free: float) -> np.ndarray:
-        """Each position's count beyond ``free`` (0 where it is no hub)."""
+        """Each position's sum beyond ``free`` (0 where it is no hub)."""
         return np.maximum(self.now(positions) - free, 0.0)
 
 
@@ -521,7 +522,7 @@ def _emission(
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """(score, relative emission) of each of the sorted ``positions`` (which hold the frame's
     candidates) and the emission of elsewhere; with ``hubs``, a hub's emission as if its score
-    were ``hub_weight`` spreads lower per count beyond ``hub_free``."""
+    were ``hub_weight`` spreads lower per unit of its sum beyond ``hub_free``."""
     sc = np.full(len(positions), obs.floor)
     at = np.searchsorted(positions, obs.ids)
     sc[at] = obs.scores

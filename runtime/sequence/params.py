@@ -80,12 +80,13 @@ class SequenceParams:
     #: and the single-image answer stands (:mod:`.pace`; 0: off)
     pace_ratio: float = 0.2
     pace_speed: float = 1.0
-    #: online: retrieval's hubs (images among many frames' top ``confirm_top``, wherever the
-    #: walk is) are discounted: each appearance beyond ``hub_free`` (counted with ``hub_decay``
-    #: per frame) lowers an image's score by ``hub_weight`` spreads (0: off)
-    hub_weight: float = 0.15
+    #: online: retrieval's hubs (images retrieved strongly in many frames, wherever the walk
+    #: is) are discounted: an image's score above each frame's K-th, in that frame's spreads,
+    #: summed over the frames with ``hub_decay`` per frame, lowers its score by ``hub_weight``
+    #: spreads per unit beyond ``hub_free`` (0: off)
+    hub_weight: float = 0.06
     hub_free: float = 6.0
-    hub_decay: float = 0.95
+    hub_decay: float = 0.9
     #: a frame whose descriptor has at least this cosine with the previous frame's is a wait
     #: (the camera did not move): the belief carries over (1: off)
     repeat_cos: float = 0.998
