@@ -806,8 +806,9 @@ def section_sequence(doc: dict[str, Any]) -> str:
             )
         )
     for run in runs("nordland"):
+        n_lo, n_hi = run.get("places", [1788, 2287])
         out.append(
-            f"Nordland winter -> summer, places 1788..2287, {run['model']}: R@1 (%) within ±2 frames "
+            f"Nordland winter -> summer, places {n_lo}..{n_hi}, {run['model']}: R@1 (%) within ±2 frames "
             f"(±1 in the JSON), per route; {worst(run['rows'], 2)}. Command: `{run['command']}`\n\n"
             + matrix(run["rows"], 2)
         )

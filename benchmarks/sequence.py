@@ -7,7 +7,8 @@
     (``cold_start``): online R@1 on the walk's last 30 % of places, reached from the start,
     started there forward, and started there in reverse.
 (b) Nordland: winter walks against the summer database on places 1788..2287 (outside the
-    project's training places), the same matrix, R@1 within +-1 and +-2 frames.
+    project's training places; ``--nordland-places`` for others), the same matrix, R@1 within
+    +-1 and +-2 frames.
 (c) The synthetic world, each query route of ``nightloc-synth --route`` (drive, reverse,
     stop-and-go, scattered) and world seed (``--seeds``): night and day sequences of all three
     cameras, % localized at (0.25 m, 2 deg) / (0.5 m, 5 deg) / (5 m, 10 deg), single camera and
@@ -314,9 +315,12 @@ def gardens_point_cold_start(gp: GardensPoint, params: SequenceParams) -> list[d
     return [r for db, d in sides.items() for r in cold_start(d, q, db, files, (1, 2, 3), params)]
 
 
-def nordland(describer: Describer, params: SequenceParams) -> list[dict[str, Any]]:
+def nordland(
+    describer: Describer, params: SequenceParams, places: range = range(1788, 2288)
+) -> list[dict[str, Any]]:
+    """The route matrix on Nordland's ``places`` (indices in file order)."""
     root = DATA / "nordland-64x32"
-    files = sorted(p.name for p in (root / "summer").iterdir())[1788:2288]
+    files = sorted(p.name for p in (root / "summer").iterdir())[places.start : places.stop]
     d = describe(describer, [root / "summer" / f for f in files], "overcast-reference")
     q = describe(describer, [root / "winter" / f for f in files], "overcast-winter")
     return place_set(d, q, "summer", "winter", files, (1, 2), (1, 2), params)
@@ -525,6 +529,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument(
         "--gp-places", default="100-199", help="Gardens Point places (a trained model: the held-out 170-199)"
     )
+    ap.add_argument(
+        "--nordland-places", default="1788-2287", help="Nordland places (file order; others are held out)"
+    )
     ap.add_argument("--sizes", default="1000,20000,1000000")
     ap.add_argument("--steps", type=int, default=300)
     ap.add_argument("--rounds", type=int, default=5, help="cost: passes per walk, all cases taking turns")
@@ -555,10 +562,10 @@ def main(argv: list[str] | None = None) -> int:
     )
     cmd = command_line()
 
-    def store(part: str, rows: Any, model: str) -> None:
+    def store(part: str, rows: Any, model: str, **extra: Any) -> None:
         # the load over the run so far with it: a merged file keeps each part's own
         load = {"loadavg_start": machine.get("loadavg"), "loadavg_end": list(os.getloadavg())}
-        results[part] = {"runs": [{"model": model, "command": cmd, "rows": rows, **load}]}
+        results[part] = {"runs": [{"model": model, "command": cmd, "rows": rows, **load, **extra}]}
 
     with tempfile.TemporaryDirectory() as tmp:
         model_dir = a.model
@@ -572,7 +579,9 @@ def main(argv: list[str] | None = None) -> int:
             if "cold_start" in parts:
                 store("cold_start", gardens_point_cold_start(gp, params), label)
         if "nordland" in parts:
-            store("nordland", nordland(describer, params), label)  # type: ignore[arg-type]
+            n_lo, n_hi = (int(x) for x in a.nordland_places.split("-"))
+            rows = nordland(describer, params, range(n_lo, n_hi + 1))  # type: ignore[arg-type]
+            store("nordland", rows, label, places=[n_lo, n_hi])
         if "synthetic" in parts:
             syn, syn_label = describer, label
             if a.model is None:
