@@ -326,23 +326,23 @@ class Hubs:
     def __init__(self, decay: float, n: int) -> None:
         self.decay, self.n = decay, n
         self.frame = 0
-        self.count: np.ndarray | None = None  # per database image, as of ``seen``
+        self.sums: np.ndarray | None = None  # per database image, as of ``seen``
         self.seen = np.zeros(0, np.int64)
 
     def add(self, obs: Observation) -> None:
         """Add one frame's candidates (an image listed twice counts its best score)."""
-        if self.count is None:
-            self.count, self.seen = np.zeros(self.n), np.zeros(self.n, np.int64)
+        if self.sums is None:
+            self.sums, self.seen = np.zeros(self.n), np.zeros(self.n, np.int64)
         self.frame += 1
         ids, first = np.unique(obs.ids, return_index=True)  # best first: the first is the best
-        self.count[ids] = self.now(ids) + (obs.scores[first] - obs.floor) / obs.spread
+        self.sums[ids] = self.now(ids) + (obs.scores[first] - obs.floor) / obs.spread
         self.seen[ids] = self.frame
 
     def now(self, ids: np.ndarray) -> np.ndarray:
         """The sums of ``ids`` at the latest frame."""
-        if self.count is None:
+        if self.sums is None:
             return np.zeros(len(ids))
-        return self.count[ids] * self.decay ** (self.frame - self.seen[ids])
+        return self.sums[ids] * self.decay ** (self.frame - self.seen[ids])
 
     def excess(self, positions: np.ndarray, free: float) -> np.ndarray:
         """Each position's sum beyond ``free`` (0 where it is no hub)."""

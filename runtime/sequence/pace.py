@@ -12,6 +12,7 @@ motion. Online only: the fallback (:mod:`.fallback`) reads it.
 
 from __future__ import annotations
 
+import statistics
 from collections import deque
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
@@ -108,10 +109,8 @@ class PaceWatch:
             return
         row = (self.ring @ self.ring[at]).tolist()
         sims = [row[(at - k) % size] for k in range(n)]  # sims[k]: lag k
-        far = sorted(sims[k] for k in FAR_LAGS if k < n)
-        mid = len(far) // 2
-        median = far[mid] if len(far) % 2 else 0.5 * (far[mid - 1] + far[mid])
-        self.falls.append((sims[1] - median, len(far)))
+        far = [sims[k] for k in FAR_LAGS if k < n]
+        self.falls.append((sims[1] - statistics.median(far), len(far)))  # plain Python on 7 values
 
     def ratio(self, fall: Fall, speed: float) -> float | None:
         """The recent frames' fall over the fall the database shows at ``speed`` with the same
