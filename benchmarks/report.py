@@ -728,6 +728,15 @@ def _round_range(row: dict[str, Any]) -> str:
     return fmt(min(got), 3) if len(got) == 1 else f"{fmt(min(got), 3)}-{fmt(max(got), 3)}"
 
 
+def _offline_cost(row: dict[str, Any]) -> str:
+    """A cost row's offline ms per frame, with the same pass without the hub discount beside
+    it (rows stored before that: the smoothing and fallback after the forward pass only)."""
+    if "offline_ms_per_frame" not in row:
+        return fmt(row["offline_extra_ms_per_frame"], 3) + " (smoothing and fallback only)"
+    plain = row.get("offline_plain_ms_per_frame")
+    return fmt(row["offline_ms_per_frame"], 3) + ("" if plain is None else f" ({fmt(plain, 3)})")
+
+
 def section_sequence(doc: dict[str, Any]) -> str:
     """Sequences and rigs: the route matrix on place sets, the synthetic world's routes, cost, sizes."""
     res = doc["results"]
@@ -845,13 +854,15 @@ def section_sequence(doc: dict[str, Any]) -> str:
                 fmt(r["online_ms"]["p95_ms"], 3),
                 _round_range(r),
                 fmt(get(r, "filter_ms", "p50_ms"), 3),
-                fmt(r["offline_extra_ms_per_frame"], 3),
+                _offline_cost(r),
             ]
             for r in c["filter"]
         ]
         out.append(
             f"Cost of the sequence model per query (ms; top-50 candidates; online: the filter and the "
-            f"fallback, and the filter's step alone; offline: smoothing and the fallback, per frame; "
+            f"fallback, and the filter's step alone; offline: its forward pass (the hubs read from the "
+            f"whole sequence), smoothing and the fallback, per frame, and in brackets the same pass "
+            f"without the hub discount, timed beside it; "
             f"p50 and p95 over every round's frames, and the lowest and highest round's p50)."
             f"{load_of(run)} "
             f"Command: `{run['command']}`\n\n"
@@ -864,7 +875,12 @@ def section_sequence(doc: dict[str, Any]) -> str:
                     "online p95",
                     "online p50 per round",
                     "the filter alone, p50",
-                    "offline extra per frame",
+                    "offline per frame"
+                    + (
+                        " (without the hub discount)"
+                        if "offline_plain_ms_per_frame" in c["filter"][0]
+                        else ""
+                    ),
                 ],
                 rows,
             )

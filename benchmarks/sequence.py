@@ -425,7 +425,8 @@ def cost(sizes: tuple[int, ...], steps: int, params: SequenceParams, rounds: int
                 "filter_ms": summarize([t for r in got for t in r[1]]),
                 # each round's p50: the lowest is the host at its quietest
                 "online_round_p50_ms": [round(summarize(r[0])["p50_ms"], 4) for r in got],
-                "offline_extra_ms_per_frame": round(1000 * float(np.median([r[2] for r in got])), 4),
+                "offline_ms_per_frame": round(1000 * float(np.median([r[2] for r in got])), 4),
+                "offline_plain_ms_per_frame": round(1000 * float(np.median([r[3] for r in got])), 4),
                 "charts_built_s": round(built[n], 2),
             }
         )
@@ -463,9 +464,9 @@ def _cost_walk(
 
 def _time_walk(
     chart: OrderChart | PoseChart, params: SequenceParams, walk: list[tuple[Observation, Step]]
-) -> tuple[list[float], list[float], float]:
-    """(seconds per frame online: filter and fallback; the filter alone; offline's extra per
-    frame) of one pass over ``walk``."""
+) -> tuple[list[float], list[float], float, float]:
+    """(seconds per frame online: filter and fallback; the filter alone; offline per frame;
+    offline per frame without the hub discount, side by side) of one pass over ``walk``."""
     filt, decider = SequenceFilter(chart, params), Decider(chart, params, COST_FALL)
     online, alone, results = [], [], []
     for obs, step in walk:
@@ -475,9 +476,21 @@ def _time_walk(
         decider.online(results[-1], obs)
         online.append(time.perf_counter() - t0)
         alone.append(t1 - t0)
+    offline = [_time_offline(chart, p, walk) for p in (params, dataclasses.replace(params, hub_weight=0))]
+    return online, alone, offline[0], offline[1]
+
+
+def _time_offline(
+    chart: OrderChart | PoseChart, params: SequenceParams, walk: list[tuple[Observation, Step]]
+) -> float:
+    """Seconds per frame offline: a new filter's forward pass (its hubs read from the whole
+    walk), smoothing and the fallback."""
     t0 = time.perf_counter()
-    decide(chart, params, results, [o for o, _ in walk], "offline")
-    return online, alone, (time.perf_counter() - t0) / len(walk)
+    smoothing = SequenceFilter(chart, params, online=False)
+    smoothing.see([o for o, _ in walk])
+    forward = [smoothing.step(obs, step) for obs, step in walk]
+    decide(chart, params, forward, [o for o, _ in walk], "offline")
+    return (time.perf_counter() - t0) / len(walk)
 
 
 # -- (e) deployment sizes --------------------------------------------------------------------------

@@ -159,8 +159,8 @@ def _walk_with_a_hub(seed: int, true: np.ndarray, place: float, hub: float) -> l
 def test_online_an_image_retrieved_wherever_the_walk_is_is_a_hub_and_discounted():
     """A hub (one image that scores as well as the true place in every frame of a walk) holds
     the online filter's answer; discounted by how strongly it was retrieved in the frames so
-    far, the walk wins back most of the frames where the hub held it. Without hub sums
-    (offline's forward pass) it is the plain model."""
+    far, the walk wins back most of the frames where the hub held it. Without hub sums (an
+    offline filter before it has seen its sequence) it is the plain model."""
     gains = []
     for seed in range(4):
         true = 40 + np.arange(60)
@@ -177,7 +177,7 @@ def test_online_an_image_retrieved_wherever_the_walk_is_is_a_hub_and_discounted(
 
 
 def test_hub_sums_add_each_frames_scores_above_its_floor_and_decay_per_frame():
-    from nightloc.runtime.sequence.hmm import Hubs
+    from nightloc.runtime.sequence.hubs import Hubs
 
     h = Hubs(0.5, 12)
     assert h.excess(np.array([1, 3]), 0.0).tolist() == [0.0, 0.0]
@@ -191,6 +191,50 @@ def test_hub_sums_add_each_frames_scores_above_its_floor_and_decay_per_frame():
     now = h.now(np.array([3, 7, 9, 5, 11]))
     assert now == pytest.approx([z3 * 0.875, z7 * 0.875, 2.0, 0.0, 0.0])
     assert h.excess(np.array([1, 9, 7]), 1.5).tolist() == pytest.approx([0.0, 0.5, z7 * 0.875 - 1.5])
+
+
+def test_far_hub_sums_count_the_frames_beyond_the_gap_on_both_sides():
+    """Offline, a frame's hub sum counts the frames more than ``gap`` away, before and after,
+    decayed by their distance beyond the gap; the frames near it do not count."""
+    from nightloc.runtime.sequence.hubs import FarHubs
+
+    # scores 0.9 / 0.7: spread 0.1, floor 0.7: the best image is 2 spreads above the floor
+    obs = [Observation(np.array([7, 3]), np.array([0.9, 0.7])) for _ in range(6)]
+    obs[3] = Observation(np.array([5, 7]), np.array([0.9, 0.7]))
+    h = FarHubs(obs, 0.5, 1)
+    # frame 0: frames 2..5 count, weights 1, 0.5, 0.25, 0.125; frame 3 gives image 5 its 2
+    assert h.sums(np.array([7, 5, 3])) == pytest.approx([2 + 0.5 + 0.25, 1.0, 0.0])
+    assert h.excess(np.array([7, 5]), 1.0) == pytest.approx([1.75, 0.0])
+    h.add(obs[0])
+    h.add(obs[1])
+    # frame 2: frame 0 (weight 1) and frames 4, 5 (1, 0.5); frames 1 and 3 lie within the gap;
+    # a position listed twice reads the same sum
+    assert h.sums(np.array([7, 7, 5, 11])) == pytest.approx([5.0, 5.0, 0.0, 0.0])
+    assert FarHubs(obs, 0.5, 6).sums(np.array([7])).tolist() == [0.0]  # every frame is near
+
+
+def test_offline_a_hub_stronger_than_the_place_holds_plain_smoothing_and_far_hubs_free_it():
+    """An image that scores above the true place in every frame of a walk takes the smoothed
+    answer of the plain model in every frame; discounted by how strongly it was retrieved in
+    the frames away from each one (:class:`FarHubs`), the walk's places win: a place is
+    retrieved strongly only in the few frames near it."""
+    chart = OrderChart(np.arange(240))
+    right = {False: [], True: []}
+    for seed in range(4):
+        true = 40 + np.arange(60)
+        obs = _walk_with_a_hub(seed, true, place=0.06, hub=0.08)
+        for far in (False, True):
+            f = SequenceFilter(chart, SequenceParams(), online=False)
+            if far:
+                f.see(obs)
+            steps = [f.step(o) for o in obs]
+            right[far].append(
+                np.mean(
+                    [abs(s.best(p)[0] - t) <= 1 for s, p, t in zip(steps, smooth(steps), true, strict=True)]
+                )
+            )
+    # measured: plain 0, 0, 0, 0; far hubs 0.98, 0.92, 1.0, 1.0
+    assert max(right[False]) <= 0.1 and min(right[True]) >= 0.8, right
 
 
 def test_a_wait_is_a_descriptor_within_repeat_cos_of_the_frame_before():
@@ -1209,9 +1253,10 @@ def test_sequence_benchmark_cost_part_and_its_report(tmp_path):
     rows = doc["results"]["cost"]["runs"][0]["rows"][0]["filter"]
     assert {x["graph"] for x in rows} == {"order", "pose"} and all(x["online_ms"]["p50_ms"] > 0 for x in rows)
     assert all(0 < x["filter_ms"]["p50_ms"] <= x["online_ms"]["p50_ms"] for x in rows)  # a part of it
+    assert all(x["offline_ms_per_frame"] > 0 and x["offline_plain_ms_per_frame"] > 0 for x in rows)
     assert doc["params"]["sequence_params"]["pace_memory"] == 0.5 != SequenceParams().pace_memory
     text = section_sequence(doc)
-    assert "| 1,000 | order |" in text and "--parts cost" in text
+    assert "| 1,000 | order |" in text and "--parts cost" in text and "without the hub discount" in text
     for bad, says in (
         ("speeds=x", "--set speeds=x: 'x' is not a int"),
         ("pace_memory=1.5", "invalid sequence setting(s): pace_memory=1.5"),

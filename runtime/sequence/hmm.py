@@ -14,8 +14,9 @@ while it waits). The motion is estimated from the frames themselves:
   predicted positions, from the jump and "elsewhere" mass; a jump keeps the pace the sequence
   has shown (a robot that skipped frames still drives at its speed);
 * **emission** ``exp((score - top) / (temperature x spread))`` over the index's top-K and the
-  predicted states (their true similarity), a floor for every other state; online, an image
-  retrieved strongly in many frames (a hub, :class:`Hubs`) scores lower;
+  predicted states (their true similarity), a floor for every other state; an image retrieved
+  strongly in many frames (a hub, :mod:`.hubs`: online the frames so far, offline the frames
+  away from this one) scores lower;
 * a **wait** (an observation that repeats the frame before) moves nothing and adds no
   evidence: the belief carries over.
 
@@ -32,12 +33,13 @@ import dataclasses
 import math
 import statistics
 from collections import deque
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from functools import lru_cache
 
 import numpy as np
 
+from .hubs import FarHubs, Hubs
 from .params import SequenceParams
 
 
@@ -256,8 +258,8 @@ class SequenceFilter:
 
     chart: Chart
     params: SequenceParams = field(default_factory=SequenceParams)
-    #: the answers are read as the frames come (retrieval's hubs are discounted); False for
-    #: the forward pass of smoothing, which sees the later frames instead
+    #: the answers are read as the frames come; False for the forward pass of smoothing
+    #: (its hubs are read from the whole sequence: :meth:`see`)
     online: bool = True
 
     def __post_init__(self) -> None:
@@ -270,10 +272,19 @@ class SequenceFilter:
         self.born = self.motion.base_born
         self.pace: np.ndarray | None = None  # the tracked motion when last on the database
         self._gaps: deque[float] = deque(maxlen=64)  # the latest time gaps (seconds)
-        #: retrieval's hubs so far (online only, and only while they are discounted)
-        self.hubs = (
+        #: retrieval's hubs (:mod:`.hubs`; None while they are not discounted): online the
+        #: frames so far, offline the sequence's other frames once :meth:`see` has them
+        self.hubs: Hubs | FarHubs | None = (
             Hubs(self.params.hub_decay, self.chart.n) if self.online and self.params.hub_weight > 0 else None
         )
+
+    def see(self, observations: Sequence[Observation]) -> None:
+        """Offline, before the first :meth:`step`: the whole sequence's frames (in the order
+        they will be stepped), whose hubs the emission discounts (:class:`~.hubs.FarHubs`)."""
+        if self.online or self.params.hub_weight <= 0:
+            return
+        moving = [o for i, o in enumerate(observations) if i == 0 or not o.repeat]  # as :meth:`step`
+        self.hubs = FarHubs(moving, self.params.hub_decay, self.params.hub_gap)
 
     @property
     def pos(self) -> np.ndarray:
@@ -314,39 +325,6 @@ class SequenceFilter:
         if res.posterior[-1] < 0.5 and pace is not None:
             self.pace = pace
         return res
-
-
-class Hubs:
-    """How strongly each image was retrieved in the frames so far: the sum over frames of its
-    score above the frame's floor (the K-th score), in that frame's spreads, decayed per frame.
-    An image retrieved strongly over many more frames than one place spans is a hub (it matches
-    many frames, wherever the walk is). Sums are decayed lazily, when an image is read or
-    added to, so a frame costs the same whatever the database size."""
-
-    def __init__(self, decay: float, n: int) -> None:
-        self.decay, self.n = decay, n
-        self.frame = 0
-        self.sums: np.ndarray | None = None  # per database image, as of ``seen``
-        self.seen = np.zeros(0, np.int64)
-
-    def add(self, obs: Observation) -> None:
-        """Add one frame's candidates (an image listed twice counts its best score)."""
-        if self.sums is None:
-            self.sums, self.seen = np.zeros(self.n), np.zeros(self.n, np.int64)
-        self.frame += 1
-        ids, first = np.unique(obs.ids, return_index=True)  # best first: the first is the best
-        self.sums[ids] = self.now(ids) + (obs.scores[first] - obs.floor) / obs.spread
-        self.seen[ids] = self.frame
-
-    def now(self, ids: np.ndarray) -> np.ndarray:
-        """The sums of ``ids`` at the latest frame."""
-        if self.sums is None:
-            return np.zeros(len(ids))
-        return self.sums[ids] * self.decay ** (self.frame - self.seen[ids])
-
-    def excess(self, positions: np.ndarray, free: float) -> np.ndarray:
-        """Each position's sum beyond ``free`` (0 where it is no hub)."""
-        return np.maximum(self.now(positions) - free, 0.0)
 
 
 def _wait(res: StepResult) -> StepResult:
@@ -518,7 +496,7 @@ def _distinct(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
 
 
 def _emission(
-    p: SequenceParams, obs: Observation, positions: np.ndarray, hubs: Hubs | None = None
+    p: SequenceParams, obs: Observation, positions: np.ndarray, hubs: Hubs | FarHubs | None = None
 ) -> tuple[np.ndarray, np.ndarray, float]:
     """(score, relative emission) of each of the sorted ``positions`` (which hold the frame's
     candidates) and the emission of elsewhere; with ``hubs``, a hub's emission as if its score

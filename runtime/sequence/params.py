@@ -80,13 +80,16 @@ class SequenceParams:
     #: and the single-image answer stands (:mod:`.pace`; 0: off)
     pace_ratio: float = 0.2
     pace_speed: float = 1.0
-    #: online: retrieval's hubs (images retrieved strongly in many frames, wherever the walk
-    #: is) are discounted: an image's score above each frame's K-th, in that frame's spreads,
-    #: summed over the frames with ``hub_decay`` per frame, lowers its score by ``hub_weight``
-    #: spreads per unit beyond ``hub_free`` (0: off)
+    #: retrieval's hubs (images retrieved strongly in many frames, wherever the walk is) are
+    #: discounted (:mod:`.hubs`): an image's score above each frame's K-th, in that frame's
+    #: spreads, summed over the frames (online the frames so far) with ``hub_decay`` per frame,
+    #: lowers its score by ``hub_weight`` spreads per unit beyond ``hub_free`` (0: off)
     hub_weight: float = 0.06
     hub_free: float = 6.0
     hub_decay: float = 0.9
+    #: offline: the frames within this many frames of a frame are left out of its hub sum (they
+    #: are where a place the walk passes is seen); the frames on both sides beyond them count
+    hub_gap: int = 4
     #: a frame whose descriptor has at least this cosine with the previous frame's is a wait
     #: (the camera did not move): the belief carries over (1: off)
     repeat_cos: float = 0.998
@@ -133,6 +136,7 @@ class SequenceParams:
             "hub_weight": _finite(self.hub_weight) and self.hub_weight >= 0,
             "hub_free": _finite(self.hub_free) and self.hub_free >= 0,
             "hub_decay": _finite(self.hub_decay) and 0 < self.hub_decay < 1,
+            "hub_gap": self.hub_gap >= 0,
             "repeat_cos": _finite(self.repeat_cos) and 0 < self.repeat_cos <= 1,
             "contrast": not math.isnan(self.contrast) and self.contrast < math.inf,
             "contrast_gap": self.contrast_gap >= 0,

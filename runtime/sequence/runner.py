@@ -315,6 +315,7 @@ class SequenceRunner:
         spent: list[float] = []
         waits: defaultdict[str, Waits] = defaultdict(functools.partial(Waits, params))  # per camera
         vectors = StoredVectors(self.localizer.index) if self.options.rig is None else None
+        mode = self.options.mode
         for g, step in steps:
             t0 = time.perf_counter()
             # a wait: every camera of the timestamp repeats its frame before (each one's is kept)
@@ -324,12 +325,15 @@ class SequenceRunner:
                 if self.options.rig is not None
                 else (None, observation(g[0][1], vectors, repeat))  # type: ignore[arg-type]
             )
-            results.append(filt.step(obs, step))
+            if mode == "online":
+                results.append(filt.step(obs, step))
             observations.append(obs)
             hyps.append(hyp)
             spent.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
-        mode = self.options.mode
+        if mode == "offline":  # smoothing's forward pass: its hubs are read from the whole sequence
+            filt.see(observations)
+            results = [filt.step(o, s) for o, (_, s) in zip(observations, steps, strict=True)]
         if self.options.rig is not None:  # the rig's support is a mean over its cameras
             params = dataclasses.replace(params, max_deficit=params.rig_max_deficit)
         paced = mode == "online" and self.options.rig is None and params.pace_ratio > 0
