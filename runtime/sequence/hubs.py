@@ -12,12 +12,23 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
+from typing import Protocol
 
 import numpy as np
 
-if TYPE_CHECKING:  # the observation's module reads its hubs
-    from .hmm import Observation
+
+class Observation(Protocol):
+    """What the hubs read of a frame (:class:`~.hmm.Observation`, which imports this module)."""
+
+    ids: np.ndarray
+    scores: np.ndarray
+
+    @property
+    def floor(self) -> float: ...
+
+    @property
+    def spread(self) -> float: ...
+
 
 #: offline: frames whose weight (``hub_decay`` to the power of their distance) is below this
 #: are left out of a frame's sum, so a frame costs the same however long the sequence
