@@ -213,6 +213,22 @@ def test_far_hub_sums_count_the_frames_beyond_the_gap_on_both_sides():
     assert FarHubs(obs, 0.5, 6).sums(np.array([7])).tolist() == [0.0]  # every frame is near
 
 
+def test_far_hub_sums_leave_out_the_frames_beyond_their_reach():
+    """A frame's far sum reads only the frames whose weight is at least :data:`TAIL`: a long
+    log costs the same per frame as a short one."""
+    from nightloc.runtime.sequence.hubs import TAIL, FarHubs
+
+    o = Observation(np.array([1, 2]), np.array([0.9, 0.7]))
+    h = FarHubs([o] * 40, 0.5, 2)
+    assert h.reach == 10 and 0.5 ** (h.reach - 1) >= TAIL > 0.5**h.reach
+    # frame 0: frames 3..12 count (weights 1 .. 0.5^9), frames 13..39 not
+    assert h.sums(np.array([1]))[0] == pytest.approx(2 * sum(0.5**k for k in range(10)))
+    for _ in range(20):
+        h.add(o)
+    # frame 20: 10 frames on either side beyond the gap
+    assert h.sums(np.array([1]))[0] == pytest.approx(4 * sum(0.5**k for k in range(10)))
+
+
 def test_offline_a_hub_stronger_than_the_place_holds_plain_smoothing_and_far_hubs_free_it():
     """An image that scores above the true place in every frame of a walk takes the smoothed
     answer of the plain model in every frame; discounted by how strongly it was retrieved in
