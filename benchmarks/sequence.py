@@ -485,11 +485,12 @@ def _time_offline(
 ) -> float:
     """Seconds per frame offline: a new filter's forward pass (its hubs read from the whole
     walk), smoothing and the fallback."""
+    observations = [o for o, _ in walk]
     t0 = time.perf_counter()
     smoothing = SequenceFilter(chart, params, online=False)
-    smoothing.see([o for o, _ in walk])
+    smoothing.see(observations)
     forward = [smoothing.step(obs, step) for obs, step in walk]
-    decide(chart, params, forward, [o for o, _ in walk], "offline")
+    decide(chart, params, forward, observations, "offline")
     return (time.perf_counter() - t0) / len(walk)
 
 

@@ -23,8 +23,9 @@ import numpy as np
 
 from ..core.records import ImageRecord
 from .frames import natural_key
-from .hmm import Chart, Neighbours, expand_ranges
+from .hmm import Chart, Neighbours
 from .params import SequenceParams
+from .ranges import expand_ranges
 
 
 class OrderChart(Chart):

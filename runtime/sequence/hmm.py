@@ -41,6 +41,7 @@ import numpy as np
 
 from .hubs import FarHubs, Hubs
 from .params import SequenceParams
+from .ranges import expand_ranges
 
 
 @dataclass(frozen=True)
@@ -406,12 +407,6 @@ def forward_step(filt: SequenceFilter, obs: Observation, k: float) -> StepResult
         jump=eps,
         n_all=n_all,
     )
-
-
-def expand_ranges(start: np.ndarray, count: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(row, index) for every index in ``start[row] .. start[row] + count[row] - 1``."""
-    row = np.repeat(np.arange(len(count)), count)
-    return row, start[row] + (np.arange(len(row)) - np.repeat(np.cumsum(count) - count, count))
 
 
 def _runs(sorted_ids: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

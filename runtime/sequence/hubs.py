@@ -16,6 +16,8 @@ from typing import Protocol
 
 import numpy as np
 
+from .ranges import expand_ranges
+
 
 class Observation(Protocol):
     """What the hubs read of a frame (:class:`~.hmm.Observation`, which imports this module)."""
@@ -88,11 +90,12 @@ class FarHubs:
         #: weight by distance in frames: none within the gap, then 1, decay, decay^2, ...
         self.weight = np.concatenate([np.zeros(gap + 1), decay ** np.arange(self.reach)])
         self.frames = len(observations)
+        self.stride = max(self.frames, 1)  # an image's keys: id * stride + frame
         parts = [contribution(o) for o in observations]
         ids = np.concatenate([i for i, _ in parts]) if parts else np.zeros(0, np.int64)
         value = np.concatenate([v for _, v in parts]) if parts else np.zeros(0)
         frame = np.repeat(np.arange(len(parts)), [len(i) for i, _ in parts])
-        self.key = ids * max(self.frames, 1) + frame  # sorted: by image, then frame
+        self.key = ids * self.stride + frame  # sorted: by image, then frame
         order = np.argsort(self.key, kind="stable")
         self.key, self.value, self.frame_of = self.key[order], value[order], frame[order]
         self.frame = 0
@@ -105,14 +108,11 @@ class FarHubs:
         """Each position's far sum at the current frame."""
         keys, inverse = np.unique(positions, return_inverse=True)
         t, span = self.frame, self.gap + self.reach
-        lo = np.searchsorted(self.key, keys * max(self.frames, 1) + max(t - span, 0), "left")
-        hi = np.searchsorted(self.key, keys * max(self.frames, 1) + min(t + span, self.frames - 1), "right")
-        count = hi - lo
-        total = int(count.sum())
-        if total == 0:
+        lo = np.searchsorted(self.key, keys * self.stride + max(t - span, 0), "left")
+        hi = np.searchsorted(self.key, keys * self.stride + min(t + span, self.frames - 1), "right")
+        owner, at = expand_ranges(lo, hi - lo)
+        if len(at) == 0:
             return np.zeros(len(positions))
-        owner = np.repeat(np.arange(len(keys)), count)
-        at = np.repeat(lo - np.cumsum(count) + count, count) + np.arange(total)  # each range's rows
         w = self.weight[np.abs(self.frame_of[at] - t)] * self.value[at]
         return np.bincount(owner, w, minlength=len(keys))[inverse]
 

@@ -30,7 +30,7 @@ import numpy as np
 from ..core.errors import FormatError, NightlocError
 from ..core.pose import Pose
 from ..core.records import ImageRecord
-from .hmm import expand_ranges
+from .ranges import expand_ranges
 
 
 @dataclass(frozen=True)
