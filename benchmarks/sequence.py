@@ -62,6 +62,7 @@ from benchmarks.common import (  # noqa: E402
 from nightloc.runtime.core import (  # noqa: E402
     ImageRecord,  # noqa: E402
     Localization,  # noqa: E402
+    UnknownConditionError,
     localized,
     pose_errors,
 )
@@ -110,8 +111,18 @@ class MemoryIndex:
         return self._v[np.asarray(ids, np.int64)]
 
 
-def describe(describer: Describer, paths: list[Path], condition: str) -> np.ndarray:
-    b = describer.bin_for(condition)
+def describe(describer: Describer, paths: list[Path], condition: str, *aliases: str) -> np.ndarray:
+    """Descriptors of ``paths`` through the branch of ``condition``, or of the first of
+    ``aliases`` the model knows (a model trained on Gardens Point names its conditions by the
+    folders: ``day_left``, ``night_right``)."""
+    names = (condition, *aliases)
+    for i, name in enumerate(names):
+        try:
+            b = describer.bin_for(name)
+            break
+        except UnknownConditionError:
+            if i == len(names) - 1:
+                raise
     return np.stack([describer.describe_bin(read_image(p), b) for p in paths])
 
 
@@ -292,9 +303,9 @@ def gardens_point_descriptors(describer: Describer, places: range) -> GardensPoi
     """The night_right walk's and both day sides' descriptors of ``places``."""
     root = DATA / "gardens-point-100-199"
     files = [f"Image{p:03d}.jpg" for p in places]
-    q = describe(describer, [root / "night_right" / f for f in files], "night")
+    q = describe(describer, [root / "night_right" / f for f in files], "night", "night_right")
     sides = {
-        db: describe(describer, [root / db / f for f in files], "overcast-reference")
+        db: describe(describer, [root / db / f for f in files], "overcast-reference", db)
         for db in ("day_left", "day_right")
     }
     return files, q, sides
@@ -509,12 +520,12 @@ def sizes(tmp: Path, params: SequenceParams, cores: int) -> list[dict[str, Any]]
             )
             d = Describer(model, precision=precision, threads=cores)
             t0 = time.perf_counter()
-            q = describe(d, [root / "night_right" / f for f in files], "night")
+            q = describe(d, [root / "night_right" / f for f in files], "night", "night_right")
             ms = 1000 * (time.perf_counter() - t0) / len(files)
             row: dict[str, Any] = {"side": side, "precision": precision, "describe_ms": round(ms, 1)}
             row["fps"] = round(1000 / ms, 1)
             for db in ("day_left", "day_right"):
-                dd = describe(d, [root / db / f for f in files], "overcast-reference")
+                dd = describe(d, [root / db / f for f in files], "overcast-reference", db)
                 got = place_set(dd, q, db, "night_right", files, (1,), (2,), params)
                 fwd = next(r for r in got if r["route"] == "forward")
                 row[f"{db}_single"] = fwd["single_r1_pm2"]
