@@ -10,6 +10,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from conftest import data_dir
+
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT))
 
@@ -259,8 +261,6 @@ def test_sequence_benchmark_takes_a_model_trained_on_gardens_points_folder_condi
     """A model trained by ``benchmarks/gardens_point.py`` names its conditions by the folders
     (day_left, night_right), not RobotCar's: ``benchmarks/sequence.py --model`` describes the
     walk through those names (it raised UnknownConditionError on 'overcast-reference')."""
-    from tests.conftest import data_dir
-
     data_dir("gardens-point-100-199")
     bins = tmp_path / "bins.toml"
     bins.write_text('[bins]\nday = ["day_left", "day_right"]\nnight = ["night_right"]\n')
