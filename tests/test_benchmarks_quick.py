@@ -260,29 +260,27 @@ def test_train_speed_times_the_four_ways_side_by_side(tmp_path: Path) -> None:
 def test_sequence_benchmark_takes_a_model_trained_on_gardens_points_folder_conditions(tmp_path: Path) -> None:
     """A model trained by ``benchmarks/gardens_point.py`` names its conditions by the folders
     (day_left, night_right), not RobotCar's: ``benchmarks/sequence.py --model`` describes the
-    walk through those names (it raised UnknownConditionError on 'overcast-reference')."""
+    walk through those names (it raised UnknownConditionError on 'overcast-reference'). With
+    N_S=0 every condition runs the same network, so the rows equal those of the default bins."""
     data_dir("gardens-point-100-199")
     bins = tmp_path / "bins.toml"
     bins.write_text('[bins]\nday = ["day_left", "day_right"]\nnight = ["night_right"]\n')
-    ckpt, onnx, out = tmp_path / "m.pt", tmp_path / "onnx", tmp_path / "seq.json"
     bindir = Path(sys.executable).parent
-    init = [str(bindir / "nightloc-train"), "init", "--n-specific", "0", "--bins", str(bins), "-o", str(ckpt)]
-    subprocess.run(init, check=True, capture_output=True, timeout=120)
-    export = [
-        str(bindir / "nightloc-export"),
-        str(ckpt),
-        "-o",
-        str(onnx),
-        "--max-side",
-        "96",
-        "--scales",
-        "1",
-    ]
-    subprocess.run(export, check=True, capture_output=True, timeout=120)
-    cmd = [sys.executable, str(ROOT / "benchmarks" / "sequence.py"), "--model", str(onnx)]
-    cmd += ["--gp-places", "180-199", "--parts", "cold_start", "--json", str(out)]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    rows = json.loads(out.read_text())["results"]["cold_start"]["runs"][0]["rows"]
-    assert {r["db"] for r in rows} == {"day_left", "day_right"} and len(rows) == 6
-    assert all(0 <= r["reverse: single"] <= 100 for r in rows)
+
+    def cold_start_rows(name: str, *init_args: str) -> list[dict]:
+        ckpt, onnx, out = tmp_path / f"{name}.pt", tmp_path / name, tmp_path / f"{name}.json"
+        init = [str(bindir / "nightloc-train"), "init", "--n-specific", "0", *init_args, "-o", str(ckpt)]
+        subprocess.run(init, check=True, capture_output=True, timeout=120)
+        export = [str(bindir / "nightloc-export"), str(ckpt), "-o", str(onnx)]
+        subprocess.run(
+            [*export, "--max-side", "96", "--scales", "1"], check=True, capture_output=True, timeout=120
+        )
+        cmd = [sys.executable, str(ROOT / "benchmarks" / "sequence.py"), "--model", str(onnx)]
+        cmd += ["--gp-places", "180-199", "--parts", "cold_start", "--json", str(out)]
+        proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+        return json.loads(out.read_text())["results"]["cold_start"]["runs"][0]["rows"]
+
+    folders = cold_start_rows("folders", "--bins", str(bins))
+    assert {r["db"] for r in folders} == {"day_left", "day_right"} and len(folders) == 6
+    assert folders == cold_start_rows("default")
