@@ -62,7 +62,6 @@ from benchmarks.common import (  # noqa: E402
 from nightloc.runtime.core import (  # noqa: E402
     ImageRecord,  # noqa: E402
     Localization,  # noqa: E402
-    UnknownConditionError,
     localized,
     pose_errors,
 )
@@ -115,14 +114,9 @@ def describe(describer: Describer, paths: list[Path], condition: str, *aliases: 
     """Descriptors of ``paths`` through the branch of ``condition``, or of the first of
     ``aliases`` the model knows (a model trained on Gardens Point names its conditions by the
     folders: ``day_left``, ``night_right``)."""
-    names = (condition, *aliases)
-    for i, name in enumerate(names):
-        try:
-            b = describer.bin_for(name)
-            break
-        except UnknownConditionError:
-            if i == len(names) - 1:
-                raise
+    table = describer.manifest.bin_table
+    known = {*table.names, *table.conditions}
+    b = describer.bin_for(next((n for n in (condition, *aliases) if n in known), condition))
     return np.stack([describer.describe_bin(read_image(p), b) for p in paths])
 
 
@@ -498,9 +492,7 @@ def _time_offline(
     walk), smoothing and the fallback."""
     observations = [o for o, _ in walk]
     t0 = time.perf_counter()
-    smoothing = SequenceFilter(chart, params, online=False)
-    smoothing.see(observations)
-    forward = [smoothing.step(obs, step) for obs, step in walk]
+    forward = SequenceFilter(chart, params, online=False).forward_pass(observations, [s for _, s in walk])
     decide(chart, params, forward, observations, "offline")
     return (time.perf_counter() - t0) / len(walk)
 

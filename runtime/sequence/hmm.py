@@ -287,6 +287,15 @@ class SequenceFilter:
         moving = [o for i, o in enumerate(observations) if i == 0 or not o.repeat]  # as :meth:`step`
         self.hubs = FarHubs(moving, self.params.hub_decay, self.params.hub_gap)
 
+    def forward_pass(
+        self, observations: Sequence[Observation], steps: Sequence[Step | None] | None = None
+    ) -> list[StepResult]:
+        """Offline: smoothing's forward pass over a whole sequence (:meth:`see` it, then
+        :meth:`step` each frame; ``steps``: each frame's step from the one before)."""
+        self.see(observations)
+        steps = steps or [None] * len(observations)
+        return [self.step(o, s) for o, s in zip(observations, steps, strict=True)]
+
     @property
     def pos(self) -> np.ndarray:
         """The support's database ids (none before the first frame)."""

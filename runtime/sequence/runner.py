@@ -332,8 +332,7 @@ class SequenceRunner:
             spent.append(time.perf_counter() - t0)
         t0 = time.perf_counter()
         if mode == "offline":  # smoothing's forward pass: its hubs are read from the whole sequence
-            filt.see(observations)
-            results = [filt.step(o, s) for o, (_, s) in zip(observations, steps, strict=True)]
+            results = filt.forward_pass(observations, [s for _, s in steps])
         if self.options.rig is not None:  # the rig's support is a mean over its cameras
             params = dataclasses.replace(params, max_deficit=params.rig_max_deficit)
         paced = mode == "online" and self.options.rig is None and params.pace_ratio > 0
