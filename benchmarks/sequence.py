@@ -115,8 +115,7 @@ def describe(describer: Describer, paths: list[Path], condition: str, *aliases: 
     ``aliases`` the model knows (a model trained on Gardens Point names its conditions by the
     folders: ``day_left``, ``night_right``)."""
     table = describer.manifest.bin_table
-    known = {*table.names, *table.conditions}
-    b = describer.bin_for(next((n for n in (condition, *aliases) if n in known), condition))
+    b = describer.bin_for(next((n for n in (condition, *aliases) if n in table), condition))
     return np.stack([describer.describe_bin(read_image(p), b) for p in paths])
 
 

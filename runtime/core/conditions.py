@@ -114,6 +114,10 @@ class BinTable:
     def __len__(self) -> int:
         return len(self.bins)
 
+    def __contains__(self, name: object) -> bool:
+        """Whether :meth:`bin_of` knows ``name`` (a condition or a bin)."""
+        return name in self.conditions or name in self.names
+
     def members(self, bin_name: str) -> tuple[str, ...]:
         for b, cs in self.bins:
             if b == bin_name:

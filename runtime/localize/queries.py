@@ -189,13 +189,11 @@ def condition_of_path(path: str | os.PathLike, table: BinTable) -> str:
     """Condition of a RobotCar-style path ``.../<condition>/<camera>/<ts>.jpg``."""
     parts = Path(path).parts
     cond = parts[-3] if len(parts) >= 3 else ""
-    try:
-        table.bin_of(cond)
-    except UnknownConditionError:
+    if cond not in table:
         raise UnknownConditionError(
             f"{path}: no known condition in the path (expected <condition>/<camera>/<image>, got "
             f"{cond!r}); valid names: {', '.join(dict.fromkeys([*table.conditions, *table.names]))}"
-        ) from None
+        )
     return cond
 
 
